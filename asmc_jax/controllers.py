@@ -1,0 +1,156 @@
+"""Sliding mode controllers: conventional SMC, eq. (25), and adaptive SMC, eqs. (6), (8), (11).
+
+Both controllers share the sliding manifold s = A e + e', eq. (6), with
+e = q_d - q, and both are one pass of recursive Newton-Euler on the
+controller's (nominal) model:
+
+  ASMC, eq. (8) with Phi_hat = I (the controller does not know the fault), so
+  B_hat^{-1} = M_hat and f_hat = -M_hat^{-1}(C_hat q' + g_hat):
+
+    tau_c = M_hat (q''_d + A e' + Psi_hat sw(s)) + C_hat q' + g_hat,
+    psi_hat' = delta |s|                                        eq. (11)
+
+  SMC, eq. (25), with A e' in place of the paper's misprinted A q':
+
+    tau_c = M_hat (q''_d + A e' + K sw(s)) + C_hat q' + g_hat.
+
+SMC is therefore ASMC with delta = 0 and psi_hat(0) = k: one gain set
+(``Gains``) and one ``step`` serve both, and a batch may mix them. The
+switching function sw is sign, eq. (9), saturation sat(s/a), eq. (27), or
+tanh(s/a), a smooth choice for gradients.
+
+The adaptive gains are integrated by forward Euler at the control sample:
+psi_hat[k+1] = psi_hat[k] + dt delta |s[k]|.
+"""
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from asmc_jax.dynamics import inverse_dynamics
+from asmc_jax.robot import Robot
+
+PAPER_ALPHA = 15.0
+PAPER_BOUNDARY = 0.2
+PAPER_K = 30.0
+PAPER_DELTA = 300.0
+
+
+class Gains(NamedTuple):
+  """Gains of the sliding mode controllers; every leaf is (n,).
+
+  Attributes:
+    alpha: slopes of the sliding surfaces, A = diag(alpha), eq. (6) [1/s].
+    boundary: boundary-layer widths a of sat(s/a), eq. (27) [rad/s].
+    psi0: switching gain at t = 0: K of eq. (25) for SMC, psi_hat(0) of
+      eq. (8) for ASMC [rad/s^2].
+    delta: adaptation speeds of eq. (11); 0 gives the conventional SMC
+      [rad/s^2 per rad/s, per s].
+  """
+
+  alpha: jax.Array
+  boundary: jax.Array
+  psi0: jax.Array
+  delta: jax.Array
+
+
+class ControllerState(NamedTuple):
+  """psi_hat: (n,) adaptive switching gains of eq. (8)."""
+
+  psi_hat: jax.Array
+
+
+class ControlOutput(NamedTuple):
+  """What one controller step computed, all (n,).
+
+  Attributes:
+    tau: control torque tau_c.
+    error: tracking error e = q_d - q.
+    error_rate: e' = q'_d - q'.
+    surface: sliding variable s, eq. (6).
+  """
+
+  tau: jax.Array
+  error: jax.Array
+  error_rate: jax.Array
+  surface: jax.Array
+
+
+def _full(value, num_joints: int, dtype) -> jax.Array:
+  return jnp.broadcast_to(jnp.asarray(value, dtype), (num_joints,))
+
+
+def smc_gains(alpha=PAPER_ALPHA, k=PAPER_K, boundary=PAPER_BOUNDARY,
+              num_joints: int = 6, dtype=None) -> Gains:
+  """Conventional SMC, eq. (25); defaults are the paper's (alpha=15, k=30, a=0.2)."""
+  return Gains(alpha=_full(alpha, num_joints, dtype),
+               boundary=_full(boundary, num_joints, dtype),
+               psi0=_full(k, num_joints, dtype),
+               delta=_full(0.0, num_joints, dtype))
+
+
+def asmc_gains(alpha=PAPER_ALPHA, delta=PAPER_DELTA, boundary=PAPER_BOUNDARY,
+               psi0=0.0, num_joints: int = 6, dtype=None) -> Gains:
+  """Adaptive SMC, eqs. (8), (11); defaults are the paper's (alpha=15, delta=300, a=0.2, psi_hat(0)=0)."""
+  return Gains(alpha=_full(alpha, num_joints, dtype),
+               boundary=_full(boundary, num_joints, dtype),
+               psi0=_full(psi0, num_joints, dtype),
+               delta=_full(delta, num_joints, dtype))
+
+
+def sign_switch(s: jax.Array, boundary: jax.Array) -> jax.Array:
+  """sgn(s), eq. (9); ``boundary`` is unused."""
+  del boundary
+  return jnp.sign(s)
+
+
+def sat_switch(s: jax.Array, boundary: jax.Array) -> jax.Array:
+  """sat(s / a), eq. (27)."""
+  return jnp.clip(s / boundary, -1.0, 1.0)
+
+
+def tanh_switch(s: jax.Array, boundary: jax.Array) -> jax.Array:
+  """tanh(s / a): a smooth saturation, differentiable everywhere."""
+  return jnp.tanh(s / boundary)
+
+
+SWITCHING: dict[str, Callable[[jax.Array, jax.Array], jax.Array]] = {
+    "sign": sign_switch,
+    "sat": sat_switch,
+    "tanh": tanh_switch,
+}
+
+
+def init(gains: Gains) -> ControllerState:
+  """Controller state at t = 0: psi_hat(0) = gains.psi0."""
+  return ControllerState(psi_hat=gains.psi0)
+
+
+def step(gains: Gains, state: ControllerState, model: Robot, q: jax.Array,
+         qd: jax.Array, desired: tuple[jax.Array, jax.Array, jax.Array],
+         dt, switching: str = "sat") -> tuple[ControlOutput, ControllerState]:
+  """One control sample of SMC / ASMC.
+
+  Args:
+    gains: controller gains.
+    state: adaptive gains psi_hat at this sample.
+    model: the controller's model of the robot (M_hat, C_hat, g_hat).
+    q, qd: (n,) measured joint angles and rates.
+    desired: (q_d, q'_d, q''_d), each (n,).
+    dt: () sample time [s], used to integrate eq. (11).
+    switching: ``"sign"``, ``"sat"`` or ``"tanh"`` (static).
+
+  Returns:
+    the control output at this sample and the state at the next one.
+  """
+  with jax.named_scope("sliding_mode_control"):
+    q_des, qd_des, qdd_des = desired
+    error = q_des - q
+    error_rate = qd_des - qd
+    surface = gains.alpha * error + error_rate  # eq. (6)
+    switch = SWITCHING[switching](surface, gains.boundary)
+    accel = qdd_des + gains.alpha * error_rate + state.psi_hat * switch
+    tau = inverse_dynamics(model, q, qd, accel)  # eqs. (8) / (25)
+    psi_hat = state.psi_hat + dt * gains.delta * jnp.abs(surface)  # eq. (11)
+    return ControlOutput(tau, error, error_rate, surface), ControllerState(psi_hat)

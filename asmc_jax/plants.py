@@ -1,0 +1,42 @@
+"""Plant backends: what integrates the "virtual robot" inside the rollout.
+
+A backend is a forward-dynamics function ``(params, q, qd, tau_a) -> qdd`` and
+a way to build its ``params`` pytree from a ``Robot``:
+
+* ``"jax"``: the recursive algorithms of ``asmc_jax.dynamics``; params is a
+  ``Robot``.
+* ``"mjx"``: MuJoCo MJX (``asmc_jax.mjx_plant``); params is an ``mjx.Model``.
+
+Backends are looked up by name, so every feature built on the rollout works
+with either.
+"""
+
+from typing import Callable
+
+from asmc_jax import dynamics
+from asmc_jax.robot import Robot
+
+BACKENDS = ("jax", "mjx")
+
+
+def _check(name: str) -> None:
+  if name not in BACKENDS:
+    raise ValueError(f"unknown plant backend {name!r}; allowed: {BACKENDS}")
+
+
+def plant_dynamics(name: str) -> Callable:
+  """The forward-dynamics function of backend ``name``."""
+  _check(name)
+  if name == "mjx":
+    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+    return mjx_plant.forward_dynamics
+  return dynamics.forward_dynamics
+
+
+def plant_params(name: str, robot: Robot):
+  """The params pytree of backend ``name`` for the (unbatched) ``robot``."""
+  _check(name)
+  if name == "mjx":
+    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+    return mjx_plant.put_robot(robot)
+  return robot

@@ -1,0 +1,169 @@
+"""Robot parameters: a pytree of the standard DH table and the link inertias.
+
+The parameter set is a ``NamedTuple`` of arrays, so ``jit``, ``vmap`` and
+``grad`` accept it and any field can be batched with an ``in_axes`` pytree.
+
+Conventions (paper, Sec. 4, Table 1 and eq. (23)):
+  * standard Denavit-Hartenberg: frame ``i`` is frame ``i-1`` moved by
+    ``Rz(q_i + theta_offset_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``;
+  * link ``i`` is rigidly attached to frame ``i``; its centroid ``com[i]`` and
+    its inertia tensor about the centroid ``inertia[i]`` are expressed in axes
+    parallel to frame ``i``;
+  * gravity acts along ``-z`` of the base frame.
+"""
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NUM_JOINTS = 6
+GRAVITY = 9.807
+
+# Fields scaled by a "parameter error" unless the caller names others.
+INERTIAL_FIELDS = ("mass", "com", "inertia")
+KINEMATIC_FIELDS = ("dh_d", "dh_a")
+PERTURBABLE_FIELDS = INERTIAL_FIELDS + KINEMATIC_FIELDS
+
+
+class Robot(NamedTuple):
+  """Rigid-body parameters of a serial robot with revolute joints.
+
+  Attributes:
+    dh_d: (n,) DH offsets along z_{i-1} [m].
+    dh_a: (n,) DH lengths along x_i [m].
+    dh_alpha: (n,) DH twists about x_i [rad].
+    theta_offset: (n,) constant added to q_i to give the DH angle [rad].
+    mass: (n,) link masses [kg].
+    com: (n, 3) link centroids in link frames [m].
+    inertia: (n, 3, 3) inertia tensors about the centroid, link axes [kg m^2].
+    gravity: () magnitude of gravity along -z of the base [m/s^2].
+  """
+
+  dh_d: jax.Array
+  dh_a: jax.Array
+  dh_alpha: jax.Array
+  theta_offset: jax.Array
+  mass: jax.Array
+  com: jax.Array
+  inertia: jax.Array
+  gravity: jax.Array
+
+  @property
+  def num_joints(self) -> int:
+    return self.dh_d.shape[-1]
+
+
+def irb120(dtype=None) -> Robot:
+  """The nominal ABB IRB 120 of the paper: Table 1 and eq. (23), g = 9.807.
+
+  The base mass m_0 = 8.659 kg plays no role in fixed-base dynamics and is
+  not stored.
+
+  Args:
+    dtype: floating dtype of the leaves; defaults to JAX's default float.
+
+  Returns:
+    the nominal ``Robot``.
+  """
+  inertia = np.zeros((NUM_JOINTS, 3, 3))
+  inertia[0] = np.diag([19.699, 14.484, 19.952]) * 1e-3
+  inertia[1] = np.diag([35.942, 83.522, 57.569]) * 1e-3
+  inertia[2] = np.array([[17.562, 0.0, -1.993],
+                         [0.0, 23.140, 0.0],
+                         [-1.993, 0.0, 11.589]]) * 1e-3
+  inertia[3] = np.diag([7.247, 3.919, 5.551]) * 1e-3
+  inertia[4] = np.diag([1.120, 1.227, 0.559]) * 1e-3
+  inertia[5] = np.diag([2.347, 2.347, 4.123]) * 1e-6
+  half_pi = np.pi / 2
+  params = dict(
+      dh_d=[0.29, 0.0, 0.0, 0.302, 0.0, 0.072],
+      dh_a=[0.0, 0.27, 0.07, 0.0, 0.0, 0.0],
+      dh_alpha=[-half_pi, 0.0, -half_pi, half_pi, -half_pi, 0.0],
+      theta_offset=[0.0, -half_pi, 0.0, 0.0, 0.0, 0.0],
+      mass=[4.248, 5.412, 4.077, 1.832, 0.755, 0.019],
+      com=np.array([[0.0, 54.0, 0.0],
+                    [-169.0, 0.0, 0.0],
+                    [-12.0, 0.0, 23.0],
+                    [0.0, -7.0, 0.0],
+                    [0.0, 0.0, 0.0],
+                    [0.0, 0.0, -7.0]]) * 1e-3,
+      inertia=inertia,
+      gravity=GRAVITY,
+  )
+  dtype = dtype or jnp.zeros(()).dtype
+  return Robot(**{k: jnp.asarray(v, dtype=dtype) for k, v in params.items()})
+
+
+def astype(robot: Robot, dtype) -> Robot:
+  """Casts every leaf of ``robot`` to ``dtype``."""
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype), robot)
+
+
+def _check_fields(fields: Sequence[str]) -> tuple[str, ...]:
+  fields = tuple(fields)
+  unknown = [f for f in fields if f not in PERTURBABLE_FIELDS]
+  if unknown:
+    raise ValueError(
+        f"cannot perturb field(s) {unknown}; allowed: {PERTURBABLE_FIELDS}")
+  return fields
+
+
+def scale_parameters(robot: Robot, factor, fields=INERTIAL_FIELDS) -> Robot:
+  """A copy of ``robot`` with the named fields multiplied by ``factor``.
+
+  The paper's plant has "an error of 10% in all parameters": with the default
+  fields (masses, centroids, inertia tensors) ``factor=1.1`` gives the plant of
+  the case study. DH lengths stay nominal unless ``fields`` names them.
+
+  Args:
+    robot: the parameters to scale.
+    factor: scalar relative factor (1 + error), may be traced.
+    fields: names of the fields to scale, from ``PERTURBABLE_FIELDS``.
+
+  Returns:
+    the scaled ``Robot``.
+  """
+  fields = _check_fields(fields)
+  return robot._replace(**{f: getattr(robot, f) * factor for f in fields})
+
+
+def random_parameter_error(key: jax.Array, robot: Robot, scale,
+                           fields=INERTIAL_FIELDS) -> Robot:
+  """``robot`` with independent uniform relative errors in U[-scale, scale].
+
+  Each scalar parameter gets its own error, except the inertia tensor of a link,
+  which is scaled by one factor per link so that it stays a physical (positive
+  definite, triangle-inequality) tensor.
+
+  Args:
+    key: PRNG key; ``vmap`` over keys for a batch.
+    robot: nominal parameters.
+    scale: () maximum relative error, e.g. 0.1 for +-10%.
+    fields: names of the fields to perturb, from ``PERTURBABLE_FIELDS``.
+
+  Returns:
+    the perturbed ``Robot``.
+  """
+  fields = _check_fields(fields)
+  keys = jax.random.split(key, len(PERTURBABLE_FIELDS))
+  updates = {}
+  for name, field_key in zip(PERTURBABLE_FIELDS, keys):
+    if name not in fields:
+      continue
+    value = getattr(robot, name)
+    shape = value.shape[:-2] if name == "inertia" else value.shape
+    u = jax.random.uniform(field_key, shape, value.dtype, -1.0, 1.0)
+    factor = 1.0 + scale * u
+    if name == "inertia":
+      factor = factor[..., None, None]
+    updates[name] = value * factor
+  return robot._replace(**updates)
+
+
+def random_parameter_errors(key: jax.Array, robot: Robot, scale, num: int,
+                            fields=INERTIAL_FIELDS) -> Robot:
+  """A batch of ``num`` perturbed robots, leading axis ``num`` on every leaf."""
+  keys = jax.random.split(key, num)
+  return jax.vmap(lambda k: random_parameter_error(k, robot, scale, fields))(keys)
