@@ -1,0 +1,1 @@
+"""The ``asmc`` command line."""
