@@ -43,6 +43,10 @@ class RolloutConfig:
       (metrics only, the fast path for sweeps).
     position_limit: |q| above which a rollout counts as diverged [rad].
     velocity_limit: |q'| above which a rollout counts as diverged [rad/s].
+    checkpoint_every: with ``record_every == 0``, rematerialise the scan in
+      blocks of this many samples (``jax.checkpoint``) so reverse-mode memory
+      grows with num_steps / checkpoint_every + checkpoint_every instead of
+      num_steps; 0 disables it.
   """
 
   dt: float = 1e-3
@@ -55,6 +59,7 @@ class RolloutConfig:
   record_every: int = 1
   position_limit: float = 1e3
   velocity_limit: float = 1e4
+  checkpoint_every: int = 0
 
   def __post_init__(self):
     validation.check_positive_scalar("dt", self.dt)
@@ -70,6 +75,7 @@ class RolloutConfig:
     validation.check_finite_scalar("transient", self.transient)
     validation.check_positive_scalar("position_limit", self.position_limit)
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
+    validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)
 
   @property
   def num_steps(self) -> int:
@@ -130,6 +136,25 @@ def _in_bounds(config: RolloutConfig, q, qd, tau):
   finite = jnp.isfinite(q).all() & jnp.isfinite(qd).all() & jnp.isfinite(tau).all()
   return (finite & (jnp.abs(q) <= config.position_limit).all()
           & (jnp.abs(qd) <= config.velocity_limit).all())
+
+
+def _scan_unrecorded(control_step, carry, num_steps: int, block: int):
+  """Runs ``num_steps`` samples keeping no outputs, rematerialised per block."""
+
+  def unrecorded(carry, x):
+    carry, _ = control_step(carry, x)
+    return carry, None
+
+  def run(carry, length):
+    return jax.lax.scan(unrecorded, carry, None, length=length)[0]
+
+  if not block or block >= num_steps:
+    return run(carry, num_steps)
+  num_blocks, remainder = divmod(num_steps, block)
+  run_block = jax.checkpoint(lambda c: run(c, block))
+  carry = jax.lax.scan(lambda c, _: (run_block(c), None), carry, None,
+                       length=num_blocks)[0]
+  return run(carry, remainder) if remainder else carry
 
 
 def rollout(plant, model: Robot, gains: controllers.Gains,
@@ -196,11 +221,8 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     if remainder:
       carry, _ = jax.lax.scan(control_step, carry, None, length=remainder)
   else:
-    def unrecorded(carry, x):
-      carry, _ = control_step(carry, x)
-      return carry, None
-
-    carry, _ = jax.lax.scan(unrecorded, carry, None, length=config.num_steps)
+    carry = _scan_unrecorded(control_step, carry, config.num_steps,
+                             config.checkpoint_every)
     series = None
 
   metrics = metrics_lib.finalize(carry.metrics, carry.controller.psi_hat)
