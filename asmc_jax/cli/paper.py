@@ -1,0 +1,141 @@
+"""``asmc paper --out DIR``: the paper's case study, Figs. 2-11 and a summary table."""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from asmc_jax.cli.main import enable_compilation_cache, set_dtype
+
+CASE_TITLES = {
+    "normal": "normal case (no fault)",
+    "case1": "case 1: 10% torque loss in all actuators",
+    "case2": "case 2: 50% loss in actuators 1, 4, 5, 6 and 20% in 2, 3",
+}
+# Paper figure numbers: (responses, errors, SMC torques, ASMC torques) per case.
+FIGURE_NUMBERS = {"normal": (2, 3, None, None), "case1": (4, 5, 6, 7),
+                  "case2": (8, 9, 10, 11)}
+
+
+def add_parser(subparsers) -> None:
+  parser = subparsers.add_parser(
+      "paper", help="reproduce the paper's case study (Figs. 2-11, summary table)",
+      description="Runs normal / case 1 / case 2 x SMC / ASMC in one batched call "
+                  "and writes Figs. 2-11 and a summary table into --out.")
+  parser.add_argument("--out", required=True, help="output folder (created if missing)")
+  parser.add_argument("--plant", default="jax", help="plant backend: jax or mjx")
+  parser.add_argument("--dtype", default="float32", help="float32 or float64")
+  parser.add_argument("--gains", default=None,
+                      help="JSON gains file (from `asmc tune`) replacing the paper's gains")
+  parser.add_argument("--plant-error", type=float, default=0.1,
+                      help="relative error of the plant's masses, centroids and inertias")
+  parser.add_argument("--switching", default="sat", help="sign, sat or tanh")
+  parser.add_argument("--integrator", default="rk4", help="rk4 or semi_implicit_euler")
+  parser.add_argument("--dt", type=float, default=1e-3, help="control and plant step [s]")
+  parser.add_argument("--horizon", type=float, default=4.0, help="simulated time [s]")
+  parser.add_argument("--transient", type=float, default=1.0,
+                      help="start of the max |e| window [s]")
+  parser.add_argument("--no-figures", action="store_true", help="write the table only")
+  parser.set_defaults(run=run)
+
+
+def _config(args):
+  from asmc_jax.rollout import RolloutConfig  # pylint: disable=import-outside-toplevel
+
+  return RolloutConfig(dt=args.dt, horizon=args.horizon, integrator=args.integrator,
+                       switching=args.switching, plant=args.plant,
+                       transient=args.transient, record_every=1)
+
+
+def _load_gains(path, dtype):
+  if path is None:
+    return None
+  from asmc_jax.gains_io import load_gains  # pylint: disable=import-outside-toplevel
+
+  loaded = load_gains(path)
+  renamed = {name.upper(): g for name, g in loaded.items()}
+  unknown = set(renamed) - {"SMC", "ASMC"}
+  if unknown:
+    raise ValueError(f"gains file {path} names controllers {sorted(unknown)}; allowed: smc, asmc")
+  return renamed
+
+
+def _series(result, index):
+  import jax  # pylint: disable=import-outside-toplevel
+
+  return jax.tree.map(lambda x: x[index], result.series)
+
+
+def write_figures(study, out: str) -> list[str]:
+  """Writes the paper's Figs. 2-11 (and two extra summaries) as PNG into ``out``."""
+  from asmc_jax import plotting  # pylint: disable=import-outside-toplevel
+
+  index = {label: i for i, label in enumerate(study.labels)}
+  written = []
+
+  def save(fig, name):
+    path = os.path.join(out, name)
+    fig.savefig(path, dpi=100)
+    written.append(path)
+
+  for case, (f_resp, f_err, f_smc, f_asmc) in FIGURE_NUMBERS.items():
+    series = {c: _series(study.result, index[(case, c)]) for c in ("SMC", "ASMC")}
+    title = CASE_TITLES[case]
+    save(plotting.responses_figure(series, f"Fig. {f_resp}: references and responses, {title}"),
+         f"fig{f_resp:02d}_{case}_responses.png")
+    save(plotting.errors_figure(series, f"Fig. {f_err}: tracking errors, {title}"),
+         f"fig{f_err:02d}_{case}_errors.png")
+    for number, name in ((f_smc, "SMC"), (f_asmc, "ASMC")):
+      if number is not None:
+        save(plotting.torques_figure(
+            series[name], f"Fig. {number}: control and actuator torque, {name}, {title}"),
+             f"fig{number:02d}_{case}_{name.lower()}_torques.png")
+  save(plotting.max_error_bars_figure(
+      study.table, "max |e| after the transient, per joint (dotted: 0.005 rad)"),
+       "max_error_summary.png")
+  asmc2 = _series(study.result, index[("case2", "ASMC")])
+  save(plotting.adaptive_gains_figure(asmc2, "ASMC adaptive gains, case 2"),
+       "psi_hat_case2.png")
+  return written
+
+
+def run(args: argparse.Namespace) -> int:
+  start = time.perf_counter()
+  set_dtype(args.dtype)
+  enable_compilation_cache()
+  config = _config(args)
+  out = args.out
+  if os.path.exists(out) and not os.path.isdir(out):
+    raise NotADirectoryError(f"--out {out} exists and is not a folder")
+  gains = _load_gains(args.gains, args.dtype)
+  os.makedirs(out, exist_ok=True)
+
+  from asmc_jax import case_study  # pylint: disable=import-outside-toplevel
+
+  study = case_study.run_case_study(config=config, gains=gains, plant_error=args.plant_error,
+                                    dtype=args.dtype)
+  simulated = time.perf_counter()
+  table_md = case_study.format_table(study.table, config.transient)
+  claims = case_study.check_claims(study.table)
+  summary = dict(
+      config=dict(dt=config.dt, horizon=config.horizon, integrator=config.integrator,
+                  switching=config.switching, plant=config.plant,
+                  transient=config.transient, dtype=args.dtype,
+                  plant_error=args.plant_error, gains=args.gains),
+      rows=study.table, claims=claims)
+  with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as f:
+    json.dump(summary, f, indent=2)
+  with open(os.path.join(out, "summary.md"), "w", encoding="utf-8") as f:
+    f.write(table_md + "\n")
+  print(table_md)
+  print()
+  for c in claims:
+    print(f"[{'holds' if c['holds'] else 'FAILS'}] {c['claim']}: {c['detail']}")
+  if not args.no_figures:
+    figures = write_figures(study, out)
+    print(f"\nwrote {len(figures)} figures, summary.json and summary.md to {out}")
+  total = time.perf_counter() - start
+  print(f"simulation {simulated - start:.1f} s (compile included), total {total:.1f} s",
+        file=sys.stderr)
+  return 0
