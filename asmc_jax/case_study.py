@@ -67,6 +67,8 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   Returns:
     the ``CaseStudy``.
   """
+  if not np.isfinite(plant_error) or plant_error <= -1.0:
+    raise ValueError(f"plant_error={plant_error!r} is not allowed; it must be a finite number > -1")
   model = irb120(dtype)
   dtype = model.mass.dtype
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)

@@ -51,6 +51,8 @@ def _config(args):
 def _load_gains(path, dtype):
   if path is None:
     return None
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"--gains {path}: no such file")
   from asmc_jax.gains_io import load_gains  # pylint: disable=import-outside-toplevel
 
   loaded = load_gains(path)
