@@ -8,6 +8,17 @@ of stored time series. Windows:
   at 1 s);
 * ``iae``, ``max_abs_tau`` and ``tau_variation`` use the whole horizon.
 
+Three further sums serve gradient-based tuning: ``ise`` and
+``tau_sq_integral`` (whole horizon) and ``soft_max_error``, a smooth stand-in
+for ``max_abs_error`` on the same window: the power mean
+
+  soft_max_error = ((1 / N) sum_k (e_k^2 + eps^2)^(p / 2))^(1 / p),  p = 16,
+
+accumulated in the log domain (``logaddexp``) so that small errors neither
+underflow in float32 nor leave the gradient undefined at e = 0. It lies
+between about N^(-1/p) max|e| and max|e|; for the paper's smooth error
+histories it is within tens of percent of the max and moves with it.
+
 Once a rollout diverges its accumulators stop changing, so metrics stay finite
 and ``diverged`` tells which rollouts to leave out of aggregates.
 """
@@ -16,6 +27,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+SOFT_MAX_POWER = 16.0
+SOFT_MAX_EPS = 1e-9  # [rad], keeps log(e^2 + eps^2) finite at e = 0
 
 
 class Metrics(NamedTuple):
@@ -30,6 +44,10 @@ class Metrics(NamedTuple):
     final_psi_hat: psi_hat at the end of the horizon [rad/s^2].
     diverged: () bool, the state left the finite, bounded region.
     divergence_time: () time of divergence [s]; inf if it never diverged.
+    ise: integral of e^2 dt over the horizon [rad^2 s].
+    tau_sq_integral: integral of tau_c^2 dt over the horizon [N^2 m^2 s].
+    soft_max_error: smooth surrogate of ``max_abs_error`` (power mean with
+      p = ``SOFT_MAX_POWER``) over t >= transient [rad].
   """
 
   max_abs_error: jax.Array
@@ -40,6 +58,9 @@ class Metrics(NamedTuple):
   final_psi_hat: jax.Array
   diverged: jax.Array
   divergence_time: jax.Array
+  ise: jax.Array
+  tau_sq_integral: jax.Array
+  soft_max_error: jax.Array
 
 
 class Accumulator(NamedTuple):
@@ -54,6 +75,9 @@ class Accumulator(NamedTuple):
   previous_tau: jax.Array
   diverged: jax.Array
   divergence_time: jax.Array
+  ise: jax.Array
+  tau_sq_integral: jax.Array
+  log_sum_pow_error: jax.Array
 
 
 def init(num_joints: int, dtype) -> Accumulator:
@@ -62,7 +86,10 @@ def init(num_joints: int, dtype) -> Accumulator:
       max_abs_error=zeros, sum_sq_error=zeros, window_count=jnp.zeros((), dtype),
       iae=zeros, max_abs_tau=zeros, tau_variation=zeros, previous_tau=zeros,
       diverged=jnp.zeros((), bool),
-      divergence_time=jnp.full((), jnp.inf, dtype))
+      divergence_time=jnp.full((), jnp.inf, dtype),
+      ise=zeros, tau_sq_integral=zeros,
+      # log(0) stand-in: finite, so logaddexp and its gradient stay finite.
+      log_sum_pow_error=jnp.full(num_joints, jnp.finfo(dtype).min / 4, dtype))
 
 
 def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
@@ -85,6 +112,14 @@ def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
       previous_tau=jnp.where(live, tau, acc.previous_tau),
       diverged=acc.diverged | diverged_now,
       divergence_time=jnp.where(live & diverged_now, t, acc.divergence_time),
+      ise=jnp.where(live, acc.ise + dt * error**2, acc.ise),
+      tau_sq_integral=jnp.where(live, acc.tau_sq_integral + dt * tau**2,
+                                acc.tau_sq_integral),
+      log_sum_pow_error=jnp.where(
+          in_window,
+          jnp.logaddexp(acc.log_sum_pow_error,
+                        0.5 * SOFT_MAX_POWER * jnp.log(error**2 + SOFT_MAX_EPS**2)),
+          acc.log_sum_pow_error),
   )
   return new
 
@@ -100,6 +135,9 @@ def finalize(acc: Accumulator, psi_hat) -> Metrics:
       final_psi_hat=psi_hat,
       diverged=acc.diverged,
       divergence_time=acc.divergence_time,
+      ise=acc.ise,
+      tau_sq_integral=acc.tau_sq_integral,
+      soft_max_error=jnp.exp((acc.log_sum_pow_error - jnp.log(count)) / SOFT_MAX_POWER),
   )
 
 

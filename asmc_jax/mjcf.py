@@ -19,7 +19,6 @@ so that ``asmc_jax.mjx_plant`` traces, batches and differentiates the same
 maps; ``to_mjcf`` evaluates them on concrete values.
 """
 
-import math
 from typing import NamedTuple
 
 import jax
@@ -96,23 +95,27 @@ def body_placements(robot: Robot) -> BodyPlacement:
 
 
 def quat_from_matrix(rotation: jax.Array) -> jax.Array:
-  """Unit quaternion (w, x, y, z) of a (3, 3) proper rotation matrix.
+  """Unit quaternions (w, x, y, z) of (..., 3, 3) proper rotation matrices: (..., 4).
 
   Shepperd's method: of the four equivalent formulas, the one dividing by the
   largest of (1 + trace, 1 + 2 R_kk - trace) is used, so no small divisor occurs.
   """
-  r = rotation
-  trace = r[0, 0] + r[1, 1] + r[2, 2]
+  r = lambda i, j: rotation[..., i, j]
+  trace = r(0, 0) + r(1, 1) + r(2, 2)
   candidates = jnp.stack([
-      jnp.stack([1.0 + trace, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-      jnp.stack([r[2, 1] - r[1, 2], 1.0 + 2.0 * r[0, 0] - trace, r[1, 0] + r[0, 1], r[0, 2] + r[2, 0]]),
-      jnp.stack([r[0, 2] - r[2, 0], r[1, 0] + r[0, 1], 1.0 + 2.0 * r[1, 1] - trace, r[2, 1] + r[1, 2]]),
-      jnp.stack([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[2, 1] + r[1, 2], 1.0 + 2.0 * r[2, 2] - trace]),
-  ])
-  pivots = jnp.diagonal(candidates)  # sum to 4, so the largest is >= 1
-  pick = jax.nn.one_hot(jnp.argmax(pivots), 4, dtype=r.dtype)
-  q = pick @ candidates
-  return q / jnp.linalg.norm(q)
+      jnp.stack([1.0 + trace, r(2, 1) - r(1, 2), r(0, 2) - r(2, 0), r(1, 0) - r(0, 1)], -1),
+      jnp.stack([r(2, 1) - r(1, 2), 1.0 + 2.0 * r(0, 0) - trace, r(1, 0) + r(0, 1), r(0, 2) + r(2, 0)], -1),
+      jnp.stack([r(0, 2) - r(2, 0), r(1, 0) + r(0, 1), 1.0 + 2.0 * r(1, 1) - trace, r(2, 1) + r(1, 2)], -1),
+      jnp.stack([r(1, 0) - r(0, 1), r(0, 2) + r(2, 0), r(2, 1) + r(1, 2), 1.0 + 2.0 * r(2, 2) - trace], -1),
+  ], -2)
+  pivots = jnp.diagonal(candidates, axis1=-2, axis2=-1)  # sum to 4: the largest is >= 1
+  pick = jax.nn.one_hot(jnp.argmax(pivots, -1), 4, dtype=rotation.dtype)
+  q = jnp.einsum("...k,...kj->...j", pick, candidates)
+  return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def _transpose(x: jax.Array) -> jax.Array:
+  return jnp.swapaxes(x, -1, -2)
 
 
 @jax.custom_jvp
@@ -131,41 +134,55 @@ def _eigh_jvp(primals, tangents):
   """
   (a,), (da,) = primals, tangents
   w, v = _eigh(a)
-  da = 0.5 * (da + da.T)
-  vdv = v.T @ da @ v
-  gap = w[None, :] - w[:, None]
-  tol = _REPEATED_MOMENT_RTOL * jnp.finfo(a.dtype).eps * jnp.max(jnp.abs(w))
-  distinct = jnp.abs(gap) > tol
+  vdv = _transpose(v) @ (0.5 * (da + _transpose(da))) @ v
+  gap = w[..., None, :] - w[..., :, None]
+  scale = jnp.max(jnp.abs(w), -1)[..., None, None]
+  distinct = jnp.abs(gap) > _REPEATED_MOMENT_RTOL * jnp.finfo(a.dtype).eps * scale
   inv_gap = jnp.where(distinct, 1.0 / jnp.where(distinct, gap, 1.0), 0.0)
-  return (w, v), (jnp.diagonal(vdv), v @ (inv_gap * vdv))
+  return (w, v), (jnp.diagonal(vdv, axis1=-2, axis2=-1), v @ (inv_gap * vdv))
 
 
-def principal_axes(inertia: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Principal moments and axes of a (3, 3) symmetric inertia tensor.
+def principal_axes(inertia: jax.Array, eigh=_eigh) -> tuple[jax.Array, jax.Array]:
+  """Principal moments and axes of (..., 3, 3) symmetric inertia tensors.
+
+  Args:
+    inertia: (..., 3, 3) symmetric tensors.
+    eigh: the symmetric eigensolver; the default differentiates at repeated
+      moments (see ``_eigh_jvp``).
 
   Returns:
-    diag: (3,) principal moments, ascending.
-    quat: (4,) unit quaternion of the rotation R (det R = +1) whose columns are
-      the principal axes, so that ``inertia = R diag(diag) R^T``.
+    diag: (..., 3) principal moments, ascending.
+    quat: (..., 4) unit quaternion of the rotation R (det R = +1) whose columns
+      are the principal axes, so that ``inertia = R diag(diag) R^T``.
   """
-  w, v = _eigh(0.5 * (inertia + inertia.T))
-  sign = jnp.sign(jnp.linalg.det(v))
-  v = v.at[:, 2].multiply(jnp.where(sign == 0, 1.0, sign))
+  w, v = eigh(0.5 * (inertia + _transpose(inertia)))
+  sign = jnp.where(jnp.linalg.det(v) < 0, -1.0, 1.0).astype(v.dtype)
+  v = v.at[..., 2].multiply(sign[..., None])
   return w, quat_from_matrix(v)
 
 
-def principal_inertias(robot: Robot) -> PrincipalInertia:
+def principal_inertias(robot: Robot, eigh=_eigh) -> PrincipalInertia:
   """Link masses, centroids and principal inertias in the body frames B_i.
 
   Args:
     robot: parameters (unbatched).
+    eigh: as in ``principal_axes``.
 
   Returns:
     the ``PrincipalInertia`` of the n links.
   """
   mass, com, inertia = dynamics.body_inertias(robot)
-  diag, quat = jax.vmap(principal_axes)(inertia)
+  diag, quat = principal_axes(inertia, eigh)
   return PrincipalInertia(pos=com, quat=quat, diag=diag, mass=mass)
+
+
+def _shortest_float64(x) -> np.ndarray:
+  """``x`` in float64, each value the shortest decimal that reads back as it.
+
+  A float32 0.29 becomes 0.29, not 0.28999999165534973.
+  """
+  x = np.asarray(x)
+  return np.array([float(str(v)) for v in x.ravel()], np.float64).reshape(x.shape)
 
 
 def _fmt(values) -> str:
@@ -202,11 +219,14 @@ def to_mjcf(robot: Robot, name: str = "robot", actuators: bool = True) -> str:
   """
   if robot.dh_d.ndim != 1:
     raise ValueError(f"to_mjcf needs an unbatched Robot; dh_d has shape {robot.dh_d.shape}")
-  robot = jax.tree.map(lambda x: np.asarray(x, np.float64), robot)
-  with jax.default_device(jax.devices("cpu")[0]), jax.experimental.enable_x64():
+  robot = jax.tree.map(_shortest_float64, robot)
+  with (jax.ensure_compile_time_eval(), jax.enable_x64(True),
+        jax.default_device(jax.devices("cpu")[0])):
     robot64 = jax.tree.map(jnp.asarray, robot)
     place = jax.tree.map(np.asarray, body_placements(robot64))
-    inertial = jax.tree.map(np.asarray, principal_inertias(robot64))
+    # Concrete values: the plain solver, as a custom_jvp one would still be
+    # traced by an enclosing vmap.
+    inertial = jax.tree.map(np.asarray, principal_inertias(robot64, jnp.linalg.eigh))
   n = robot.dh_d.shape[0]
   ends = np.stack([robot.dh_a, np.zeros(n), robot.dh_d], -1)
   lines = [
@@ -258,7 +278,3 @@ def to_mjmodel(robot: Robot, actuators: bool = True):
   import mujoco  # pylint: disable=import-outside-toplevel
   return mujoco.MjModel.from_xml_string(to_mjcf(robot, actuators=actuators))
 
-
-__all__ = ("BodyPlacement", "PrincipalInertia", "body_placements", "math",
-           "principal_axes", "principal_inertias", "quat_from_matrix",
-           "save_mjcf", "to_mjcf", "to_mjmodel")

@@ -184,16 +184,17 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
 
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
+    desired = reference.at(t)
     out, controller_next = controllers.step(
-        gains, carry.controller, model, carry.q, carry.qd, reference.at(t),
-        dt, config.switching)
+        gains, carry.controller, model, carry.q, carry.qd, desired, dt,
+        config.switching)
     tau_a = faults_lib.actuator_torque(fault, t, out.tau)
     q_next, qd_next = _plant_step(config, plant, carry.q, carry.qd, tau_a)
     ok = _in_bounds(config, q_next, qd_next, out.tau)
     diverged = carry.metrics.diverged | ~ok
     acc = metrics_lib.update(carry.metrics, t, out.error, out.tau, dt,
                              config.transient, carry.step == 0, ~ok)
-    record = Series(t=t, q=carry.q, qd=carry.qd, q_desired=carry.q + out.error,
+    record = Series(t=t, q=carry.q, qd=carry.qd, q_desired=desired[0],
                     error=out.error, surface=out.surface, tau_c=out.tau,
                     tau_a=tau_a, psi_hat=carry.controller.psi_hat)
     carry = _Carry(

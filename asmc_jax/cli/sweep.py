@@ -1,0 +1,82 @@
+"""``asmc sweep SPEC --out PATH``: run a robustness sweep into a zarr store.
+
+Rerunning the same command resumes: committed chunks are skipped. On several
+hosts (or several processes of one), start one process per host with
+``--coordinator HOST:PORT --num-processes P --process-id I`` (or the
+``ASMC_COORDINATOR``, ``ASMC_NUM_PROCESSES``, ``ASMC_PROCESS_ID``
+environment variables) and the same ``--out`` on a shared file system.
+"""
+
+import argparse
+import pathlib
+
+
+def add_parser(subparsers) -> None:
+  parser = subparsers.add_parser(
+      "sweep", help="run a robustness sweep (SMC vs ASMC over faults and plant errors)",
+      description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("spec", help="sweep spec, a TOML file (see sweeps/)")
+  parser.add_argument("--out", required=True,
+                      help="zarr folder for the results (resumed if it holds this sweep)")
+  parser.add_argument("--quick", action="store_true",
+                      help="apply the spec's [quick] table: a size that runs in CPU minutes")
+  parser.add_argument("--size", type=int, default=None,
+                      help="number of random phi samples, or of points per phi level range")
+  group = parser.add_mutually_exclusive_group()
+  group.add_argument("--batch-size", type=int, default=None,
+                     help="rollouts per chunk (default: the spec's run.batch_size)")
+  group.add_argument("--batch-per-device", type=int, default=None,
+                     help="rollouts per chunk and local device (batch size = this x devices)")
+  parser.add_argument("--gains", default=None,
+                      help="gains JSON file (format asmc-jax-gains/1) replacing "
+                           "controllers.gains_file")
+  parser.add_argument("--summary-json", default=None, help="write the summary here as JSON")
+  parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+  parser.add_argument("--dry-run", action="store_true",
+                      help="validate and print the sweep's size, run nothing")
+  parser.add_argument("--coordinator", default=None,
+                      help="jax.distributed coordinator HOST:PORT (process 0's address)")
+  parser.add_argument("--num-processes", type=int, default=None,
+                      help="number of jax.distributed processes")
+  parser.add_argument("--process-id", type=int, default=None,
+                      help="this process's index in [0, num-processes)")
+  parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+  # pylint: disable=import-outside-toplevel
+  from asmc_jax import sweep_run
+  from asmc_jax.cli.main import enable_compilation_cache, set_dtype
+
+  sweep_run.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+  import jax
+  from asmc_jax import sweep
+
+  batch_size = args.batch_size
+  if args.batch_per_device is not None:
+    if args.batch_per_device < 1:
+      raise ValueError(f"batch_per_device={args.batch_per_device} is not allowed; "
+                       "it must be an integer >= 1")
+    batch_size = args.batch_per_device * jax.local_device_count()
+  spec = sweep.load_spec(args.spec, quick=args.quick, size=args.size,
+                         batch_size=batch_size, gains=args.gains)
+  set_dtype(spec.spec["simulation"]["dtype"])
+  main_process = jax.process_index() == 0
+  if args.dry_run:
+    from asmc_jax import sweep_plan
+    plan = sweep_plan.expand(spec)
+    sizes = " x ".join(f"{s} {d}" for d, s in zip(plan.dims, plan.shape))
+    print(f"sweep {spec.name}: {plan.num_rollouts} rollouts ({sizes}), {plan.num_steps} "
+          f"steps each, batch size {spec.batch_size}, spec hash {spec.hash[:12]}")
+    return 0
+  enable_compilation_cache()
+  result = sweep.execute(spec, args.out, progress=not args.no_progress)
+  if main_process:
+    summary = sweep.summarize(result.dataset)
+    print(sweep.format_summary(result.dataset, summary, result.throughput()))
+    print(f"results: {args.out}")
+    if args.summary_json:
+      path = pathlib.Path(args.summary_json)
+      path.parent.mkdir(parents=True, exist_ok=True)
+      path.write_text(sweep.summary_json(result, summary) + "\n")
+  return 0

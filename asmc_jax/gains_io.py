@@ -1,0 +1,146 @@
+"""Gains on disk: a small JSON file holding ``Gains`` per controller.
+
+Format ``asmc-jax-gains/1``::
+
+  {
+    "format": "asmc-jax-gains/1",
+    "asmc": {"alpha": [6 floats], "boundary": [...], "psi0": [...], "delta": [...]},
+    "smc": {"alpha": [...], "boundary": [...], "psi0": [...], "delta": [...]},
+    "metadata": {...}
+  }
+
+Either controller key may be left out; ``metadata`` is free-form JSON. For SMC
+``psi0`` is the switching gain k of eq. (25) and ``delta`` is 0; for ASMC
+``psi0`` is psi_hat(0) of eq. (8) and ``delta`` the adaptation speeds of
+eq. (11). ``alpha`` and ``boundary`` must be > 0, ``psi0`` and ``delta`` >= 0.
+"""
+
+import json
+import math
+import os
+from typing import Any, Mapping, Optional
+
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax.controllers import Gains
+
+FORMAT = "asmc-jax-gains/1"
+CONTROLLERS = ("asmc", "smc")
+NUM_JOINTS = 6
+_POSITIVE = ("alpha", "boundary")
+_NONNEGATIVE = ("psi0", "delta")
+
+
+def _check_values(where: str, values) -> list[float]:
+  if (not isinstance(values, (list, tuple)) or len(values) != NUM_JOINTS):
+    length = len(values) if isinstance(values, (list, tuple)) else type(values).__name__
+    raise ValueError(f"{where} must be a list of {NUM_JOINTS} numbers; got {length!r}")
+  out = []
+  for i, v in enumerate(values):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+      raise ValueError(f"{where}[{i}]={v!r} is not a finite number")
+    out.append(float(v))
+  return out
+
+
+def _check_gains_dict(controller: str, entry) -> dict[str, list[float]]:
+  if not isinstance(entry, Mapping):
+    raise ValueError(f"gains[{controller!r}] must be an object with keys {Gains._fields}")
+  missing = [f for f in Gains._fields if f not in entry]
+  unknown = [k for k in entry if k not in Gains._fields]
+  if missing or unknown:
+    raise ValueError(f"gains[{controller!r}]: missing keys {missing}, unknown keys "
+                     f"{unknown}; expected exactly {Gains._fields}")
+  values = {f: _check_values(f"{controller}.{f}", entry[f]) for f in Gains._fields}
+  for field in _POSITIVE:
+    for i, v in enumerate(values[field]):
+      if v <= 0:
+        raise ValueError(f"{controller}.{field}[{i}]={v} is not allowed; it must be > 0")
+  for field in _NONNEGATIVE:
+    for i, v in enumerate(values[field]):
+      if v < 0:
+        raise ValueError(f"{controller}.{field}[{i}]={v} is not allowed; it must be >= 0")
+  if controller == "smc" and any(values["delta"]):
+    raise ValueError(f"smc.delta={values['delta']} is not allowed; SMC has delta = 0 "
+                     "(use the 'asmc' key for adaptive gains)")
+  return values
+
+
+def gains_to_dict(gains: Gains) -> dict[str, list[float]]:
+  """The (n,) leaves of ``gains`` as lists of Python floats."""
+  return {f: [float(v) for v in np.asarray(getattr(gains, f)).reshape(-1)]
+          for f in Gains._fields}
+
+
+def save_gains(path, gains_by_controller: Mapping[str, Gains],
+               metadata: Optional[Mapping[str, Any]] = None) -> None:
+  """Writes ``{"asmc": Gains, "smc": Gains}`` (either optional) as JSON.
+
+  Args:
+    path: file to write (its folder must exist).
+    gains_by_controller: gains keyed by ``"asmc"`` and/or ``"smc"``; each leaf (6,).
+    metadata: JSON-serialisable extra information (how the gains were made).
+
+  Raises:
+    ValueError: unknown controller key, wrong lengths or out-of-range gains.
+  """
+  if not gains_by_controller:
+    raise ValueError(f"no gains to save; give at least one of {CONTROLLERS}")
+  document: dict[str, Any] = {"format": FORMAT}
+  for controller, gains in gains_by_controller.items():
+    if controller not in CONTROLLERS:
+      raise ValueError(f"controller {controller!r} is not allowed; choose from {CONTROLLERS}")
+    document[controller] = _check_gains_dict(controller, gains_to_dict(gains))
+  document["metadata"] = dict(metadata or {})
+  text = json.dumps(document, indent=2, allow_nan=False)
+  with open(os.fspath(path), "w", encoding="utf-8") as f:
+    f.write(text + "\n")
+
+
+def load_gains(path, dtype=None) -> dict[str, Gains]:
+  """Reads a gains file written by ``save_gains`` (or by hand).
+
+  Args:
+    path: a JSON file in the ``asmc-jax-gains/1`` format.
+    dtype: dtype of the returned leaves; JAX's default float if None.
+
+  Returns:
+    ``{"asmc": Gains, "smc": Gains}`` with the keys present in the file; each
+    leaf is (6,).
+
+  Raises:
+    FileNotFoundError: no such file.
+    ValueError: not JSON, unknown format, no controller, wrong lengths,
+      alpha or boundary <= 0, psi0 or delta < 0, SMC with delta != 0.
+  """
+  path = os.fspath(path)
+  with open(path, encoding="utf-8") as f:
+    try:
+      document = json.load(f)
+    except json.JSONDecodeError as err:
+      raise ValueError(f"{path} is not valid JSON: {err}") from None
+  if not isinstance(document, Mapping):
+    raise ValueError(f"{path}: expected a JSON object at the top level")
+  if document.get("format") != FORMAT:
+    raise ValueError(f"{path}: format={document.get('format')!r} is not supported; "
+                     f"expected {FORMAT!r}")
+  unknown = [k for k in document if k not in CONTROLLERS + ("format", "metadata")]
+  if unknown:
+    raise ValueError(f"{path}: unknown keys {unknown}; allowed: "
+                     f"{('format',) + CONTROLLERS + ('metadata',)}")
+  present = [c for c in CONTROLLERS if c in document]
+  if not present:
+    raise ValueError(f"{path}: no gains; expected at least one of the keys {CONTROLLERS}")
+  out = {}
+  for controller in present:
+    values = _check_gains_dict(controller, document[controller])
+    out[controller] = Gains(**{f: jnp.asarray(values[f], dtype) for f in Gains._fields})
+  return out
+
+
+def load_metadata(path) -> dict[str, Any]:
+  """The ``metadata`` object of a gains file ({} if absent)."""
+  with open(os.fspath(path), encoding="utf-8") as f:
+    document = json.load(f)
+  return dict(document.get("metadata") or {})

@@ -1,0 +1,251 @@
+"""A sweep expanded: its axes, coordinates and the inputs of every rollout.
+
+The rollouts of a sweep are the points of an N-D grid whose dims are, in this
+order (a dim of one point is left out, its value kept as a scalar coordinate):
+
+  controller, onset, param_error, draw, then the phi dims of ``phi.mode``
+  (sample | pair, phi_i, phi_j | phi_level | phi_1 ... phi_6 | case).
+
+Rollout ``r`` is grid point ``np.unravel_index(r, shape)`` (C order). Each
+input (gains, onset, phi, plant) is a table indexed by the few dims it depends
+on, built once from the spec; ``Plan.inputs(r)`` gathers rows of those tables,
+so any chunk of rollouts gets exactly the inputs it would get in one batch.
+"""
+
+import dataclasses
+import itertools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax.controllers import Gains
+from asmc_jax.faults import Fault
+from asmc_jax.robot import Robot, irb120, random_parameter_error, scale_parameters
+from asmc_jax.rollout import RolloutConfig
+from asmc_jax.sweep_spec import NUM_JOINTS, PHI_STREAM, PLANT_STREAM, SweepSpec
+from asmc_jax.trajectory import paper_reference
+
+# Trailing dims of the plant parameters stored as coordinates.
+_FIELD_DIMS = {"mass": ("joint",), "com": ("joint", "xyz"),
+               "inertia": ("joint", "xyz", "xyz_"), "dh_d": ("joint",),
+               "dh_a": ("joint",)}
+
+
+class Table(NamedTuple):
+  """Rows of one rollout input.
+
+  Attributes:
+    dims: the sweep dims the rows are indexed by (C order), () for one row.
+    values: a pytree whose leaves have a leading axis of prod(dim sizes).
+  """
+
+  dims: tuple[str, ...]
+  values: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+  """A sweep ready to run.
+
+  Attributes:
+    spec: the sweep.
+    dims, shape: the sweep's grid, one rollout per point.
+    coords: name -> (dims, numpy values), the coordinates of the result.
+    config: the static options of every rollout.
+    model: the controller's (nominal) model.
+    reference: desired trajectory, eq. (24).
+    gains, onset, phi, plant: input tables (``Gains``, (k,) onsets,
+      (k, n) phi, ``Robot``).
+  """
+
+  spec: SweepSpec
+  dims: tuple[str, ...]
+  shape: tuple[int, ...]
+  coords: dict
+  config: RolloutConfig
+  model: Robot
+  reference: Any
+  gains: Table
+  onset: Table
+  phi: Table
+  plant: Table
+
+  @property
+  def num_rollouts(self) -> int:
+    return int(np.prod(self.shape, dtype=np.int64))
+
+  @property
+  def num_steps(self) -> int:
+    return self.config.num_steps
+
+  @property
+  def dtype(self):
+    return self.model.mass.dtype
+
+  def inputs(self, rollouts: np.ndarray) -> tuple[Robot, Gains, Fault]:
+    """(plant, gains, fault) of the given flat rollout indices, each leaf (B, ...)."""
+    index = dict(zip(self.dims, np.unravel_index(np.asarray(rollouts), self.shape)))
+    size = dict(zip(self.dims, self.shape))
+
+    def rows(table: Table):
+      if table.dims:
+        i = np.ravel_multi_index([index[d] for d in table.dims],
+                                 [size[d] for d in table.dims])
+      else:
+        i = np.zeros(len(rollouts), np.int64)
+      return jax.tree.map(lambda x: x[i], table.values)
+
+    return rows(self.plant), rows(self.gains), Fault(rows(self.phi), rows(self.onset))
+
+
+def _config(spec: dict) -> RolloutConfig:
+  sim = spec["simulation"]
+  output = spec["output"]
+  return RolloutConfig(
+      dt=sim["dt"], horizon=sim["horizon"], integrator=sim["integrator"],
+      plant_substeps=sim["plant_substeps"], switching=sim["switching"],
+      plant=sim["plant"], transient=sim["transient"],
+      record_every=output["series_every"] if output["series"] else 0,
+      position_limit=sim["position_limit"], velocity_limit=sim["velocity_limit"])
+
+
+def _keys(seed: int, stream: int, num: int) -> jax.Array:
+  """Key of each index 0..num-1: depends on (seed, stream, index) only."""
+  base = jax.random.fold_in(jax.random.key(seed), stream)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(num))
+
+
+def _phi(phi: dict, dtype) -> tuple[tuple[str, ...], tuple[int, ...], np.ndarray, dict]:
+  """(dims, shape, table (k, n), coords) of the phi axes."""
+  n = NUM_JOINTS
+  mode = phi["mode"]
+  if mode == "random":
+    keys = _keys(phi["seed"], PHI_STREAM, phi["samples"])
+    table = np.asarray(jax.vmap(lambda k: jax.random.uniform(
+        k, (n,), dtype, phi["low"], phi["high"]))(keys))
+    dims = ("sample",)
+    coords = {"sample": (dims, np.arange(phi["samples"]))}
+  elif mode == "pairs":
+    levels = np.asarray(phi["levels"], dtype)
+    pairs = list(itertools.combinations(phi["joints"], 2))
+    table = np.ones((len(pairs), len(levels), len(levels), n), dtype)
+    for p, (i, j) in enumerate(pairs):
+      table[p, :, :, i - 1] = levels[:, None]
+      table[p, :, :, j - 1] = levels[None, :]
+    dims = ("pair", "phi_i", "phi_j")
+    coords = {"pair": (("pair",), np.array([f"{i}-{j}" for i, j in pairs])),
+              "joint_i": (("pair",), np.array([i for i, _ in pairs])),
+              "joint_j": (("pair",), np.array([j for _, j in pairs])),
+              "phi_i": (("phi_i",), levels), "phi_j": (("phi_j",), levels)}
+    table = table.reshape(-1, n)
+  elif mode == "uniform":
+    levels = np.asarray(phi["levels"], dtype)
+    table = np.repeat(levels[:, None], n, axis=1)
+    dims = ("phi_level",)
+    coords = {"phi_level": (dims, levels)}
+  elif mode == "grid":
+    axes = [np.asarray(v, dtype) for v in phi["values"]]
+    dims = tuple(f"phi_{j + 1}" for j in range(n))
+    table = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+    coords = {d: ((d,), a) for d, a in zip(dims, axes)}
+  else:
+    table = np.asarray(phi["values"], dtype)
+    dims = ("case",)
+    coords = {"case": (dims, np.array(phi["labels"]))}
+  shape = tuple(len(coords[d][1]) for d in dims)
+  coords["phi"] = (dims + ("joint",), table.reshape(shape + (n,)))
+  return dims, shape, table, coords
+
+
+def _stack_robots(robots: list[Robot]) -> Robot:
+  return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *robots)
+
+
+def _plant(error: dict, nominal: Robot, sample_dims: tuple, num_samples: int):
+  """(dims, sizes, table, coords) of the plant axes (param_error, draw)."""
+  mode = error["mode"]
+  if mode == "none":
+    table = jax.tree.map(lambda x: np.asarray(x)[None], nominal)
+    return (), {}, table, {"param_error": ((), np.asarray(0.0))}
+  levels = np.asarray(error["levels"])
+  level_dims = ("param_error",) if len(levels) > 1 else ()
+  fields = tuple(error["fields"])
+  if mode == "scale":
+    table = _stack_robots([scale_parameters(nominal, 1.0 + float(l), fields) for l in levels])
+    draw_dims, num_draws = (), 1
+  else:
+    draws = error["draws"]
+    num_draws = num_samples if draws == "sample" else draws
+    draw_dims = sample_dims if draws == "sample" else (("draw",) if draws > 1 else ())
+    keys = _keys(error["seed"], PLANT_STREAM, num_draws)
+    # The same draws at every level: the levels scale one set of errors.
+    per_level = [jax.vmap(lambda k, l=float(l): random_parameter_error(k, nominal, l, fields))(keys)
+                 for l in levels]
+    table = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape(
+        (-1,) + xs[0].shape[1:]), *per_level)
+  dims = level_dims + draw_dims
+  sizes = {"param_error": len(levels), "draw": num_draws}
+  coords = {"param_error": (level_dims, levels if level_dims else levels[0])}
+  if draw_dims == ("draw",):
+    coords["draw"] = (("draw",), np.arange(num_draws))
+  shape = tuple(len(levels) if d == "param_error" else num_draws for d in dims)
+  for field in fields:
+    value = getattr(table, field)
+    coords[f"plant_{field}"] = (dims + _FIELD_DIMS[field], value.reshape(shape + value.shape[1:]))
+  return dims, sizes, table, coords
+
+
+def _gains(controllers: dict, dtype) -> tuple[Table, dict]:
+  names = controllers["names"]
+  gains = Gains(*(np.asarray([controllers[c][f] for c in names], dtype)
+                  for f in Gains._fields))
+  coords = {"controller": (("controller",), np.array(names)),
+            "controller_kind": (("controller",), np.array([controllers[c]["kind"]
+                                                           for c in names]))}
+  for field in Gains._fields:
+    coords[f"gain_{field}"] = (("controller", "joint"), getattr(gains, field))
+  return Table(("controller",), gains), coords
+
+
+def expand(spec: SweepSpec) -> Plan:
+  """The ``Plan`` of a sweep: grid, coordinates and input tables.
+
+  Raises:
+    ValueError: ``float64`` asked for while 64-bit JAX is off.
+  """
+  s = spec.spec
+  dtype = jnp.dtype(s["simulation"]["dtype"])
+  if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+    raise ValueError("simulation.dtype='float64' needs 64-bit JAX: set "
+                     "jax.config.update('jax_enable_x64', True) first")
+  nominal = irb120(dtype)
+  gains, coords = _gains(s["controllers"], dtype)
+  coords["joint"] = (("joint",), np.arange(1, NUM_JOINTS + 1))
+
+  onsets = np.asarray(s["onset"]["values"], dtype)
+  onset_dims = ("onset",) if len(onsets) > 1 else ()
+  coords["onset"] = (onset_dims, onsets if onset_dims else onsets[0])
+
+  phi_dims, phi_shape, phi_table, phi_coords = _phi(s["phi"], dtype)
+  num_samples = phi_shape[0] if s["phi"]["mode"] == "random" else 0
+  plant_dims, plant_sizes, plant_table, plant_coords = _plant(
+      s["parameter_error"], nominal, phi_dims[:1] if num_samples else (), num_samples)
+  coords.update(phi_coords)
+  coords.update(plant_coords)
+
+  sizes = {"controller": len(s["controllers"]["names"]), "onset": len(onsets),
+           **plant_sizes, **dict(zip(phi_dims, phi_shape))}
+  dims = ("controller",) + onset_dims + tuple(d for d in plant_dims if d not in phi_dims)
+  dims += phi_dims
+  config = _config(s)
+  if config.record_every:
+    coords["time"] = (("time",), np.arange(config.num_records) * config.record_every
+                      * config.dt)
+  return Plan(
+      spec=spec, dims=dims, shape=tuple(sizes[d] for d in dims), coords=coords,
+      config=config, model=jax.tree.map(np.asarray, nominal),
+      reference=jax.tree.map(np.asarray, paper_reference(dtype)),
+      gains=gains, onset=Table(onset_dims, onsets), phi=Table(phi_dims, phi_table),
+      plant=Table(plant_dims, plant_table))

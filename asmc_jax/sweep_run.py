@@ -1,0 +1,212 @@
+"""Running a sweep: chunks of ``jit(vmap(rollout))`` sharded over the local devices.
+
+* A chunk is ``batch_size`` consecutive rollouts (the last may be shorter).
+  It is padded to a multiple of the local device count (repeating its last
+  rollout), laid out on a 1-D ``Mesh`` over ``jax.local_devices()`` with
+  ``NamedSharding(mesh, P("batch"))``, run, and the padding dropped. Every
+  chunk has the same padded shape, so the sweep compiles once.
+* Under ``jax.distributed`` with P processes, chunk i belongs to process
+  i % P; each process runs and commits its own chunks into the shared store.
+  Nothing is exchanged between processes but a barrier at the end, so the
+  result does not depend on P.
+* While chunk i runs on the devices, chunk i - 1 is copied back and committed.
+"""
+
+import dataclasses
+import functools
+import os
+import sys
+import time
+from typing import Optional
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from tqdm import tqdm
+
+from asmc_jax.plants import plant_params
+from asmc_jax.rollout import RolloutConfig, rollout
+from asmc_jax import sweep_store
+
+BATCH_AXIS = "batch"
+
+
+@dataclasses.dataclass
+class RunStats:
+  """What one process ran.
+
+  Attributes:
+    rollouts: rollouts run (padding excluded).
+    chunks: chunks run.
+    skipped_chunks: chunks of this process found already committed.
+    compile_s: compilation time [s].
+    run_s: wall time from the first chunk's dispatch to the last commit [s].
+    num_steps: control samples per rollout.
+    devices: local devices used.
+    processes: number of processes.
+  """
+
+  rollouts: int = 0
+  chunks: int = 0
+  skipped_chunks: int = 0
+  compile_s: float = 0.0
+  run_s: float = 0.0
+  num_steps: int = 0
+  devices: int = 1
+  processes: int = 1
+
+
+def initialize_distributed(coordinator: Optional[str] = None,
+                           num_processes: Optional[int] = None,
+                           process_id: Optional[int] = None) -> bool:
+  """Starts ``jax.distributed`` from arguments or environment; call before any JAX work.
+
+  Unset arguments come from ``ASMC_COORDINATOR``, ``ASMC_NUM_PROCESSES`` and
+  ``ASMC_PROCESS_ID``. Nothing happens without a coordinator address.
+
+  Returns:
+    whether ``jax.distributed`` was initialised.
+  """
+  env = os.environ
+  coordinator = coordinator or env.get("ASMC_COORDINATOR")
+  if num_processes is None and env.get("ASMC_NUM_PROCESSES"):
+    num_processes = int(env["ASMC_NUM_PROCESSES"])
+  if process_id is None and env.get("ASMC_PROCESS_ID"):
+    process_id = int(env["ASMC_PROCESS_ID"])
+  if not coordinator:
+    if num_processes not in (None, 1) or process_id not in (None, 0):
+      raise ValueError("--num-processes and --process-id need --coordinator HOST:PORT")
+    return False
+  if num_processes is None or process_id is None:
+    raise ValueError(f"coordinator={coordinator!r} needs --num-processes and --process-id")
+  if num_processes < 1 or not 0 <= process_id < num_processes:
+    raise ValueError(f"process_id={process_id} is not allowed with "
+                     f"num_processes={num_processes}; it must be in [0, {num_processes})")
+  jax.distributed.initialize(coordinator, num_processes, process_id)
+  return True
+
+
+def local_mesh() -> Mesh:
+  """A 1-D mesh over this process's devices, axis ``"batch"``."""
+  return Mesh(np.array(jax.local_devices()), (BATCH_AXIS,))
+
+
+@functools.lru_cache(maxsize=16)
+def batched_rollout(config: RolloutConfig, mesh: Mesh):
+  """``jit(vmap(rollout))`` over (plant Robot, gains, fault), sharded on ``mesh``.
+
+  Signature of the result: ``(plant, model, gains, fault, reference) ->
+  RolloutResult``; plant, gains and fault carry the batch axis (sharded),
+  model and reference are shared (replicated).
+  """
+  batch = NamedSharding(mesh, P(BATCH_AXIS))
+  replicated = NamedSharding(mesh, P())
+
+  def one(robot, model, gains, fault, reference):
+    return rollout(plant_params(config.plant, robot), model, gains, fault, reference, config)
+
+  return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, None)),
+                 in_shardings=(batch, replicated, batch, batch, replicated),
+                 out_shardings=batch)
+
+
+def padded_batch(batch_size: int, num_devices: int) -> int:
+  return -(-batch_size // num_devices) * num_devices
+
+
+def chunk_inputs(plan, index: int, batch_size: int, padded: int):
+  """(start, stop, (plant, gains, fault)) of chunk ``index``, padded to ``padded`` rows."""
+  start, stop = sweep_store.chunk_range(index, plan.num_rollouts, batch_size)
+  rows = np.arange(start, stop)
+  rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
+  return start, stop, plan.inputs(rows)
+
+
+def my_chunks(num_chunks: int, completed: np.ndarray, process: int, processes: int):
+  """(chunks of this process still to run, number already committed)."""
+  mine = [i for i in range(num_chunks) if i % processes == process]
+  todo = [i for i in mine if not completed[i]]
+  return todo, len(mine) - len(todo)
+
+
+def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = None
+               ) -> RunStats:
+  """Runs this process's unfinished chunks of ``plan`` and commits them to ``store``."""
+  mesh = mesh or local_mesh()
+  processes, process = jax.process_count(), jax.process_index()
+  batch_size = store.batch_size
+  chunks, skipped = my_chunks(sweep_store.num_chunks(plan.num_rollouts, batch_size),
+                              store.completed(), process, processes)
+  stats = RunStats(skipped_chunks=skipped, num_steps=plan.num_steps, devices=mesh.size,
+                   processes=processes)
+  if not chunks:
+    return stats
+  padded = padded_batch(batch_size, mesh.size)
+  batch = NamedSharding(mesh, P(BATCH_AXIS))
+  replicated = NamedSharding(mesh, P())
+  model = jax.device_put(plan.model, replicated)
+  reference = jax.device_put(plan.reference, replicated)
+  layout = sweep_store.result_layout(plan)
+  fn = batched_rollout(plan.config, mesh)
+
+  def dispatch(index):
+    start, stop, (plant, gains, fault) = chunk_inputs(plan, index, batch_size, padded)
+    args = jax.device_put((plant, gains, fault), batch)
+    return index, stop - start, args
+
+  total = sum(np.diff(sweep_store.chunk_range(i, plan.num_rollouts, batch_size))[0]
+              for i in chunks)
+  bar = tqdm(total=int(total), unit=" rollouts", desc=plan.spec.name, file=sys.stderr,
+             disable=not progress, dynamic_ncols=True, smoothing=0.3)
+
+  def commit(pending):
+    index, count, result = pending
+    host = jax.device_get(result)
+    values = sweep_store.chunk_values(host, layout)
+    store.write_chunk(index, {k: v[:count] for k, v in values.items()})
+    stats.rollouts += count
+    stats.chunks += 1
+    bar.update(count)
+    elapsed = time.perf_counter() - t_run
+    bar.set_postfix_str(f"{stats.rollouts * plan.num_steps / elapsed:.3g} robot-steps/s")
+
+  pending = None
+  try:
+    for position, index in enumerate(chunks):
+      _, count, (plant, gains, fault) = dispatch(index)
+      if position == 0:
+        # The first call compiles (or finds the executable in a cache) and
+        # returns once the chunk is dispatched.
+        t0 = time.perf_counter()
+      running = (index, count, fn(plant, model, gains, fault, reference))
+      if position == 0:
+        t_run = time.perf_counter()
+        stats.compile_s = t_run - t0
+      if pending is not None:
+        commit(pending)
+      pending = running
+    commit(pending)
+  finally:
+    bar.close()
+  stats.run_s = time.perf_counter() - t_run
+  return stats
+
+
+def gather_stats(stats: RunStats) -> list[RunStats]:
+  """Every process's ``RunStats`` (a collective: all processes must call it)."""
+  if jax.process_count() == 1:
+    return [stats]
+  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+  row = np.array([stats.rollouts, stats.chunks, stats.skipped_chunks, stats.compile_s,
+                  stats.run_s, stats.devices], np.float64)
+  rows = np.asarray(multihost_utils.process_allgather(row))
+  return [RunStats(rollouts=int(r[0]), chunks=int(r[1]), skipped_chunks=int(r[2]),
+                   compile_s=float(r[3]), run_s=float(r[4]), num_steps=stats.num_steps,
+                   devices=int(r[5]), processes=stats.processes) for r in rows]
+
+
+def barrier(name: str) -> None:
+  """Waits for every process (no-op with one)."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    multihost_utils.sync_global_devices(name)

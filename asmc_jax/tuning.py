@@ -1,0 +1,878 @@
+"""Gain tuning by gradient descent through the batched rollout (optax).
+
+The tuner minimises a risk measure of per-rollout costs over a batch of
+scenarios (a PDT fault, eq. (2), and a perturbed plant each):
+
+  cost_b = w_ise I_b / I_0 + w_max S_b / S_0 + w_effort E_b / E_0
+           + w_chatter V_b / V_0 + stability penalty_b + divergence penalty_b
+  loss   = mean_b cost_b   or   CVaR_beta = mean of the worst ceil(beta B) costs
+
+with the tracking terms I = sum_j int e_j^2 dt (whole horizon) and S = the
+mean over joints of a smooth max |e_j| for t >= transient
+(``metrics.soft_max_error``), the effort E = sum_j int tau_j^2 dt and the
+chattering V = sum_j sum_k |tau_j[k] - tau_j[k-1]| (total variation of tau_c).
+I_0, S_0, E_0, V_0 are the batch means for the initial gains, so the weights
+are relative and the initial mean cost is the sum of the weights.
+
+Tunable gains (``Gains`` fields alpha, boundary a, delta, and psi0: k of
+eq. (25) for SMC, psi_hat(0) of eq. (8) for ASMC) are optimised as
+unconstrained parameters theta with gain = exp(theta) or softplus(theta), per
+joint or one value shared by all joints.
+
+Discrete-time limit: the controller is sampled every dt with the torque held,
+so inside the boundary layer s[k+1] ~ (1 - dt psi / a) s[k]: the sampled loop
+is unstable once psi / a dt > 2, long before the continuous one. A tuner that
+pushed psi / a up would "win" on integration artefacts. The stability penalty
+
+  w_stab sum_j relu(r_j - margin)^2 / margin^2,   r_j = dt max(psi_hat_j(T) / a_j, alpha_j)
+
+(psi_hat is non-decreasing, so its final value is its maximum) keeps the gains
+below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluates tuned gains
+with dt halved, and ``discrete_time_report`` flags gains past the margin.
+
+Everything heavy is one of two jitted functions of the gains,
+``loss_and_grad`` and ``evaluate``; both call the one ``rollout`` under
+``vmap``. The optimiser step (chain rule through the reparameterisation,
+clipping, Adam, the finite guard) is a third, small jitted function.
+"""
+
+import dataclasses
+import functools
+import math
+import time
+import tomllib
+from typing import Any, Callable, Mapping, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from asmc_jax import controllers
+from asmc_jax import validation
+from asmc_jax.faults import PAPER_CASES, Fault
+from asmc_jax.metrics import Metrics
+from asmc_jax.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS, Robot
+from asmc_jax.robot import irb120, random_parameter_errors, scale_parameters
+from asmc_jax.rollout import RolloutConfig, rollout
+from asmc_jax.trajectory import paper_reference
+
+CONTROLLERS = ("asmc", "smc")
+TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0"),
+           "smc": ("alpha", "boundary", "psi0")}
+TRANSFORMS = ("log", "softplus")
+RISKS = ("mean", "cvar")
+OPTIMIZERS = ("adam", "adamw", "sgd")
+PHI_DISTRIBUTIONS = ("uniform", "list")
+PAPER_PLANT_SCALE = 1.1
+
+
+# --- Specification -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+  """Which gains are tuned and how they are kept positive.
+
+  Attributes:
+    tune: names of tuned ``Gains`` fields (SMC: alpha, boundary, psi0; ASMC:
+      also delta).
+    shared: tuned fields with one value for all joints.
+    transform: ``"log"`` (gain = exp(theta)) or ``"softplus"``.
+  """
+
+  tune: tuple[str, ...] = ("alpha", "boundary", "delta")
+  shared: tuple[str, ...] = ()
+  transform: str = "log"
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+  """The distribution of training and validation scenarios.
+
+  Attributes:
+    phi: ``"uniform"`` (phi ~ U[phi_low, phi_high]^n) or ``"list"`` (cycle
+      through ``phi_list``; a batch of L x P rollouts pairs every phi with P
+      plants).
+    phi_low, phi_high: bounds of the uniform distribution, in [0, 1].
+    phi_list: fault vectors for ``"list"``, each of length n.
+    onset_low, onset_high: fault onset ~ U[onset_low, onset_high] [s].
+    plant_scale: the plants are the nominal robot scaled by this (1.1 is the
+      paper's "10 % error in all parameters") ...
+    parameter_error: ... then given independent errors U[-e, e].
+    fields: perturbed ``Robot`` fields.
+  """
+
+  phi: str = "uniform"
+  phi_low: float = 0.5
+  phi_high: float = 1.0
+  phi_list: tuple[tuple[float, ...], ...] = ()
+  onset_low: float = 0.0
+  onset_high: float = 0.0
+  plant_scale: float = 1.0
+  parameter_error: float = 0.1
+  fields: tuple[str, ...] = INERTIAL_FIELDS
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSpec:
+  """Per-rollout cost and the risk measure over the batch (static: recompiles).
+
+  Attributes:
+    ise_weight: weight of sum_j int e_j^2 dt over the horizon.
+    soft_max_weight: weight of the mean over joints of the smooth max |e_j|
+      for t >= transient.
+    effort_weight: weight of sum_j int tau_j^2 dt.
+    chattering_weight: weight of the total variation of tau_c.
+    risk: ``"mean"`` or ``"cvar"`` (mean of the worst ``cvar_fraction``).
+    cvar_fraction: beta in (0, 1].
+    stability_margin: allowed dt max(psi / a, alpha).
+    stability_weight: weight of the squared hinge past the margin.
+    divergence_penalty: cost added to a diverged rollout (no gradient; it
+      keeps truncated accumulators from looking cheap).
+  """
+
+  ise_weight: float = 1.0
+  soft_max_weight: float = 0.0
+  effort_weight: float = 0.0
+  chattering_weight: float = 0.0
+  risk: str = "mean"
+  cvar_fraction: float = 0.25
+  stability_margin: float = 0.5
+  stability_weight: float = 100.0
+  divergence_penalty: float = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSpec:
+  """optax optimiser, clipping and stopping rules.
+
+  Attributes:
+    name: ``"adam"``, ``"adamw"`` or ``"sgd"``.
+    learning_rate: step size in theta (log-gains: relative change per step).
+    steps: maximum number of optimisation steps.
+    clip_norm: ``optax.clip_by_global_norm`` threshold.
+    patience: stop after this many validations without improvement; 0 never.
+    min_improvement: relative decrease of the validation loss that counts.
+    eval_every: validate every this many steps.
+    max_rejections: stop after this many consecutive non-finite steps.
+    resample: draw a fresh training batch every step (else one fixed batch).
+  """
+
+  name: str = "adam"
+  learning_rate: float = 0.05
+  steps: int = 100
+  clip_norm: float = 1.0
+  patience: int = 20
+  min_improvement: float = 1e-4
+  eval_every: int = 1
+  max_rejections: int = 10
+  resample: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+  """A whole tuning problem; ``load_spec`` reads it from TOML.
+
+  Attributes:
+    controller: ``"asmc"`` or ``"smc"``.
+    init: initial gains (the paper's unless the config gives others).
+    rollout: static rollout options (``record_every`` is forced to 0).
+    params, scenarios, loss, optimizer: see their classes.
+    train_size, validation_size: batch sizes.
+    seed: PRNG seed of the scenarios.
+    dtype: ``"float32"`` or ``"float64"``.
+    paper_horizon: horizon of the paper-case evaluation [s].
+    half_dt_tolerance: allowed relative change of the validation loss with dt halved.
+  """
+
+  controller: str = "asmc"
+  init: Optional[controllers.Gains] = dataclasses.field(default=None, compare=False)
+  rollout: RolloutConfig = RolloutConfig(horizon=2.0, record_every=0)
+  params: ParamSpec = ParamSpec()
+  scenarios: ScenarioSpec = ScenarioSpec()
+  loss: LossSpec = LossSpec()
+  optimizer: OptimizerSpec = OptimizerSpec()
+  train_size: int = 16
+  validation_size: int = 16
+  seed: int = 0
+  dtype: str = "float32"
+  paper_horizon: float = 4.0
+  half_dt_tolerance: float = 0.05
+
+
+def paper_gains(controller: str, dtype=None) -> controllers.Gains:
+  """The paper's gains (Sec. 4) of ``"asmc"`` or ``"smc"``."""
+  validation.check_choice("controller", controller, CONTROLLERS)
+  return controllers.asmc_gains(dtype=dtype) if controller == "asmc" else \
+      controllers.smc_gains(dtype=dtype)
+
+
+def check_spec(spec: TuneSpec) -> None:
+  """Raises ``ValueError`` naming the first inconsistent option of ``spec``."""
+  validation.check_choice("controller", spec.controller, CONTROLLERS)
+  p = spec.params
+  for name in p.tune:
+    validation.check_choice(f"params.tune entry for {spec.controller}", name,
+                            TUNABLE[spec.controller])
+  if not p.tune:
+    raise ValueError("params.tune is empty; name at least one of "
+                     f"{TUNABLE[spec.controller]}")
+  for name in p.shared:
+    if name not in p.tune:
+      raise ValueError(f"params.shared entry {name!r} is not tuned; tuned: {p.tune}")
+  validation.check_choice("params.transform", p.transform, TRANSFORMS)
+  s = spec.scenarios
+  validation.check_choice("scenarios.phi", s.phi, PHI_DISTRIBUTIONS)
+  validation.check_in_range("scenarios.phi_low", s.phi_low, 0.0, 1.0)
+  validation.check_in_range("scenarios.phi_high", s.phi_high, 0.0, 1.0)
+  if s.phi_low > s.phi_high:
+    raise ValueError(f"scenarios.phi_low={s.phi_low} exceeds phi_high={s.phi_high}")
+  if s.phi == "list":
+    if not s.phi_list:
+      raise ValueError("scenarios.phi='list' needs a non-empty scenarios.phi_list")
+    for i, phi in enumerate(s.phi_list):
+      if len(phi) != 6:
+        raise ValueError(f"scenarios.phi_list[{i}] has {len(phi)} entries; expected 6")
+      validation.check_in_range(f"scenarios.phi_list[{i}]", phi, 0.0, 1.0)
+  validation.check_finite_scalar("scenarios.onset_low", s.onset_low)
+  validation.check_finite_scalar("scenarios.onset_high", s.onset_high)
+  if not 0.0 <= s.onset_low <= s.onset_high:
+    raise ValueError(f"scenarios onset range [{s.onset_low}, {s.onset_high}] is not "
+                     "allowed; it must satisfy 0 <= onset_low <= onset_high")
+  validation.check_positive_scalar("scenarios.plant_scale", s.plant_scale)
+  validation.check_in_range("scenarios.parameter_error", s.parameter_error, 0.0, 0.9)
+  for name in s.fields:
+    validation.check_choice("scenarios.fields entry", name, PERTURBABLE_FIELDS)
+  l = spec.loss
+  validation.check_choice("loss.risk", l.risk, RISKS)
+  if not 0.0 < l.cvar_fraction <= 1.0:
+    raise ValueError(f"loss.cvar_fraction={l.cvar_fraction} is not allowed; it must be in (0, 1]")
+  for name in ("ise_weight", "soft_max_weight", "effort_weight", "chattering_weight",
+               "stability_weight", "divergence_penalty"):
+    value = getattr(l, name)
+    validation.check_finite_scalar(f"loss.{name}", value)
+    if value < 0:
+      raise ValueError(f"loss.{name}={value} is not allowed; it must be >= 0")
+  if l.ise_weight + l.soft_max_weight + l.effort_weight + l.chattering_weight <= 0:
+    raise ValueError("loss weights are all zero; give ise_weight, soft_max_weight, "
+                     "effort_weight or chattering_weight > 0")
+  validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
+  if l.soft_max_weight > 0 and spec.rollout.horizon <= spec.rollout.transient:
+    raise ValueError(f"loss.soft_max_weight > 0 uses t >= transient={spec.rollout.transient} "
+                     f"s, but horizon={spec.rollout.horizon} s leaves no samples; "
+                     "lengthen the horizon, shorten rollout.transient or use ise_weight")
+  o = spec.optimizer
+  validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
+  validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
+  validation.check_int("optimizer.steps", o.steps, minimum=0)
+  validation.check_positive_scalar("optimizer.clip_norm", o.clip_norm)
+  validation.check_int("optimizer.patience", o.patience, minimum=0)
+  validation.check_finite_scalar("optimizer.min_improvement", o.min_improvement)
+  validation.check_int("optimizer.eval_every", o.eval_every, minimum=1)
+  validation.check_int("optimizer.max_rejections", o.max_rejections, minimum=1)
+  validation.check_int("train_size", spec.train_size, minimum=1)
+  validation.check_int("validation_size", spec.validation_size, minimum=1)
+  validation.check_int("seed", spec.seed, minimum=0)
+  validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
+  validation.check_positive_scalar("paper_horizon", spec.paper_horizon)
+  validation.check_positive_scalar("half_dt_tolerance", spec.half_dt_tolerance)
+  if spec.rollout.record_every:
+    raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
+  if spec.init is not None:
+    validation.check_gains(spec.init, 6)
+    if spec.controller == "smc" and np.any(np.asarray(spec.init.delta) != 0):
+      raise ValueError("init.delta must be 0 for controller 'smc'")
+
+
+# --- TOML ------------------------------------------------------------------------
+
+_SECTIONS = ("rollout", "init", "params", "scenarios", "loss", "optimizer",
+             "batch", "evaluation", "quick")
+_TOP = ("controller", "dtype", "seed")
+_ROLLOUT_KEYS = ("dt", "horizon", "integrator", "plant_substeps", "switching",
+                 "plant", "transient", "position_limit", "velocity_limit",
+                 "checkpoint_every")
+
+
+def _merge(base: dict, override: Mapping) -> dict:
+  out = dict(base)
+  for key, value in override.items():
+    if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+      out[key] = _merge(out[key], value)
+    else:
+      out[key] = value
+  return out
+
+
+def _take(table: Mapping, section: str, allowed) -> dict:
+  if not isinstance(table, Mapping):
+    raise ValueError(f"[{section}] must be a table")
+  unknown = [k for k in table if k not in allowed]
+  if unknown:
+    raise ValueError(f"[{section}]: unknown key(s) {unknown}; allowed: {tuple(allowed)}")
+  return dict(table)
+
+
+def _fields_of(cls) -> tuple[str, ...]:
+  return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def _gain_values(name: str, value, dtype) -> jax.Array:
+  values = np.asarray(value, dtype=float)
+  if values.ndim == 0:
+    values = np.full(6, float(values))
+  if values.shape != (6,):
+    raise ValueError(f"init.{name} must be a number or a list of 6 numbers; got {value!r}")
+  return jnp.asarray(values, dtype)
+
+
+def spec_from_dict(config: Mapping, quick: bool = False,
+                   steps: Optional[int] = None) -> TuneSpec:
+  """A ``TuneSpec`` from a parsed TOML document (see ``tuning/*.toml``).
+
+  Args:
+    config: the document; sections ``rollout``, ``init``, ``params``,
+      ``scenarios``, ``loss``, ``optimizer``, ``batch``, ``evaluation`` and
+      ``quick`` (same sections, merged over the others when ``quick``).
+    quick: apply the ``[quick]`` overrides.
+    steps: override ``optimizer.steps``.
+
+  Raises:
+    ValueError: unknown keys or values out of range.
+  """
+  unknown = [k for k in config if k not in _SECTIONS + _TOP]
+  if unknown:
+    raise ValueError(f"unknown key(s) {unknown}; allowed: {_TOP + _SECTIONS}")
+  config = dict(config)
+  overrides = config.pop("quick", {})
+  if quick:
+    _take(overrides, "quick", _SECTIONS[:-1] + _TOP)
+    config = _merge(config, overrides)
+  controller = config.get("controller", "asmc")
+  validation.check_choice("controller", controller, CONTROLLERS)
+  dtype = config.get("dtype", "float32")
+  validation.check_choice("dtype", dtype, ("float32", "float64"))
+  rollout_kw = _take(config.get("rollout", {}), "rollout", _ROLLOUT_KEYS)
+  rollout_cfg = RolloutConfig(**{"horizon": 2.0, **rollout_kw, "record_every": 0})
+  init_kw = _take(config.get("init", {}), "init", controllers.Gains._fields)
+  base = paper_gains(controller)
+  init = controllers.Gains(**{
+      f: _gain_values(f, init_kw[f], None) if f in init_kw else getattr(base, f)
+      for f in controllers.Gains._fields})
+  params_kw = _take(config.get("params", {}), "params", _fields_of(ParamSpec))
+  params_kw = {k: tuple(v) if k != "transform" else v for k, v in params_kw.items()}
+  if "tune" not in params_kw and controller == "smc":
+    params_kw["tune"] = ("alpha", "boundary", "psi0")
+  scen_kw = _take(config.get("scenarios", {}), "scenarios", _fields_of(ScenarioSpec))
+  if "phi_list" in scen_kw:
+    scen_kw["phi_list"] = tuple(tuple(float(x) for x in phi) for phi in scen_kw["phi_list"])
+  if "fields" in scen_kw:
+    scen_kw["fields"] = tuple(scen_kw["fields"])
+  loss_kw = _take(config.get("loss", {}), "loss", _fields_of(LossSpec))
+  opt_kw = _take(config.get("optimizer", {}), "optimizer", _fields_of(OptimizerSpec))
+  if steps is not None:
+    opt_kw["steps"] = steps
+  batch_kw = _take(config.get("batch", {}), "batch", ("train", "validation"))
+  eval_kw = _take(config.get("evaluation", {}), "evaluation",
+                  ("paper_horizon", "half_dt_tolerance"))
+  try:
+    spec = TuneSpec(
+        controller=controller, init=init, rollout=rollout_cfg,
+        params=ParamSpec(**params_kw), scenarios=ScenarioSpec(**scen_kw),
+        loss=LossSpec(**loss_kw), optimizer=OptimizerSpec(**opt_kw),
+        train_size=batch_kw.get("train", 16),
+        validation_size=batch_kw.get("validation", 16),
+        seed=config.get("seed", 0), dtype=dtype, **eval_kw)
+  except TypeError as err:
+    raise ValueError(str(err)) from None
+  check_spec(spec)
+  return spec
+
+
+def spec_to_dict(spec: TuneSpec) -> dict[str, Any]:
+  """``spec`` as plain JSON-ready values (the report's record of the run)."""
+  out = {}
+  for field in dataclasses.fields(spec):
+    value = getattr(spec, field.name)
+    if field.name == "init":
+      value = None if value is None else {
+          f: np.asarray(getattr(value, f)).tolist() for f in controllers.Gains._fields}
+    elif dataclasses.is_dataclass(value):
+      value = dataclasses.asdict(value)
+    out[field.name] = value
+  return out
+
+
+def load_spec(path, quick: bool = False, steps: Optional[int] = None) -> TuneSpec:
+  """Reads a tuning config (TOML); see ``spec_from_dict``."""
+  with open(path, "rb") as f:
+    try:
+      config = tomllib.load(f)
+    except tomllib.TOMLDecodeError as err:
+      raise ValueError(f"{path} is not valid TOML: {err}") from None
+  return spec_from_dict(config, quick=quick, steps=steps)
+
+
+# --- Scenarios ---------------------------------------------------------------------
+
+
+class Scenarios(NamedTuple):
+  """A batch of B closed-loop scenarios.
+
+  Attributes:
+    plant: ``Robot`` with a leading axis B on every leaf.
+    fault: ``Fault`` with phi (B, n) and onset (B,).
+  """
+
+  plant: Robot
+  fault: Fault
+
+
+def sample_scenarios(key: jax.Array, nominal: Robot, spec: ScenarioSpec,
+                     num: int) -> Scenarios:
+  """``num`` scenarios drawn from ``spec``; dtype that of ``nominal``."""
+  dtype = nominal.mass.dtype
+  n = nominal.num_joints
+  key_phi, key_onset, key_plant = jax.random.split(key, 3)
+  if spec.phi == "uniform":
+    phi = jax.random.uniform(key_phi, (num, n), dtype, spec.phi_low, spec.phi_high)
+  else:
+    table = jnp.asarray(spec.phi_list, dtype)
+    phi = table[jnp.arange(num) % table.shape[0]]
+  onset = jax.random.uniform(key_onset, (num,), dtype, spec.onset_low, spec.onset_high)
+  base = scale_parameters(nominal, spec.plant_scale, spec.fields)
+  plant = random_parameter_errors(key_plant, base, spec.parameter_error, num, spec.fields)
+  return Scenarios(plant=plant, fault=Fault(phi, onset))
+
+
+def paper_scenarios(nominal: Robot) -> Scenarios:
+  """The paper's three cases (normal, case 1, case 2; Sec. 4) on its plant, nominal x 1.1."""
+  dtype = nominal.mass.dtype
+  plant = scale_parameters(nominal, PAPER_PLANT_SCALE)
+  plant = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,) + x.shape), plant)
+  phi = jnp.asarray([PAPER_CASES[c] for c in ("normal", "case1", "case2")], dtype)
+  return Scenarios(plant=plant, fault=Fault(phi, jnp.zeros(3, dtype)))
+
+
+# --- Loss ----------------------------------------------------------------------------
+
+
+class Terms(NamedTuple):
+  """Raw per-rollout cost terms, each (B,) (before normalisation).
+
+  Attributes:
+    ise: sum_j int e_j^2 dt [rad^2 s].
+    soft_max: mean_j of the smooth max |e_j| for t >= transient [rad].
+    effort: sum_j int tau_j^2 dt [N^2 m^2 s].
+    chattering: sum_j total variation of tau_c,j [N m].
+  """
+
+  ise: jax.Array
+  soft_max: jax.Array
+  effort: jax.Array
+  chattering: jax.Array
+
+
+class LossAux(NamedTuple):
+  """Diagnostics of one loss evaluation.
+
+  Attributes:
+    costs: (B,) per-rollout costs.
+    terms: raw ``Terms``.
+    stability_ratio: (B, n) dt max(psi_hat(T) / a, alpha).
+    stability_penalty: (B,).
+    metrics: the rollouts' ``Metrics`` (leading axis B).
+  """
+
+  costs: jax.Array
+  terms: Terms
+  stability_ratio: jax.Array
+  stability_penalty: jax.Array
+  metrics: Metrics
+
+
+def batch_metrics(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
+                  reference, config: RolloutConfig) -> Metrics:
+  """``rollout`` vmapped over the scenarios with shared gains; leaves (B, ...)."""
+  def one(plant, fault):
+    return rollout(plant, model, gains, fault, reference, config).metrics
+  return jax.vmap(one)(scenarios.plant, scenarios.fault)
+
+
+def cost_terms(metrics: Metrics) -> Terms:
+  """The raw tracking, effort and chattering terms of each rollout."""
+  return Terms(ise=jnp.sum(metrics.ise, axis=-1),
+               soft_max=jnp.mean(metrics.soft_max_error, axis=-1),
+               effort=jnp.sum(metrics.tau_sq_integral, axis=-1),
+               chattering=jnp.sum(metrics.tau_variation, axis=-1))
+
+
+def stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: float) -> jax.Array:
+  """dt max(psi_hat_max / a, alpha): (B, n); the sampled loop needs it below 2."""
+  psi_max = jnp.maximum(metrics.final_psi_hat, gains.psi0)
+  return dt * jnp.maximum(psi_max / gains.boundary, gains.alpha)
+
+
+def risk_measure(costs: jax.Array, risk: str, fraction: float) -> jax.Array:
+  """Mean of ``costs`` (B,), or CVaR: the mean of the worst ceil(fraction B)."""
+  if risk == "mean":
+    return jnp.mean(costs)
+  worst = max(1, math.ceil(fraction * costs.shape[0]))
+  return jnp.mean(jax.lax.top_k(costs, worst)[0])
+
+
+def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
+               reference, normalizers: jax.Array, config: RolloutConfig,
+               loss: LossSpec) -> tuple[jax.Array, LossAux]:
+  """The risk of the per-rollout costs for ``gains`` (see the module docstring).
+
+  Args:
+    gains: (n,) leaves, shared by the batch.
+    scenarios: the batch.
+    model: the controller's (nominal) model.
+    reference: desired trajectory.
+    normalizers: (4,) I_0, S_0, E_0, V_0 (ones for raw terms).
+    config: static rollout options.
+    loss: static loss options.
+
+  Returns:
+    () loss and diagnostics.
+  """
+  metrics = batch_metrics(gains, scenarios, model, reference, config)
+  terms = cost_terms(metrics)
+  weights = (loss.ise_weight, loss.soft_max_weight, loss.effort_weight,
+             loss.chattering_weight)
+  costs = sum(w * term / norm for w, term, norm in zip(weights, terms, normalizers) if w)
+  ratio = stability_ratio(gains, metrics, config.dt)
+  excess = jax.nn.relu(ratio - loss.stability_margin) / loss.stability_margin
+  penalty = loss.stability_weight * jnp.sum(excess**2, axis=-1)
+  lost = (config.horizon - jnp.minimum(metrics.divergence_time, config.horizon)) / config.horizon
+  diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
+  costs = costs + penalty + jax.lax.stop_gradient(diverged)
+  value = risk_measure(costs, loss.risk, loss.cvar_fraction)
+  return value, LossAux(costs, terms, ratio, penalty, metrics)
+
+
+evaluate = jax.jit(batch_loss, static_argnames=("config", "loss"))
+evaluate.__doc__ = "``batch_loss``, jit-compiled (forward only)."
+
+loss_and_grad = jax.jit(jax.value_and_grad(batch_loss, has_aux=True),
+                        static_argnames=("config", "loss"))
+loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
+                         "jit-compiled; gradients for every ``Gains`` field.")
+
+
+def normalizers_for(aux: LossAux) -> jax.Array:
+  """(4,) I_0, S_0, E_0, V_0: batch means of the raw terms, floored away from zero."""
+  means = jnp.stack([jnp.mean(t) for t in aux.terms])
+  return jnp.maximum(means, jnp.finfo(means.dtype).tiny ** 0.5)
+
+
+# --- Parameters --------------------------------------------------------------------
+
+Params = dict  # field name -> (n,) or (1,) unconstrained array
+
+
+def _forward(transform: str, theta):
+  return jnp.exp(theta) if transform == "log" else jax.nn.softplus(theta)
+
+
+def _inverse(transform: str, gain):
+  return jnp.log(gain) if transform == "log" else gain + jnp.log(-jnp.expm1(-gain))
+
+
+def init_params(gains: controllers.Gains, spec: ParamSpec) -> Params:
+  """Unconstrained parameters reproducing ``gains`` (shared fields: their mean).
+
+  Raises:
+    ValueError: a tuned gain is not > 0 (log / softplus need a positive start).
+  """
+  params = {}
+  for name in spec.tune:
+    value = np.asarray(getattr(gains, name))
+    if np.any(value <= 0):
+      raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
+                       f"(the {spec.transform} reparameterisation needs a positive "
+                       f"start); set init.{name} > 0 in the config")
+    value = jnp.asarray(getattr(gains, name))
+    if name in spec.shared:
+      value = jnp.mean(value, keepdims=True)
+    params[name] = _inverse(spec.transform, value)
+  return params
+
+
+def gains_from_params(params: Params, base: controllers.Gains,
+                      spec: ParamSpec) -> controllers.Gains:
+  """``base`` with the tuned fields replaced by transform(theta), broadcast to (n,)."""
+  n = base.alpha.shape[-1]
+  updates = {name: jnp.broadcast_to(_forward(spec.transform, theta), (n,))
+             for name, theta in params.items()}
+  return base._replace(**updates)
+
+
+# --- Optimiser ---------------------------------------------------------------------
+
+
+def make_optimizer(spec: OptimizerSpec) -> optax.GradientTransformation:
+  """Global-norm clipping followed by Adam / AdamW / SGD."""
+  inner = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd}[spec.name]
+  return optax.chain(optax.clip_by_global_norm(spec.clip_norm), inner(spec.learning_rate))
+
+
+def _all_finite(tree) -> jax.Array:
+  leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+  return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+def guarded_update(optimizer: optax.GradientTransformation, params: Params, opt_state,
+                   loss: jax.Array, grads: Params):
+  """One optimiser update, kept only if the loss, gradients and result are finite.
+
+  A rejected step returns ``params`` and ``opt_state`` unchanged (the whole
+  state is selected with ``jnp.where``), so a NaN never reaches Adam's moments.
+
+  Returns:
+    (params, opt_state, accepted (), grad_norm ()).
+  """
+  updates, new_state = optimizer.update(grads, opt_state, params)
+  new_params = optax.apply_updates(params, updates)
+  ok = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(new_params)
+  keep = lambda new, old: jnp.where(ok, new, old)
+  return (jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_state, opt_state),
+          ok, optax.global_norm(grads))
+
+
+def make_step(optimizer: optax.GradientTransformation, base: controllers.Gains,
+              spec: ParamSpec) -> Callable:
+  """The jitted update ``(params, opt_state, loss, gains_grad) -> (params, opt_state, ok, |g|)``.
+
+  ``gains_grad`` is d loss / d gains from ``loss_and_grad``; the chain rule
+  through ``gains_from_params`` happens here.
+  """
+  @jax.jit
+  def step(params, opt_state, loss, gains_grad):
+    _, pullback = jax.vjp(lambda p: gains_from_params(p, base, spec), params)
+    grads, = pullback(gains_grad)
+    return guarded_update(optimizer, params, opt_state, loss, grads)
+  return step
+
+
+# --- Training loop -------------------------------------------------------------------
+
+
+class StepRecord(NamedTuple):
+  """One optimisation step.
+
+  ``loss`` is the training loss at the parameters before the step, ``val_loss``
+  the validation loss after it (None when not validated or rejected).
+  """
+
+  step: int
+  loss: float
+  val_loss: Optional[float]
+  accepted: bool
+  grad_norm: float
+  step_time: float
+
+
+@dataclasses.dataclass
+class TuneResult:
+  """What ``tune`` found.
+
+  Attributes:
+    gains: the tuned gains (those with the best validation loss).
+    initial_gains: the starting gains.
+    params: unconstrained parameters of ``gains``.
+    history: one ``StepRecord`` per step.
+    best_val_loss, initial_val_loss: validation losses.
+    best_step: step of ``gains`` (0: the initial gains were never beaten).
+    normalizers: (4,) I_0, S_0, E_0, V_0.
+    stop_reason: why the loop ended.
+    train, val: the scenario batches (the last training batch if resampled).
+  """
+
+  gains: controllers.Gains
+  initial_gains: controllers.Gains
+  params: Params
+  history: list
+  best_val_loss: float
+  initial_val_loss: float
+  best_step: int
+  normalizers: jax.Array
+  stop_reason: str
+  train: Scenarios
+  val: Scenarios
+
+
+def setup(spec: TuneSpec):
+  """(model, reference, initial gains, train key, validation scenarios) for ``spec``."""
+  dtype = jnp.dtype(spec.dtype)
+  if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+    raise ValueError("dtype='float64' needs jax_enable_x64 (asmc tune sets it)")
+  model = irb120(dtype)
+  reference = paper_reference(dtype)
+  init = spec.init if spec.init is not None else paper_gains(spec.controller)
+  init = jax.tree.map(lambda x: jnp.asarray(x, dtype), init)
+  key_train, key_val = jax.random.split(jax.random.key(spec.seed))
+  val = sample_scenarios(key_val, model, spec.scenarios, spec.validation_size)
+  return model, reference, init, key_train, val
+
+
+def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
+         train: Optional[Scenarios] = None, val: Optional[Scenarios] = None) -> TuneResult:
+  """Runs the optimisation described by ``spec``.
+
+  Args:
+    spec: the problem (``load_spec`` reads one from TOML).
+    on_step: called after every step with its ``StepRecord`` (progress).
+    train, val: scenario batches replacing the sampled ones.
+
+  Returns:
+    the tuned gains and the history.
+  """
+  check_spec(spec)
+  model, reference, init, key, sampled_val = setup(spec)
+  val = sampled_val if val is None else val
+  fixed_train = train
+  if train is None:
+    key, sub = jax.random.split(key)
+    train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+  config, loss_spec, opt_spec = spec.rollout, spec.loss, spec.optimizer
+  dtype = model.mass.dtype
+
+  params = init_params(init, spec.params)
+  optimizer = make_optimizer(opt_spec)
+  opt_state = optimizer.init(params)
+  update = make_step(optimizer, init, spec.params)
+
+  ones = jnp.ones(len(Terms._fields), dtype)
+  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec)
+  normalizers = normalizers_for(aux0)
+
+  def validate(gains):
+    return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec)[0])
+
+  initial_val = validate(init)
+  best = dict(val=initial_val, params=params, step=0)
+  history, stale, rejections, stop = [], 0, 0, "max steps"
+  for i in range(opt_spec.steps):
+    start = time.perf_counter()
+    if opt_spec.resample and fixed_train is None and i:
+      key, sub = jax.random.split(key)
+      train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+    gains = gains_from_params(params, init, spec.params)
+    (loss, _), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
+                                    loss_spec)
+    params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
+    ok = bool(ok)
+    val_loss = None
+    if ok and (i + 1) % opt_spec.eval_every == 0:
+      val_loss = validate(gains_from_params(params, init, spec.params))
+    record = StepRecord(step=i + 1, loss=float(loss), val_loss=val_loss, accepted=ok,
+                        grad_norm=float(grad_norm), step_time=time.perf_counter() - start)
+    history.append(record)
+    if on_step is not None:
+      on_step(record)
+    rejections = 0 if ok else rejections + 1
+    if rejections >= opt_spec.max_rejections:
+      stop = f"{rejections} consecutive non-finite steps"
+      break
+    if val_loss is not None and np.isfinite(val_loss):
+      if val_loss < best["val"] * (1.0 - opt_spec.min_improvement):
+        best, stale = dict(val=val_loss, params=params, step=i + 1), 0
+      else:
+        stale += 1
+        if opt_spec.patience and stale >= opt_spec.patience:
+          stop = f"no validation improvement in {stale} evaluations"
+          break
+  gains = gains_from_params(best["params"], init, spec.params)
+  return TuneResult(gains=gains, initial_gains=init, params=best["params"], history=history,
+                    best_val_loss=best["val"], initial_val_loss=initial_val,
+                    best_step=best["step"], normalizers=normalizers, stop_reason=stop,
+                    train=train, val=val)
+
+
+# --- Checks and evaluation ------------------------------------------------------------
+
+
+def half_dt_config(config: RolloutConfig) -> RolloutConfig:
+  """``config`` with the control sample time (and plant step) halved."""
+  return dataclasses.replace(config, dt=config.dt / 2)
+
+
+def half_dt_check(gains: controllers.Gains, scenarios: Scenarios, model: Robot, reference,
+                  normalizers, spec: TuneSpec) -> dict[str, float]:
+  """Loss of ``gains`` at dt and at dt / 2 on the same scenarios.
+
+  Every term of the loss is a time integral or a dt-independent sum, so gains
+  that do not lean on the sampling give nearly the same value.
+
+  Returns:
+    ``{"loss", "loss_half_dt", "relative_change", "ok"}``.
+  """
+  base = float(evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
+                        spec.loss)[0])
+  half = float(evaluate(gains, scenarios, model, reference, normalizers,
+                        half_dt_config(spec.rollout), spec.loss)[0])
+  change = abs(half - base) / max(abs(base), 1e-30)
+  return dict(loss=base, loss_half_dt=half, relative_change=change,
+              ok=bool(change <= spec.half_dt_tolerance))
+
+
+def discrete_time_report(gains: controllers.Gains, aux: LossAux, dt: float,
+                         margin: float) -> dict[str, Any]:
+  """How close ``gains`` sit to the sampled-loop limit dt psi / a = 2.
+
+  Returns:
+    per-joint max over the batch of dt psi_hat_max / a and dt alpha, the max
+    ratio, and flags ``within_margin`` (<= margin) and ``unstable_sampled``
+    (>= 2, the explicit-sampling limit).
+  """
+  ratio = np.asarray(aux.stability_ratio).max(axis=0)
+  psi_max = np.maximum(np.asarray(aux.metrics.final_psi_hat).max(axis=0),
+                       np.asarray(gains.psi0))
+  return dict(
+      psi_over_a_dt=(dt * psi_max / np.asarray(gains.boundary)).tolist(),
+      alpha_dt=(dt * np.asarray(gains.alpha)).tolist(),
+      max_ratio=float(ratio.max()), margin=margin,
+      within_margin=bool(ratio.max() <= margin),
+      unstable_sampled=bool(ratio.max() >= 2.0))
+
+
+def summarize(aux: LossAux, loss: float) -> dict[str, Any]:
+  """Batch statistics of one evaluation, as plain floats."""
+  m = aux.metrics
+  live = ~np.asarray(m.diverged)
+  mean = lambda x: float(np.mean(np.asarray(x)[live])) if live.any() else float("nan")
+  return dict(
+      loss=float(loss),
+      ise=mean(aux.terms.ise), soft_max=mean(aux.terms.soft_max),
+      effort=mean(aux.terms.effort),
+      chattering=mean(aux.terms.chattering),
+      max_abs_error=mean(np.max(np.asarray(m.max_abs_error), axis=-1)),
+      worst_max_abs_error=float(np.max(np.asarray(m.max_abs_error)[live])) if live.any()
+      else float("nan"),
+      soft_max_error=mean(np.mean(np.asarray(m.soft_max_error), axis=-1)),
+      max_abs_tau=mean(np.max(np.asarray(m.max_abs_tau), axis=-1)),
+      diverged=int((~live).sum()),
+      max_stability_ratio=float(np.max(np.asarray(aux.stability_ratio))))
+
+
+def evaluate_paper_cases(gains: controllers.Gains, model: Robot, reference,
+                         spec: TuneSpec) -> dict[str, list[float]]:
+  """max |e| per joint for t >= 1 s in the paper's normal, case 1, case 2 (plant = nominal x 1.1).
+
+  Returns:
+    ``{case: [6 floats]}`` plus ``"<case>_diverged"`` flags.
+  """
+  config = dataclasses.replace(spec.rollout, horizon=spec.paper_horizon, transient=1.0,
+                               checkpoint_every=0)
+  scenarios = paper_scenarios(model)
+  ones = jnp.ones(len(Terms._fields), model.mass.dtype)
+  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss)
+  out = {}
+  for i, case in enumerate(("normal", "case1", "case2")):
+    out[case] = np.asarray(aux.metrics.max_abs_error[i]).tolist()
+    out[f"{case}_diverged"] = bool(aux.metrics.diverged[i])
+  return out

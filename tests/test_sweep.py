@@ -1,0 +1,393 @@
+"""Sweeps: spec validation, chunking and sharding, resume after kill -9, multi-process runs.
+
+Every run here is 16 rollouts of 0.2 s (semi-implicit Euler, so it compiles
+fast); the subprocess runs share one persistent compilation cache.
+"""
+
+import copy
+import functools
+import json
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xarray as xr
+
+import asmc_jax as aj
+from asmc_jax import sweep, sweep_plan, sweep_store
+from asmc_jax.metrics import masked_mean
+
+TINY_TOML = """
+name = "tiny"
+
+[simulation]
+horizon = 0.2
+transient = 0.1
+integrator = "semi_implicit_euler"
+
+[phi]
+mode = "random"
+samples = 8
+low = 0.3
+high = 1.0
+seed = 3
+
+[parameter_error]
+mode = "random"
+levels = [0.1]
+
+[run]
+batch_size = 6
+
+[quick]
+phi = { samples = 4 }
+"""
+TINY = tomllib.loads(TINY_TOML)  # 2 controllers x 8 samples = 16 rollouts, 3 chunks
+SUBPROCESS_TIMEOUT = 600
+BATCH_SHAPE_RTOL = 1e-12
+
+
+def _variant(**tables):
+  """TINY with tables merged in; a table with a new ``mode`` replaces the old one; None removes it."""
+  spec = copy.deepcopy(TINY)
+  for name, table in tables.items():
+    if table is None:
+      spec.pop(name, None)
+    elif isinstance(table, dict) and "mode" not in table:
+      spec[name] = {**spec.get(name, {}), **table}
+    else:
+      spec[name] = table
+  return spec
+
+
+# ---------------------------------------------------------------- validation
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (dict(colour="red"), "unknown key 'colour'"),
+    (dict(simulation={"horizn": 1.0}), "unknown key 'simulation.horizn'"),
+    (dict(simulation={"dt": -0.001}), "simulation.dt=-0.001"),
+    (dict(simulation={"dtype": "float16"}), "simulation.dtype='float16'"),
+    (dict(simulation={"integrator": "euler"}), "simulation.integrator='euler'"),
+    (dict(simulation={"plant": "bullet"}), "simulation.plant='bullet'"),
+    (dict(simulation={"transient": 0.5}), "simulation.transient=0.5"),
+    (dict(phi={"mode": "spiral"}), "phi.mode='spiral'"),
+    (dict(phi={"low": 1.2}), "phi.low=1.2"),
+    (dict(phi={"low": 0.9, "high": 0.5}), "phi.low=0.9"),
+    (dict(phi={"samples": 0}), "phi.samples=0"),
+    (dict(phi={"levels": [0.5]}), "unknown key 'phi.levels' with phi.mode = 'random'"),
+    (dict(phi={"mode": "pairs", "levels": [0.5, 1.5]}), "phi.levels[1]=1.5"),
+    (dict(phi={"mode": "pairs", "levels": [0.5], "joints": [1, 7]}), "phi.joints=[1, 7]"),
+    (dict(phi={"mode": "cases", "labels": ["case3"]}), "phi.labels='case3'"),
+    (dict(phi={"mode": "grid", "values": [[1.0]] * 5}), "phi.values="),
+    (dict(controllers={"names": ["pid"]}), "controllers.pid.kind"),
+    (dict(controllers={"names": ["smc"], "asmc": {"delta": 1.0}}), "unknown key 'controllers.asmc'"),
+    (dict(controllers={"names": ["smc"], "smc": {"delta": 3.0}}), "controllers.smc.delta"),
+    (dict(controllers={"names": ["smc"], "smc": {"k": 3.0, "psi0": 3.0}}), "k or psi0"),
+    (dict(controllers={"names": ["smc2"], "smc2": {"kind": "smc", "delta": 3.0}}),
+     "controllers.smc2.delta"),
+    (dict(controllers={"asmc": {"alpha": [1.0, 2.0]}}), "controllers.asmc.alpha"),
+    (dict(controllers={"asmc": {"boundary": 0.0}}), "controllers.asmc.boundary=0.0"),
+    (dict(controllers={"gains_file": "/nonexistent/gains.json"}), "/nonexistent/gains.json"),
+    (dict(onset={"values": [0.5]}), "onset.values[0]=0.5"),
+    (dict(parameter_error={"mode": "exact"}), "parameter_error.mode='exact'"),
+    (dict(parameter_error={"levels": [1.5]}), "parameter_error.levels[0]=1.5"),
+    (dict(parameter_error={"fields": ["colour"]}), "parameter_error.fields=['colour']"),
+    (dict(phi={"mode": "uniform", "levels": [0.5]}, parameter_error={"levels": [0.1]}),
+     None),
+    (dict(phi={"mode": "uniform", "levels": [0.5]},
+          parameter_error={"mode": "random", "levels": [0.1], "draws": "sample"}),
+     "parameter_error.draws='sample'"),
+    (dict(parameter_error={"mode": "scale", "levels": [-1.0]}), "parameter_error.levels[0]=-1.0"),
+    (dict(run={"batch_size": 0}), "run.batch_size=0"),
+    (dict(output={"series": "yes"}), "output.series='yes'"),
+    (dict(summary={"tolerance": -1.0}), "summary.tolerance=-1.0"),
+    (dict(phi=None), "[phi] table"),
+])
+def test_spec_validation_names_the_bad_key(change, fragment):
+  spec = _variant(**change)
+  if fragment is None:
+    sweep.load_spec(spec)  # a valid neighbour of the invalid ones
+    return
+  with pytest.raises((ValueError, FileNotFoundError)) as err:
+    sweep.load_spec(spec)
+  assert fragment in str(err.value)
+  assert "\n" not in str(err.value)
+
+
+def test_quick_and_size_overrides():
+  assert sweep.load_spec(TINY, quick=True).spec["phi"]["samples"] == 4
+  assert sweep.load_spec(TINY, size=5).spec["phi"]["samples"] == 5
+  with pytest.raises(ValueError, match=r"no \[quick\] table"):
+    sweep.load_spec(_variant(quick=None), quick=True)
+  pairs = _variant(phi={"mode": "pairs", "levels": [0.5, 1.0]}, parameter_error=None)
+  with pytest.raises(ValueError, match=r"size needs phi.levels as a range"):
+    sweep.load_spec(pairs, size=3)
+  pairs["phi"]["levels"] = {"start": 0.1, "stop": 1.0, "num": 10}
+  assert sweep.load_spec(pairs, size=3).spec["phi"]["levels"] == pytest.approx([0.1, 0.55, 1.0])
+  with pytest.raises(ValueError, match="cases"):
+    sweep.load_spec(_variant(phi={"mode": "cases", "labels": ["normal"]}), size=3)
+
+
+def test_normalised_toml_reproduces_the_spec(tmp_path):
+  path = tmp_path / "tiny.toml"
+  path.write_text(TINY_TOML)
+  spec = sweep.load_spec(path, quick=True)
+  again = sweep.load_spec(tomllib.loads(spec.toml()))
+  assert again.spec == spec.spec
+  assert again.hash == spec.hash
+  assert sweep.load_spec(path, batch_size=2).hash == sweep.load_spec(path).hash
+  assert sweep.load_spec(path, size=9).hash != sweep.load_spec(path).hash
+
+
+def test_gains_file_replaces_the_paper_gains(tmp_path):
+  gains_io = pytest.importorskip("asmc_jax.gains_io")
+  path = tmp_path / "gains.json"
+  tuned = aj.asmc_gains(alpha=12.5, delta=410.0, boundary=0.15)
+  gains_io.save_gains(path, {"asmc": tuned})
+  spec = sweep.load_spec(TINY, gains=str(path)).spec["controllers"]
+  assert spec["asmc"]["alpha"] == [12.5] * 6
+  assert spec["asmc"]["delta"] == [410.0] * 6
+  assert spec["smc"]["psi0"] == [30.0] * 6  # not in the file: the paper's k
+  inline = _variant(controllers={"asmc": {"delta": 100.0}})
+  assert sweep.load_spec(inline, gains=str(path)).spec["controllers"]["asmc"]["delta"] == [100.0] * 6
+
+
+def test_random_draws_of_a_smaller_sweep_are_a_prefix_of_a_larger_one():
+  small = sweep_plan.expand(sweep.load_spec(TINY, size=4))
+  large = sweep_plan.expand(sweep.load_spec(TINY, size=8))
+  np.testing.assert_array_equal(small.coords["phi"][1], large.coords["phi"][1][:4])
+  np.testing.assert_array_equal(small.coords["plant_mass"][1], large.coords["plant_mass"][1][:4])
+  assert np.all((large.coords["phi"][1] >= 0.3) & (large.coords["phi"][1] <= 1.0))
+  relative = large.coords["plant_mass"][1] / np.asarray(aj.irb120().mass)
+  assert np.all(np.abs(relative - 1.0) <= 0.1) and np.std(relative) > 0.01
+
+
+def test_pairs_grid_degrades_two_joints_only():
+  spec = _variant(phi={"mode": "pairs", "levels": [0.2, 0.6], "joints": [1, 3, 5]},
+                  parameter_error=None)
+  plan = sweep_plan.expand(sweep.load_spec(spec))
+  assert plan.dims == ("controller", "pair", "phi_i", "phi_j")
+  assert plan.shape == (2, 3, 2, 2)
+  phi = plan.coords["phi"][1]
+  assert list(plan.coords["pair"][1]) == ["1-3", "1-5", "3-5"]
+  np.testing.assert_array_equal(phi[1, 0, 1], [0.2, 1.0, 1.0, 1.0, 0.6, 1.0])
+  _, _, fault = plan.inputs(np.arange(plan.num_rollouts))
+  np.testing.assert_array_equal(fault.phi[12:], phi.reshape(-1, 6))
+
+
+# ---------------------------------------------------------------- in-process runs
+
+
+def test_chunked_run_equals_one_big_vmap():
+  spec = sweep.load_spec(TINY)
+  ds = sweep.run_sweep(spec)  # 3 chunks of 6, 6, 4 rollouts
+  plan = sweep_plan.expand(spec)
+  plant, gains, fault = plan.inputs(np.arange(plan.num_rollouts))
+  one_vmap = jax.jit(jax.vmap(functools.partial(aj.rollout, config=plan.config),
+                              in_axes=(0, None, 0, 0, None)))
+  expected = one_vmap(plant, plan.model, gains, fault, plan.reference).metrics
+  assert ds["completed"].all()
+  assert ds["max_abs_error"].dims == ("controller", "sample", "joint")
+  for field in aj.Metrics._fields:
+    want = np.asarray(getattr(expected, field)).reshape(ds[field].shape)
+    # XLA may round differently at another batch shape (6 vs 16): last-bit differences.
+    np.testing.assert_allclose(ds[field].values, want, rtol=BATCH_SHAPE_RTOL, atol=0,
+                               err_msg=field)
+  # Both controllers saw the same faults and plants.
+  np.testing.assert_array_equal(fault.phi[:8], fault.phi[8:])
+  np.testing.assert_array_equal(ds["phi"].values, fault.phi[:8])
+
+
+def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():
+  # A plant with 1% of the nominal inertia: the nominal-model controller's torque
+  # blows the discrete loop up within a few samples.
+  spec = _variant(phi={"mode": "cases", "labels": ["normal"]},
+                  parameter_error={"mode": "scale", "levels": [0.0, -0.99]})
+  ds = sweep.run_sweep(spec)
+  diverged = ds["diverged"].sel(case="normal")
+  assert diverged.sel(param_error=-0.99).all()
+  assert not diverged.sel(param_error=0.0).any()
+  times = ds["divergence_time"].values
+  assert np.isfinite(times[ds["diverged"].values]).all()
+  assert np.isinf(times[~ds["diverged"].values]).all()
+  for field in ("max_abs_error", "rms_error", "iae", "max_abs_tau", "tau_variation"):
+    assert np.isfinite(ds[field].values).all(), field
+  flat = ds.stack(rollout=("controller", "param_error", "case"))
+  mean = masked_mean(jnp.asarray(flat["max_abs_error"].transpose("rollout", "joint").values),
+                     jnp.asarray(flat["diverged"].values))
+  assert np.isfinite(np.asarray(mean)).all()
+  summary = sweep.summarize(ds)
+  for row in summary["controllers"].values():
+    assert row["diverged"] == 1 and row["rollouts"] == 2
+    assert row["within"] == 0  # the diverged rollout's max|e| (0, window never reached) does not count
+    for key in ("mean_max_error", "median_max_error", "p95_max_error"):
+      assert np.isfinite(row[key]), key
+  json.dumps(summary, allow_nan=False)
+
+
+def test_a_different_spec_or_batch_size_into_the_same_store_is_refused(tmp_path):
+  out = tmp_path / "s.zarr"
+  plan = sweep_plan.expand(sweep.load_spec(TINY))
+  sweep_store.ZarrStore.open_or_create(out, plan, 6)
+  sweep_store.ZarrStore.open_or_create(out, plan, 6)  # the same sweep: reopened
+  other = sweep_plan.expand(sweep.load_spec(_variant(phi={"seed": 4})))
+  with pytest.raises(FileExistsError, match=r"holds a different sweep .* differs in phi.seed"):
+    sweep_store.ZarrStore.open_or_create(out, other, 6)
+  with pytest.raises(FileExistsError, match=r"--batch-size 6"):
+    sweep_store.ZarrStore.open_or_create(out, plan, 4)
+  (tmp_path / "file.txt").write_text("x")
+  with pytest.raises(FileExistsError, match="not an asmc sweep store"):
+    sweep_store.ZarrStore.open_or_create(tmp_path / "file.txt", plan, 6)
+  assert not sweep_store.ZarrStore(str(out)).completed().any()
+
+
+# ---------------------------------------------------------------- subprocess runs
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  root = tmp_path_factory.mktemp("sweep")
+  (root / "tiny.toml").write_text(TINY_TOML)
+  return root
+
+
+def _env(workdir, **extra):
+  env = dict(os.environ, ASMC_CACHE_DIR=str(workdir / "jax_cache"), PYTHONUNBUFFERED="1")
+  env.update(extra)
+  return env
+
+
+def _asmc(workdir, *args, env=None, timeout=SUBPROCESS_TIMEOUT):
+  return subprocess.run([sys.executable, "-m", "asmc_jax.cli.main", "sweep", *args],
+                        capture_output=True, text=True, env=env or _env(workdir),
+                        timeout=timeout, cwd=workdir)
+
+
+@pytest.fixture(scope="module")
+def reference(workdir):
+  """An uninterrupted one-process CLI run of the tiny sweep."""
+  out = workdir / "reference.zarr"
+  proc = _asmc(workdir, "tiny.toml", "--out", str(out), "--summary-json",
+               str(workdir / "reference.json"))
+  assert proc.returncode == 0, proc.stderr
+  assert "rollouts/s" in proc.stdout and "robot-steps/s" in proc.stdout
+  return sweep.load_results(out)
+
+
+def test_cli_run_summary_and_store(reference, workdir):
+  doc = json.loads((workdir / "reference.json").read_text())
+  assert doc["dims"] == {"controller": 2, "sample": 8}
+  assert doc["throughput"]["rollouts_run"] == 16 and doc["throughput"]["chunks_run"] == 3
+  assert set(doc["summary"]["controllers"]) == {"smc", "asmc"}
+  assert reference["completed"].all()
+  attrs = reference.attrs
+  assert attrs["asmc_jax_version"] == aj.__version__ and attrs["jax_version"] == jax.__version__
+  assert json.loads(attrs["seeds"]) == {"phi": 3, "parameter_error": 0}
+  assert sweep.load_spec(tomllib.loads(attrs["spec"])).hash == attrs["spec_hash"]
+  assert attrs["spec_source"] == TINY_TOML
+
+
+def test_resume_after_kill_loses_and_duplicates_nothing(reference, workdir):
+  out = workdir / "killed.zarr"
+  signal_file = workdir / "in_chunk_1"
+  # Stall in the middle of committing chunk 1 (two of its arrays written), then kill -9.
+  code = f"""
+import pathlib, sys, time
+from asmc_jax import sweep_store
+write = sweep_store.ZarrStore._write
+seen = []
+def stalling_write(self, name, start, stop, value):
+  if start // self.batch_size == 1:
+    seen.append(name)
+    if len(seen) == 3:
+      pathlib.Path({str(signal_file)!r}).write_text("x")
+      time.sleep(600)
+  write(self, name, start, stop, value)
+sweep_store.ZarrStore._write = stalling_write
+from asmc_jax.cli.main import main
+sys.exit(main(["sweep", "tiny.toml", "--out", {str(out)!r}, "--no-progress"]))
+"""
+  proc = subprocess.Popen([sys.executable, "-c", code], env=_env(workdir), cwd=workdir,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  try:
+    deadline = time.monotonic() + SUBPROCESS_TIMEOUT
+    while not signal_file.exists():
+      assert proc.poll() is None, proc.communicate()[1]
+      assert time.monotonic() < deadline, "the run never reached chunk 1"
+      time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=60)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  store = sweep_store.ZarrStore(str(out))
+  np.testing.assert_array_equal(store.completed(), [True, False, False])
+  partial = sweep.load_results(out)
+  assert int(partial["completed"].sum()) == 6
+  doc_path = workdir / "resumed.json"
+  resumed = _asmc(workdir, "tiny.toml", "--out", str(out), "--summary-json", str(doc_path))
+  assert resumed.returncode == 0, resumed.stderr
+  throughput = json.loads(doc_path.read_text())["throughput"]
+  assert (throughput["chunks_skipped"], throughput["chunks_run"]) == (1, 2)
+  assert throughput["rollouts_run"] == 10
+  xr.testing.assert_identical(sweep.load_results(out), reference)
+  assert not list(pathlib.Path(out).rglob("*.partial"))
+  again = _asmc(workdir, "tiny.toml", "--out", str(out))
+  assert again.returncode == 0 and "nothing to run" in again.stdout
+
+
+def test_two_processes_under_jax_distributed_equal_one(reference, workdir):
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  out = workdir / "two_processes.zarr"
+  doc_path = workdir / "two_processes.json"
+  procs = [subprocess.Popen(
+      [sys.executable, "-m", "asmc_jax.cli.main", "sweep", "tiny.toml", "--out", str(out),
+       "--no-progress", "--summary-json", str(doc_path), "--coordinator", f"127.0.0.1:{port}",
+       "--num-processes", "2", "--process-id", str(i)],
+      env=_env(workdir), cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+      for i in range(2)]
+  try:
+    outputs = [p.communicate(timeout=SUBPROCESS_TIMEOUT) for p in procs]
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  for p, (_, err) in zip(procs, outputs):
+    assert p.returncode == 0, err
+  assert "robot-steps/s" in outputs[0][0] and "robot-steps/s" not in outputs[1][0]
+  throughput = json.loads(doc_path.read_text())["throughput"]
+  assert throughput["processes"] == 2 and throughput["chunks_run"] == 3
+  xr.testing.assert_identical(sweep.load_results(out), reference)
+
+
+def test_four_devices_equal_one(reference, workdir):
+  flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+  out = workdir / "four_devices.zarr"
+  doc_path = workdir / "four_devices.json"
+  proc = _asmc(workdir, "tiny.toml", "--out", str(out), "--no-progress", "--summary-json",
+               str(doc_path), env=_env(workdir, XLA_FLAGS=flags))
+  assert proc.returncode == 0, proc.stderr
+  assert json.loads(doc_path.read_text())["throughput"]["devices_per_process"] == 4
+  xr.testing.assert_identical(sweep.load_results(out), reference)
+
+
+def test_cli_refuses_another_spec_into_the_same_store(reference, workdir):
+  proc = _asmc(workdir, "tiny.toml", "--out", str(workdir / "reference.zarr"), "--quick")
+  assert proc.returncode == 2
+  assert "holds a different sweep" in proc.stderr and "phi.samples" in proc.stderr
+  assert len(proc.stderr.strip().splitlines()) == 1
+  bad = _asmc(workdir, "tiny.toml", "--out", str(workdir / "x.zarr"), "--size", "0")
+  assert bad.returncode == 2 and "size=0" in bad.stderr
+  xr.testing.assert_identical(sweep.load_results(workdir / "reference.zarr"), reference)
