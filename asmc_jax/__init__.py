@@ -19,8 +19,12 @@ from asmc_jax.faults import Fault
 from asmc_jax.faults import PAPER_CASES
 from asmc_jax.faults import healthy
 from asmc_jax.faults import pdt
+from asmc_jax.gains_io import load_gains
+from asmc_jax.gains_io import save_gains
 from asmc_jax.metrics import Metrics
 from asmc_jax.metrics import masked_mean
+from asmc_jax.mjcf import save_mjcf
+from asmc_jax.mjcf import to_mjcf
 from asmc_jax.robot import Robot
 from asmc_jax.robot import irb120
 from asmc_jax.robot import random_parameter_error
@@ -31,6 +35,11 @@ from asmc_jax.rollout import RolloutResult
 from asmc_jax.rollout import Series
 from asmc_jax.rollout import rollout
 from asmc_jax.rollout import simulate
+from asmc_jax.sweep import SweepSpec
+from asmc_jax.sweep import load_results
+from asmc_jax.sweep import load_spec as load_sweep_spec
+from asmc_jax.sweep import run_sweep
+from asmc_jax.sweep import summarize as summarize_sweep
 from asmc_jax.trajectory import Sinusoid
 from asmc_jax.trajectory import paper_reference
 
@@ -48,6 +57,7 @@ __all__ = (
     "RolloutResult",
     "Series",
     "Sinusoid",
+    "SweepSpec",
     "asmc_gains",
     "bias_forces",
     "coriolis_matrix",
@@ -58,6 +68,9 @@ __all__ = (
     "irb120",
     "kinetic_energy",
     "link_frames",
+    "load_gains",
+    "load_results",
+    "load_sweep_spec",
     "masked_mean",
     "mass_matrix",
     "paper_reference",
@@ -66,8 +79,13 @@ __all__ = (
     "random_parameter_error",
     "random_parameter_errors",
     "rollout",
+    "run_sweep",
+    "save_mjcf",
+    "save_gains",
     "scale_parameters",
     "simulate",
     "smc_gains",
+    "summarize_sweep",
+    "to_mjcf",
     "tool_position",
 )

@@ -12,21 +12,12 @@ local ``z`` axis and the DH frame ``i`` is ``B_i Tz(d_i) Tx(a_i) Rx(alpha_i)``.
   CRBA mass matrix; off the hot path, for analysis and tests.
 * ``forward_dynamics``: M^{-1}(tau - C q' - g), eq. (3), by CRBA, RNEA and an
   unrolled Cholesky solve.
-
-The recursions are straight-line code on scalars: a 3-vector is a tuple of
-three scalars and each joint rotation is applied as its two elementary turns,
-Rz(theta) and the parent's twist Rx(alpha), using the structural zeros of a DH
-chain (joint axes along z, link offsets (a, 0, d)). Under ``vmap`` every scalar
-becomes one batch-wide elementwise operation, which XLA fuses into a few large
-kernels, instead of many tiny 3 x 3 matrix products.
 """
-
-from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.linalg import solve_spd
+from asmc_jax.linalg import cholesky_solve
 from asmc_jax.robot import Robot
 
 
@@ -82,150 +73,9 @@ def body_inertias(robot: Robot) -> tuple[jax.Array, jax.Array, jax.Array]:
   return robot.mass, com, inertia
 
 
-# --- Scalar 3-vector algebra ------------------------------------------------
-
-
-def _add(u, v):
-  return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
-
-
-def _scale(s, v):
-  return (s * v[0], s * v[1], s * v[2])
-
-
-def _cross(u, v):
-  return (u[1] * v[2] - u[2] * v[1],
-          u[2] * v[0] - u[0] * v[2],
-          u[0] * v[1] - u[1] * v[0])
-
-
-def _mat_vec(m, v):
-  """m @ v for m: 3 x 3 nested tuples of scalars."""
-  return tuple(m[k][0] * v[0] + m[k][1] * v[1] + m[k][2] * v[2] for k in range(3))
-
-
-def _stack(scalars) -> jax.Array:
-  """(n,) array of n scalars, built by selects rather than a concatenation.
-
-  XLA's CPU code generator handles a concatenation of large fused expressions
-  badly (it re-emits the shared recursion for every entry, which made one
-  RNEA call hundreds of times slower); a chain of selects on an index keeps the
-  recursion in one fused loop.
-  """
-  return jnp.stack(scalars)
-  scalars = list(scalars)
-  index = jnp.arange(len(scalars))
-  out = jnp.broadcast_to(scalars[-1], index.shape)
-  for i in reversed(range(len(scalars) - 1)):
-    out = jnp.where(index == i, scalars[i], out)
-  return out
-
-
-def _unpack(x):
-  """Nested tuples of scalars from an array's leading axes, e.g. (3,) -> 3-tuple."""
-  if x.ndim == 0:
-    return x
-  return tuple(_unpack(x[k]) for k in range(x.shape[0]))
-
-
-class _Joint(NamedTuple):
-  """B_i in B_{i-1}: rotation Rx(alpha_{i-1}) Rz(theta_i), origin (a_{i-1}, 0, d_{i-1}).
-
-  The twist and offset fields are None for the first joint (no parent link).
-  """
-
-  cos: jax.Array
-  sin: jax.Array
-  cos_twist: Optional[jax.Array]
-  sin_twist: Optional[jax.Array]
-  a: Optional[jax.Array]
-  d: Optional[jax.Array]
-
-
-def _joints(robot: Robot, q: jax.Array) -> list[_Joint]:
-  """The n joint placements of ``joint_transforms`` as scalars."""
-  theta = q + robot.theta_offset
-  cos, sin = jnp.cos(theta), jnp.sin(theta)
-  cos_twist, sin_twist = jnp.cos(robot.dh_alpha), jnp.sin(robot.dh_alpha)
-  joints = [_Joint(cos[0], sin[0], None, None, None, None)]
-  for i in range(1, q.shape[-1]):
-    joints.append(_Joint(cos[i], sin[i], cos_twist[i - 1], sin_twist[i - 1],
-                         robot.dh_a[i - 1], robot.dh_d[i - 1]))
-  return joints
-
-
-def _to_child(j: _Joint, v):
-  """R^T v: a parent-frame vector in the child frame."""
-  x, y, z = v
-  if j.cos_twist is not None:
-    y, z = j.cos_twist * y + j.sin_twist * z, j.cos_twist * z - j.sin_twist * y
-  return (j.cos * x + j.sin * y, j.cos * y - j.sin * x, z)
-
-
-def _to_parent(j: _Joint, v):
-  """R v: a child-frame vector in the parent frame."""
-  x, y, z = v
-  x, y = j.cos * x - j.sin * y, j.sin * x + j.cos * y
-  if j.cos_twist is not None:
-    y, z = j.cos_twist * y - j.sin_twist * z, j.sin_twist * y + j.cos_twist * z
-  return (x, y, z)
-
-
-def _cross_offset(v, j: _Joint):
-  """v x p for the joint's origin p = (a, 0, d)."""
-  return (v[1] * j.d, v[2] * j.a - v[0] * j.d, -v[1] * j.a)
-
-
-def _offset_cross(j: _Joint, v):
-  """p x v for the joint's origin p = (a, 0, d)."""
-  return (-j.d * v[1], j.d * v[0] - j.a * v[2], j.a * v[1])
-
-
-# --- Recursive Newton-Euler ---------------------------------------------------
-
-
-def _rnea(robot: Robot, joints: list[_Joint], qd, qdd) -> list[jax.Array]:
-  """Joint torques of eq. (1) as n scalars; ``qdd`` None means q'' = 0."""
-  with jax.named_scope("rnea"):
-    mass, com, inertia = body_inertias(robot)
-    n = len(joints)
-    zero = jnp.zeros_like(joints[0].cos)
-    accel = (zero, zero, robot.gravity + zero)
-    omega = (zero, zero, qd[0])
-    omega_dot = (zero, zero, zero if qdd is None else qdd[0])
-    forces, moments = [], []
-    for i in range(n):
-      j = joints[i]
-      if i:
-        accel = _to_child(j, _add(_add(accel, _cross_offset(omega_dot, j)),
-                                  _cross(omega, _cross_offset(omega, j))))
-        omega_in = _to_child(j, omega)
-        omega = (omega_in[0], omega_in[1], omega_in[2] + qd[i])
-        rotated = _to_child(j, omega_dot)
-        omega_dot = (rotated[0] + omega_in[1] * qd[i],
-                     rotated[1] - omega_in[0] * qd[i],
-                     rotated[2] if qdd is None else rotated[2] + qdd[i])
-      c = _unpack(com[i])
-      inertia_i = _unpack(inertia[i])
-      accel_com = _add(_add(accel, _cross(omega_dot, c)),
-                       _cross(omega, _cross(omega, c)))
-      force = _scale(mass[i], accel_com)
-      moment = _add(_add(_mat_vec(inertia_i, omega_dot),
-                         _cross(omega, _mat_vec(inertia_i, omega))),
-                    _cross(c, force))
-      forces.append(force)
-      moments.append(moment)
-    tau = [None] * n
-    force, moment = forces[-1], moments[-1]
-    tau[-1] = moment[2]
-    for i in reversed(range(n - 1)):
-      j = joints[i + 1]
-      child_force = _to_parent(j, force)
-      moment = _add(_add(moments[i], _to_parent(j, moment)),
-                    _offset_cross(j, child_force))
-      force = _add(forces[i], child_force)
-      tau[i] = moment[2]
-    return tau
+def _cross_z(v: jax.Array, s: jax.Array) -> jax.Array:
+  """v x (0, 0, s)."""
+  return jnp.stack([v[1] * s, -v[0] * s, jnp.zeros_like(s)])
 
 
 def inverse_dynamics(robot: Robot, q: jax.Array, qd: jax.Array,
@@ -239,90 +89,44 @@ def inverse_dynamics(robot: Robot, q: jax.Array, qd: jax.Array,
   Returns:
     tau: (n,) M(q) qdd + C(q, qd) qd + g(q) [N m].
   """
-  return _stack(_rnea(robot, _joints(robot, q), qd, qdd))
-
-
-# --- Composite rigid body algorithm -------------------------------------------
-# A symmetric 3 x 3 matrix is the 6-tuple (xx, yy, zz, xy, xz, yz).
-
-
-def _sym_add(a, b):
-  return tuple(x + y for x, y in zip(a, b))
-
-
-def _sym_skew_sq(p):
-  """[p]^T [p] = |p|^2 I - p p^T."""
-  x, y, z = p
-  sq = x * x + y * y + z * z
-  return (sq - x * x, sq - y * y, sq - z * z, -x * y, -x * z, -y * z)
-
-
-def _sym_turn(c, s, a_, b_, aa, bb, ab):
-  """Entries of R S R^T in the plane of a 2-D rotation (c, s).
-
-  ``aa, bb, ab`` are the in-plane entries; ``a_, b_`` the two off-plane
-  couplings. Returns (aa', bb', ab', a_', b_').
-  """
-  cc, ss, cs = c * c, s * s, c * s
-  return (cc * aa - 2.0 * cs * ab + ss * bb,
-          ss * aa + 2.0 * cs * ab + cc * bb,
-          cs * (aa - bb) + (cc - ss) * ab,
-          c * a_ - s * b_,
-          s * a_ + c * b_)
-
-
-def _sym_to_parent(j: _Joint, m):
-  """R S R^T for the joint rotation R = Rx(alpha) Rz(theta)."""
-  xx, yy, zz, xy, xz, yz = m
-  xx, yy, xy, xz, yz = _sym_turn(j.cos, j.sin, xz, yz, xx, yy, xy)
-  if j.cos_twist is not None:
-    yy, zz, yz, xy, xz = _sym_turn(j.cos_twist, j.sin_twist, xy, xz, yy, zz, yz)
-  return (xx, yy, zz, xy, xz, yz)
-
-
-def _crba(robot: Robot, joints: list[_Joint]) -> list[list[jax.Array]]:
-  """M(q) of eq. (20) as an n x n nested list of scalars (symmetric)."""
-  with jax.named_scope("crba"):
+  with jax.named_scope("rnea"):
+    rotation, position = joint_transforms(robot, q)
     mass, com, inertia = body_inertias(robot)
-    n = len(joints)
-    # Composite inertia of bodies i..n in B_i: mass, first moment, inertia about origin.
-    comp_m, comp_h, comp_i = [None] * n, [None] * n, [None] * n
-    first = [_scale(mass[i], _unpack(com[i])) for i in range(n)]
-    about_origin = []
+    n = q.shape[-1]
+    zero = jnp.zeros(3, q.dtype)
+    omega, omega_dot = zero, zero
+    accel = jnp.zeros(3, q.dtype).at[2].set(robot.gravity)
+    forces, moments = [], []
     for i in range(n):
-      full = _unpack(inertia[i])
-      central = (full[0][0], full[1][1], full[2][2], full[0][1], full[0][2], full[1][2])
-      about_origin.append(_sym_add(central, tuple(
-          mass[i] * x for x in _sym_skew_sq(_unpack(com[i])))))
-    comp_m[-1], comp_h[-1], comp_i[-1] = mass[-1], first[-1], about_origin[-1]
+      rt = rotation[i].T
+      p = position[i]
+      accel = rt @ (accel + jnp.cross(omega_dot, p)
+                    + jnp.cross(omega, jnp.cross(omega, p)))
+      omega_in = rt @ omega
+      omega = omega_in.at[2].add(qd[i])
+      omega_dot = (rt @ omega_dot).at[2].add(qdd[i]) + _cross_z(omega_in, qd[i])
+      c = com[i]
+      accel_com = accel + jnp.cross(omega_dot, c) + jnp.cross(omega, jnp.cross(omega, c))
+      force = mass[i] * accel_com
+      moment = (inertia[i] @ omega_dot + jnp.cross(omega, inertia[i] @ omega)
+                + jnp.cross(c, force))
+      forces.append(force)
+      moments.append(moment)
+    tau = [None] * n
+    force, moment = forces[-1], moments[-1]
+    tau[-1] = moment[2]
     for i in reversed(range(n - 1)):
-      j = joints[i + 1]
-      m_c = comp_m[i + 1]
-      h = _to_parent(j, comp_h[i + 1])
-      dot = j.a * h[0] + j.d * h[2]
-      # m_c [p]^T[p] + (2 p.h I - h p^T - p h^T) for p = (a, 0, d).
-      shift = (m_c * (j.d * j.d) + 2.0 * j.d * h[2],
-               m_c * (j.a * j.a + j.d * j.d) + 2.0 * dot,
-               m_c * (j.a * j.a) + 2.0 * j.a * h[0],
-               -j.a * h[1],
-               -m_c * (j.a * j.d) - (h[0] * j.d + j.a * h[2]),
-               -h[1] * j.d)
-      comp_m[i] = mass[i] + m_c
-      comp_h[i] = _add(_add(first[i], h), (m_c * j.a, jnp.zeros_like(m_c), m_c * j.d))
-      comp_i[i] = _sym_add(_sym_add(about_origin[i], _sym_to_parent(j, comp_i[i + 1])),
-                           shift)
-    entries = [[None] * n for _ in range(n)]
-    for i in range(n):
-      _, _, zz, _, xz, yz = comp_i[i]
-      moment = (xz, yz, zz)
-      force = (-comp_h[i][1], comp_h[i][0], jnp.zeros_like(zz))
-      entries[i][i] = zz
-      for k in reversed(range(i)):
-        j = joints[k + 1]
-        force = _to_parent(j, force)
-        moment = _add(_to_parent(j, moment), _offset_cross(j, force))
-        entries[i][k] = entries[k][i] = moment[2]
-    return entries
+      child_force = rotation[i + 1] @ force
+      moment = (moments[i] + rotation[i + 1] @ moment
+                + jnp.cross(position[i + 1], child_force))
+      force = forces[i] + child_force
+      tau[i] = moment[2]
+    return jnp.stack(tau)
+
+
+def _skew_sq(p: jax.Array) -> jax.Array:
+  """[p]^T [p] = |p|^2 I - p p^T for p: (3,)."""
+  return jnp.dot(p, p) * jnp.eye(3, dtype=p.dtype) - jnp.outer(p, p)
 
 
 def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
@@ -335,18 +139,46 @@ def mass_matrix(robot: Robot, q: jax.Array) -> jax.Array:
   Returns:
     M: (n, n) symmetric positive definite [kg m^2].
   """
-  entries = _crba(robot, _joints(robot, q))
-  return jnp.reshape(_stack([x for row in entries for x in row]), (len(entries),) * 2)
+  with jax.named_scope("crba"):
+    rotation, position = joint_transforms(robot, q)
+    mass, com, inertia = body_inertias(robot)
+    n = q.shape[-1]
+    # Composite inertia of bodies i..n in B_i: mass, first moment, inertia about origin.
+    first = mass[:, None] * com
+    about_origin = inertia + mass[:, None, None] * jax.vmap(_skew_sq)(com)
+    comp_m = [None] * n
+    comp_h = [None] * n
+    comp_i = [None] * n
+    comp_m[-1], comp_h[-1], comp_i[-1] = mass[-1], first[-1], about_origin[-1]
+    for i in reversed(range(n - 1)):
+      r, p = rotation[i + 1], position[i + 1]
+      m_c = comp_m[i + 1]
+      h_r = r @ comp_h[i + 1]
+      cross_term = 2.0 * jnp.dot(p, h_r) * jnp.eye(3, dtype=q.dtype) - jnp.outer(h_r, p) - jnp.outer(p, h_r)
+      comp_m[i] = mass[i] + m_c
+      comp_h[i] = first[i] + h_r + m_c * p
+      comp_i[i] = about_origin[i] + r @ comp_i[i + 1] @ r.T + m_c * _skew_sq(p) + cross_term
+    entries = [[None] * n for _ in range(n)]
+    for i in range(n):
+      moment = comp_i[i][:, 2]
+      force = jnp.stack([-comp_h[i][1], comp_h[i][0], jnp.zeros_like(comp_h[i][0])])
+      entries[i][i] = moment[2]
+      for j in reversed(range(i)):
+        force = rotation[j + 1] @ force
+        moment = rotation[j + 1] @ moment + jnp.cross(position[j + 1], force)
+        entries[i][j] = entries[j][i] = moment[2]
+    return jnp.stack([jnp.stack(row) for row in entries])
 
 
 def bias_forces(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
   """C(q, qd) qd + g(q), eqs. (21)-(22): (n,) [N m]."""
-  return _stack(_rnea(robot, _joints(robot, q), qd, None))
+  return inverse_dynamics(robot, q, qd, jnp.zeros_like(qd))
 
 
 def gravity_vector(robot: Robot, q: jax.Array) -> jax.Array:
   """g(q) = (dP/dq)^T, eq. (22): (n,) [N m]."""
-  return bias_forces(robot, q, jnp.zeros_like(q))
+  zero = jnp.zeros_like(q)
+  return inverse_dynamics(robot, q, zero, zero)
 
 
 def coriolis_matrix(robot: Robot, q: jax.Array, qd: jax.Array) -> jax.Array:
@@ -380,10 +212,7 @@ def forward_dynamics(robot: Robot, q: jax.Array, qd: jax.Array,
     qdd: (n,) M^{-1} (tau - C qd - g).
   """
   with jax.named_scope("forward_dynamics"):
-    joints = _joints(robot, q)
-    bias = _rnea(robot, joints, qd, None)
-    rhs = [tau[i] - bias[i] for i in range(len(joints))]
-    return _stack(solve_spd(_crba(robot, joints), rhs))
+    return cholesky_solve(mass_matrix(robot, q), tau - bias_forces(robot, q, qd))
 
 
 def link_frames(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:

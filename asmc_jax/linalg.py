@@ -4,41 +4,8 @@ Written as straight-line elementwise code so that, under ``vmap``, XLA fuses a
 whole solve into a few kernels instead of calling a batched LAPACK routine.
 """
 
-from typing import Sequence
-
 import jax
 import jax.numpy as jnp
-
-
-def solve_spd(a: Sequence[Sequence[jax.Array]],
-              b: Sequence[jax.Array]) -> list[jax.Array]:
-  """Solves ``a x = b`` by Cholesky for a symmetric positive definite ``a`` of scalars.
-
-  Args:
-    a: n x n nested sequence of scalars; only entries ``a[i][j]`` with
-      ``j <= i`` (the lower triangle) are read.
-    b: n scalars, the right-hand side.
-
-  Returns:
-    x: n scalars, the solution.
-  """
-  n = len(b)
-  lower = [[None] * n for _ in range(n)]
-  inv_diag = [None] * n
-  for j in range(n):
-    d = a[j][j] - sum(lower[j][k] * lower[j][k] for k in range(j))
-    inv_diag[j] = jax.lax.rsqrt(d)
-    lower[j][j] = d * inv_diag[j]
-    for i in range(j + 1, n):
-      s = a[i][j] - sum(lower[i][k] * lower[j][k] for k in range(j))
-      lower[i][j] = s * inv_diag[j]
-  y = [None] * n
-  for i in range(n):
-    y[i] = (b[i] - sum(lower[i][k] * y[k] for k in range(i))) * inv_diag[i]
-  x = [None] * n
-  for i in reversed(range(n)):
-    x[i] = (y[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
-  return x
 
 
 def cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -53,5 +20,19 @@ def cholesky_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     x: (n,) the solution.
   """
   n = a.shape[-1]
-  return jnp.stack(solve_spd([[a[i, j] for j in range(n)] for i in range(n)],
-                             [b[i] for i in range(n)]))
+  lower = [[None] * n for _ in range(n)]
+  inv_diag = [None] * n
+  for j in range(n):
+    d = a[j, j] - sum(lower[j][k] * lower[j][k] for k in range(j))
+    inv_diag[j] = jax.lax.rsqrt(d)
+    lower[j][j] = d * inv_diag[j]
+    for i in range(j + 1, n):
+      s = a[i, j] - sum(lower[i][k] * lower[j][k] for k in range(j))
+      lower[i][j] = s * inv_diag[j]
+  y = [None] * n
+  for i in range(n):
+    y[i] = (b[i] - sum(lower[i][k] * y[k] for k in range(i))) * inv_diag[i]
+  x = [None] * n
+  for i in reversed(range(n)):
+    x[i] = (y[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+  return jnp.stack(x)

@@ -24,6 +24,11 @@ that shares no code with ``asmc_jax.dynamics``:
   g(q) and tau = M q'' + C q' + g from MJX, for a controller model computed by
   MuJoCo and for tests.
 
+Precision: the model's floats take the ``Robot``'s dtype and every result is
+returned in the dtype of ``q``. (With 64-bit JAX enabled, a few constants that
+MJX creates internally are float64, so a float32 model is partly evaluated in
+float64 there.)
+
 Integration: the rollout integrates the MJX plant with its own integrator
 (``asmc_jax.integrators``, RK4 by default) around ``forward_dynamics``, exactly
 as it integrates the pure-JAX plant, so the two plants differ only in how
@@ -32,14 +37,18 @@ for comparison; it uses the same Butcher tableau and a zero-order hold on the
 torque, so it agrees with ours to rounding.
 """
 
+import contextlib
 import functools
+import io
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
-import mujoco
-from mujoco import mjx
 import numpy as np
+
+# Without the optional warp-lang, importing MJX prints two notices to stdout.
+with contextlib.redirect_stdout(io.StringIO()):
+  from mujoco import mjx  # pylint: disable=g-import-not-at-top
 
 from asmc_jax import mjcf
 from asmc_jax.robot import Robot
@@ -82,7 +91,7 @@ def _template_data(num_joints: int, dtype_name: str) -> mjx.Data:
     return _cast_floats(data, jnp.dtype(dtype_name))
 
 
-def _parameter_fields(robot: Robot) -> dict:
+def _parameter_fields(robot: Robot) -> tuple[dict, jax.Array]:
   """The values of ``PARAMETER_FIELDS`` and the gravity vector for ``robot``.
 
   Row 0 of every body field is MuJoCo's world body.
@@ -160,6 +169,7 @@ def put_robots(robots: Robot) -> tuple[mjx.Model, mjx.Model]:
 
 
 def _data(model: mjx.Model, q: jax.Array, **fields) -> mjx.Data:
+  """Zero ``mjx.Data`` of a ``put_robot`` model with qpos = q and ``fields`` set."""
   data = _template_data(model.nq, jnp.dtype(q.dtype).name)
   return data.replace(qpos=q, **fields)
 
@@ -178,7 +188,7 @@ def forward_dynamics(model: mjx.Model, q: jax.Array, qd: jax.Array,
   """
   with jax.named_scope("mjx_forward_dynamics"):
     data = mjx.forward(model, _data(model, q, qvel=qd, qfrc_applied=tau))
-    return data.qacc
+    return data.qacc.astype(q.dtype)
 
 
 def mass_matrix(model: mjx.Model, q: jax.Array) -> jax.Array:
@@ -186,7 +196,7 @@ def mass_matrix(model: mjx.Model, q: jax.Array) -> jax.Array:
   with jax.named_scope("mjx_mass_matrix"):
     data = _data(model, q)
     data = mjx.crb(model, mjx.com_pos(model, mjx.kinematics(model, data)))
-    return mjx.full_m(model, data)
+    return mjx.full_m(model, data).astype(q.dtype)
 
 
 def bias_forces(model: mjx.Model, q: jax.Array, qd: jax.Array) -> jax.Array:
@@ -194,14 +204,15 @@ def bias_forces(model: mjx.Model, q: jax.Array, qd: jax.Array) -> jax.Array:
   with jax.named_scope("mjx_bias_forces"):
     data = _data(model, q, qvel=qd)
     data = mjx.com_pos(model, mjx.kinematics(model, data))
-    return mjx.rne(model, mjx.com_vel(model, data)).qfrc_bias
+    return mjx.rne(model, mjx.com_vel(model, data)).qfrc_bias.astype(q.dtype)
 
 
 def inverse_dynamics(model: mjx.Model, q: jax.Array, qd: jax.Array,
                      qdd: jax.Array) -> jax.Array:
   """tau = M(q) qdd + C(q, qd) qd + g(q), eq. (1), by ``mjx.inverse``: (n,)."""
   with jax.named_scope("mjx_inverse_dynamics"):
-    return mjx.inverse(model, _data(model, q, qvel=qd, qacc=qdd)).qfrc_inverse
+    data = mjx.inverse(model, _data(model, q, qvel=qd, qacc=qdd))
+    return data.qfrc_inverse.astype(q.dtype)
 
 
 def mjx_rk4_step(model: mjx.Model, q: jax.Array, qd: jax.Array, tau: jax.Array,
@@ -215,4 +226,4 @@ def mjx_rk4_step(model: mjx.Model, q: jax.Array, qd: jax.Array, tau: jax.Array,
       timestep=jnp.asarray(dt, model.opt.timestep.dtype),
       integrator=mjx.IntegratorType.RK4))
   data = mjx.step(model, _data(model, q, qvel=qd, qfrc_applied=tau))
-  return data.qpos, data.qvel
+  return data.qpos.astype(q.dtype), data.qvel.astype(q.dtype)

@@ -406,6 +406,8 @@ def psi_hat_growth_figure(final_psi_hat, t, psi_hat_series, title: str) -> Figur
   for j, body in enumerate(parts["bodies"]):
     body.set_facecolor(f"C{j}")
     body.set_alpha(0.5)
+  for key in ("cmins", "cmaxes", "cbars", "cmedians"):
+    parts[key].set_color("0.3")
   left.set_xticks(np.arange(n), [str(j + 1) for j in range(n)])
   left.set_xlabel("joint")
   left.set_ylabel(r"final $\hat\psi$ [rad/s$^2$]")

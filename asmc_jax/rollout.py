@@ -246,11 +246,15 @@ def _batch_size(trees) -> int:
   return sizes.pop() if sizes else 0
 
 
-def _broadcast(tree, unbatched_ndim, batch: int):
+def _broadcast(tree, unbatched_ndim, batch: int, dtype):
   leaves, treedef = jax.tree.flatten(tree)
   out = []
   for leaf, base in zip(leaves, unbatched_ndim):
     leaf = jnp.asarray(leaf)
+    if leaf.weak_type:
+      # Python-scalar leaves (e.g. from smc_gains()) would compile a signature
+      # of their own, apart from the same call with arrays; give them dtype.
+      leaf = jnp.asarray(leaf, dtype)
     if leaf.ndim == base:
       leaf = jnp.broadcast_to(leaf, (batch,) + leaf.shape)
     out.append(leaf)
@@ -304,7 +308,7 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
           ("q0", q0, [1]), ("qd0", qd0, [1])]
   batch = max(_batch_size(args), 1)
   plant, model, gains, fault, reference, q0, qd0 = (
-      _broadcast(tree, ndims, batch) for _, tree, ndims in args)
+      _broadcast(tree, ndims, batch, dtype) for _, tree, ndims in args)
   if config.plant != "jax":
     from asmc_jax.plants import plant_params  # pylint: disable=import-outside-toplevel
     plant = jax.vmap(lambda r: plant_params(config.plant, r))(plant)

@@ -68,7 +68,11 @@ class SweepRun:
   def throughput(self) -> dict:
     """Rollouts/s and robot-steps/s of this run (all processes together)."""
     rollouts = sum(s.rollouts for s in self.stats)
-    run_s = max(s.run_s for s in self.stats)
+    ran = [s for s in self.stats if s.chunks]
+    if len(ran) > 1:  # from the first process's start to the last one's finish
+      run_s = max(s.finished for s in ran) - min(s.started for s in ran)
+    else:
+      run_s = ran[0].run_s if ran else 0.0
     num_steps = self.stats[0].num_steps
     return {
         "rollouts_run": rollouts,
@@ -106,8 +110,7 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
   else:
     store = sweep_store.ZarrStore.open_or_create(out, plan, spec.batch_size)
   stats = sweep_run.run_chunks(plan, store, progress=progress)
-  all_stats = sweep_run.gather_stats(stats)
-  sweep_run.barrier("asmc_sweep_done")
+  all_stats = sweep_run.gather_stats(stats)  # also waits for every process's commits
   if out is not None and jax.process_index() == 0:
     store.remove_partial_files()
   return SweepRun(dataset=store.dataset(), stats=all_stats,

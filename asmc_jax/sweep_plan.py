@@ -13,6 +13,7 @@ so any chunk of rollouts gets exactly the inputs it would get in one batch.
 """
 
 import dataclasses
+import functools
 import itertools
 from typing import Any, NamedTuple
 
@@ -23,13 +24,14 @@ import numpy as np
 from asmc_jax.controllers import Gains
 from asmc_jax.faults import Fault
 from asmc_jax.robot import Robot, irb120, random_parameter_error, scale_parameters
-from asmc_jax.rollout import RolloutConfig
+from asmc_jax.plants import plant_params
+from asmc_jax.rollout import RolloutConfig, RolloutResult, rollout
 from asmc_jax.sweep_spec import NUM_JOINTS, PHI_STREAM, PLANT_STREAM, SweepSpec
 from asmc_jax.trajectory import paper_reference
 
 # Trailing dims of the plant parameters stored as coordinates.
 _FIELD_DIMS = {"mass": ("joint",), "com": ("joint", "xyz"),
-               "inertia": ("joint", "xyz", "xyz_"), "dh_d": ("joint",),
+               "inertia": ("joint", "row", "col"), "dh_d": ("joint",),
                "dh_a": ("joint",)}
 
 
@@ -83,6 +85,17 @@ class Plan:
   @property
   def dtype(self):
     return self.model.mass.dtype
+
+  @functools.cached_property
+  def result_shapes(self) -> RolloutResult:
+    """Shapes and dtypes of one rollout's result (``jax.ShapeDtypeStruct`` leaves)."""
+    plant, gains, fault = jax.tree.map(lambda x: x[0], self.inputs(np.zeros(1, np.int64)))
+
+    def one(robot, gains, fault):
+      return rollout(plant_params(self.config.plant, robot), self.model, gains, fault,
+                     self.reference, self.config)
+
+    return jax.eval_shape(one, plant, gains, fault)
 
   def inputs(self, rollouts: np.ndarray) -> tuple[Robot, Gains, Fault]:
     """(plant, gains, fault) of the given flat rollout indices, each leaf (B, ...)."""

@@ -7,13 +7,19 @@
   chunk has the same padded shape, so the sweep compiles once.
 * Under ``jax.distributed`` with P processes, chunk i belongs to process
   i % P; each process runs and commits its own chunks into the shared store.
-  Nothing is exchanged between processes but a barrier at the end, so the
+  Processes exchange nothing but their run statistics at the end, so the
   result does not depend on P.
 * While chunk i runs on the devices, chunk i - 1 is copied back and committed.
+
+A rollout's numbers depend only on its inputs and on the shape of the batch
+each device runs: XLA may vectorise another per-device shape differently and
+round the last bit differently. Runs with the same per-device batch (e.g.
+``asmc sweep --batch-per-device``) are bitwise identical.
 """
 
 import dataclasses
 import functools
+import json
 import os
 import sys
 import time
@@ -44,6 +50,8 @@ class RunStats:
     num_steps: control samples per rollout.
     devices: local devices used.
     processes: number of processes.
+    started, finished: wall-clock times (``time.time()``) of the first
+      dispatch after compilation and of the last commit; 0 if nothing ran.
   """
 
   rollouts: int = 0
@@ -54,6 +62,8 @@ class RunStats:
   num_steps: int = 0
   devices: int = 1
   processes: int = 1
+  started: float = 0.0
+  finished: float = 0.0
 
 
 def initialize_distributed(coordinator: Optional[str] = None,
@@ -149,64 +159,71 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   layout = sweep_store.result_layout(plan)
   fn = batched_rollout(plan.config, mesh)
 
-  def dispatch(index):
-    start, stop, (plant, gains, fault) = chunk_inputs(plan, index, batch_size, padded)
-    args = jax.device_put((plant, gains, fault), batch)
-    return index, stop - start, args
+  def launch(index):
+    start, stop, inputs = chunk_inputs(plan, index, batch_size, padded)
+    plant, gains, fault = jax.device_put(inputs, batch)
+    return index, stop - start, fn(plant, model, gains, fault, reference)
 
-  total = sum(np.diff(sweep_store.chunk_range(i, plan.num_rollouts, batch_size))[0]
-              for i in chunks)
-  bar = tqdm(total=int(total), unit=" rollouts", desc=plan.spec.name, file=sys.stderr,
+  # The first call compiles (or finds the executable in a cache) and returns
+  # once its chunk is dispatched; later calls return at once.
+  t0 = time.perf_counter()
+  pending = launch(chunks[0])
+  t_run = time.perf_counter()
+  stats.compile_s = t_run - t0
+  stats.started = time.time()
+
+  total = sum(b - a for a, b in (sweep_store.chunk_range(i, plan.num_rollouts, batch_size)
+                                 for i in chunks))
+  bar = tqdm(total=total, unit=" rollouts", desc=plan.spec.name, file=sys.stderr,
              disable=not progress, dynamic_ncols=True, smoothing=0.3)
 
-  def commit(pending):
-    index, count, result = pending
-    host = jax.device_get(result)
-    values = sweep_store.chunk_values(host, layout)
+  def commit(done):
+    index, count, result = done
+    values = sweep_store.chunk_values(jax.device_get(result), layout)
     store.write_chunk(index, {k: v[:count] for k, v in values.items()})
     stats.rollouts += count
     stats.chunks += 1
     bar.update(count)
-    elapsed = time.perf_counter() - t_run
-    bar.set_postfix_str(f"{stats.rollouts * plan.num_steps / elapsed:.3g} robot-steps/s")
+    steps_per_s = stats.rollouts * plan.num_steps / (time.perf_counter() - t_run)
+    bar.set_postfix_str(f"{steps_per_s:.3g} robot-steps/s")
 
-  pending = None
   try:
-    for position, index in enumerate(chunks):
-      _, count, (plant, gains, fault) = dispatch(index)
-      if position == 0:
-        # The first call compiles (or finds the executable in a cache) and
-        # returns once the chunk is dispatched.
-        t0 = time.perf_counter()
-      running = (index, count, fn(plant, model, gains, fault, reference))
-      if position == 0:
-        t_run = time.perf_counter()
-        stats.compile_s = t_run - t0
-      if pending is not None:
-        commit(pending)
+    for index in chunks[1:]:
+      running = launch(index)  # runs on the devices while the previous chunk is committed
+      commit(pending)
       pending = running
     commit(pending)
   finally:
     bar.close()
   stats.run_s = time.perf_counter() - t_run
+  stats.finished = time.time()
   return stats
 
 
+# How long a process waits for the others at the end of a sweep: at most the
+# longest process's remaining work, so generous.
+GATHER_TIMEOUT_S = 24 * 3600
+_gather_calls = [0]
+
+
+def _coordination_client():
+  """jax.distributed's coordination-service client (as JAX's array serialisation uses it)."""
+  from jax._src import distributed  # pylint: disable=import-outside-toplevel
+  return distributed.global_state.client
+
+
 def gather_stats(stats: RunStats) -> list[RunStats]:
-  """Every process's ``RunStats`` (a collective: all processes must call it)."""
+  """Every process's ``RunStats``; returns once every process has finished.
+
+  All processes must call it, in the same order. It goes through the
+  coordination service's key-value store rather than a device collective,
+  whose set-up times out when processes arrive far apart (CPU Gloo: 30 s).
+  """
   if jax.process_count() == 1:
     return [stats]
-  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
-  row = np.array([stats.rollouts, stats.chunks, stats.skipped_chunks, stats.compile_s,
-                  stats.run_s, stats.devices], np.float64)
-  rows = np.asarray(multihost_utils.process_allgather(row))
-  return [RunStats(rollouts=int(r[0]), chunks=int(r[1]), skipped_chunks=int(r[2]),
-                   compile_s=float(r[3]), run_s=float(r[4]), num_steps=stats.num_steps,
-                   devices=int(r[5]), processes=stats.processes) for r in rows]
-
-
-def barrier(name: str) -> None:
-  """Waits for every process (no-op with one)."""
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
-    multihost_utils.sync_global_devices(name)
+  client = _coordination_client()
+  _gather_calls[0] += 1
+  prefix = f"asmc_jax/sweep/{_gather_calls[0]}/stats"
+  client.key_value_set(f"{prefix}/{jax.process_index()}", json.dumps(dataclasses.asdict(stats)))
+  return [RunStats(**json.loads(client.blocking_key_value_get(
+      f"{prefix}/{i}", GATHER_TIMEOUT_S * 1000))) for i in range(jax.process_count())]

@@ -21,11 +21,14 @@ inclusive ``linspace``)::
   velocity_limit = 10000.0        # [1e4] rad/s, divergence bound
 
   [controllers]                   # dim "controller"
-  names = ["smc", "asmc"]         # [both]; labels, "smc"/"asmc" or with a kind
-  gains_file = "gains.json"       # optional, relative to the spec's folder
-  [controllers.asmc]              # optional overrides: scalars or 6 numbers
-  delta = 300.0                   # asmc: alpha, boundary, psi0, delta
-  [controllers.smc_hard]          # smc: alpha, boundary, k (= psi0)
+  names = ["smc", "asmc", "smc_hard"]  # [["smc", "asmc"]]; a label other than
+                                  # "smc"/"asmc" needs a table with its kind
+  gains_file = "gains.json"       # optional (asmc_jax.gains_io format), relative
+                                  # to the spec's folder; its "smc"/"asmc" entries
+                                  # replace the paper's gains of those labels
+  [controllers.asmc]              # optional overrides, scalars or 6 numbers:
+  delta = 300.0                   #   asmc: alpha, boundary, psi0, delta
+  [controllers.smc_hard]          #   smc: alpha, boundary, k (= psi0)
   kind = "smc"
   k = 60.0
 
@@ -60,10 +63,12 @@ inclusive ``linspace``)::
 
   [quick]                         # tables merged over the above by --quick
 
+Gains are the paper's (Sec. 4), then the gains file's, then the inline keys.
+
 The normalised spec (every default filled in, ``[quick]`` and ``--size``
 applied, gains resolved to numbers) is what identifies a sweep: its hash
-(``SweepSpec.hash``, without ``[run]``) guards an output store, and its TOML
-text (``SweepSpec.toml()``) reproduces the sweep exactly.
+(``SweepSpec.hash``, without ``[run]`` and ``description``) guards an output
+store, and its TOML text (``SweepSpec.toml()``) reproduces the sweep exactly.
 
 Random draws depend only on (seed, index), so a sweep of N samples is the
 first N samples of any larger one with the same seed.
@@ -83,7 +88,10 @@ from typing import Any, Optional
 
 import numpy as np
 
+from asmc_jax import controllers
 from asmc_jax.faults import PAPER_CASES
+from asmc_jax.integrators import INTEGRATORS
+from asmc_jax.plants import BACKENDS
 from asmc_jax.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
 
 FORMAT = "asmc-jax-sweep/1"
@@ -116,6 +124,8 @@ OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
 RUN_DEFAULTS = {"batch_size": 1024}
 SUMMARY_DEFAULTS = {"tolerance": 0.005}
 
+# Keys of a normalised spec that do not change what a sweep computes.
+IDENTITY_EXCLUDED = ("run", "description")
 # Streams of jax.random, folded into each seed so that equal seeds of
 # different axes draw independent numbers.
 PHI_STREAM = 1
@@ -227,11 +237,11 @@ def _simulation(table: dict) -> dict:
       "dt": _positive("simulation.dt", s["dt"]),
       "transient": _number("simulation.transient", s["transient"], 0.0),
       "dtype": _choice("simulation.dtype", s["dtype"], DTYPES),
-      "switching": _choice("simulation.switching", s["switching"], ("sat", "sign", "tanh")),
-      "integrator": _choice("simulation.integrator", s["integrator"],
-                            ("rk4", "semi_implicit_euler")),
+      "switching": _choice("simulation.switching", s["switching"],
+                           tuple(controllers.SWITCHING)),
+      "integrator": _choice("simulation.integrator", s["integrator"], tuple(INTEGRATORS)),
       "plant_substeps": _integer("simulation.plant_substeps", s["plant_substeps"], 1),
-      "plant": _choice("simulation.plant", s["plant"], ("jax", "mjx")),
+      "plant": _choice("simulation.plant", s["plant"], BACKENDS),
       "position_limit": _positive("simulation.position_limit", s["position_limit"]),
       "velocity_limit": _positive("simulation.velocity_limit", s["velocity_limit"]),
   }
@@ -246,27 +256,29 @@ def _simulation(table: dict) -> dict:
 
 def paper_gains(kind: str) -> dict[str, list[float]]:
   """The paper's gains (Sec. 4) as lists: alpha = 15, a = 0.2, k = 30 (SMC), delta = 300 (ASMC)."""
+  c = controllers
   if kind == "smc":
-    values = {"alpha": 15.0, "boundary": 0.2, "psi0": 30.0, "delta": 0.0}
+    values = {"alpha": c.PAPER_ALPHA, "boundary": c.PAPER_BOUNDARY, "psi0": c.PAPER_K,
+              "delta": 0.0}
   else:
-    values = {"alpha": 15.0, "boundary": 0.2, "psi0": 0.0, "delta": 300.0}
+    values = {"alpha": c.PAPER_ALPHA, "boundary": c.PAPER_BOUNDARY, "psi0": 0.0,
+              "delta": c.PAPER_DELTA}
   return {k: [v] * NUM_JOINTS for k, v in values.items()}
 
 
-def _gains_from_file(path: str, label: str) -> Optional[dict[str, list[float]]]:
+def _gains_file(path: str) -> dict[str, dict[str, list[float]]]:
+  """The gains of a gains file (``asmc_jax.gains_io``) as lists, by controller."""
   # pylint: disable=import-outside-toplevel
   import jax
   from asmc_jax.gains_io import load_gains
   with jax.enable_x64(True):  # the file's numbers exactly, whatever the session's dtype
     by_controller = load_gains(path, dtype=np.float64)
-  gains = by_controller.get(label)
-  if gains is None:
-    return None
-  return {f: [float(x) for x in np.broadcast_to(np.asarray(getattr(gains, f)), (NUM_JOINTS,))]
-          for f in ("alpha", "boundary", "psi0", "delta")}
+  return {label: {f: [float(x) for x in np.broadcast_to(np.asarray(getattr(g, f)), (NUM_JOINTS,))]
+                  for f in g._fields}
+          for label, g in by_controller.items()}
 
 
-def _controller(label: str, table: dict, gains_file: Optional[str]) -> dict:
+def _controller(label: str, table: dict, from_file: dict) -> dict:
   key = f"controllers.{label}"
   table = _check_table(key, table)
   kind = table.get("kind", label)
@@ -277,8 +289,7 @@ def _controller(label: str, table: dict, gains_file: Optional[str]) -> dict:
                      "(only the labels 'smc' and 'asmc' imply their kind)")
   _check_keys(key, table, GAIN_KEYS[kind])
   gains = paper_gains(kind)
-  if gains_file is not None:
-    gains.update(_gains_from_file(gains_file, label) or {})
+  gains.update(from_file.get(label, {}))
   if kind == "smc" and "k" in table and "psi0" in table:
     raise ValueError(f"{key}: give k or psi0 (the same gain of eq. (25)), not both")
   checks = {"alpha": _positive, "boundary": _positive, "psi0": _nonnegative,
@@ -296,8 +307,8 @@ def _controllers(table: dict, base_dir: Optional[str], gains_override: Optional[
   if (not isinstance(names, list) or not names
       or not all(isinstance(n, str) and n for n in names)):
     _fail("controllers.names", names, "it must be a non-empty list of labels")
-  if len(set(names)) != len(names):
-    _fail("controllers.names", names, "labels must be distinct")
+  if len(set(names)) != len(names) or {"names", "gains_file"} & set(names):
+    _fail("controllers.names", names, "labels must be distinct and not 'names' or 'gains_file'")
   for name in table:
     if name not in ("names", "gains_file") and name not in names:
       raise ValueError(f"unknown key 'controllers.{name}'; allowed: 'names', 'gains_file' "
@@ -307,11 +318,14 @@ def _controllers(table: dict, base_dir: Optional[str], gains_override: Optional[
     gains_file = _string("controllers.gains_file", table["gains_file"])
     if base_dir is not None and not os.path.isabs(gains_file):
       gains_file = os.path.join(base_dir, gains_file)
-  if gains_file is not None and not os.path.isfile(gains_file):
-    raise FileNotFoundError(f"gains file {gains_file!r} does not exist")
+  from_file = {}
+  if gains_file is not None:
+    if not os.path.isfile(gains_file):
+      raise FileNotFoundError(f"gains file {gains_file!r} does not exist")
+    from_file = _gains_file(gains_file)
   out = {"names": list(names)}
   for label in names:
-    out[label] = _controller(label, table.get(label, {}), gains_file)
+    out[label] = _controller(label, table.get(label, {}), from_file)
   return out
 
 
@@ -458,10 +472,13 @@ def _summary(table: dict) -> dict:
 
 
 def _merge(base: dict, override: dict) -> dict:
+  """``override`` merged into ``base`` table by table; a table with another mode replaces."""
   out = copy.deepcopy(base)
   for key, value in override.items():
-    if isinstance(value, dict) and isinstance(out.get(key), dict):
-      out[key] = _merge(out[key], value)
+    old = out.get(key)
+    if (isinstance(value, dict) and isinstance(old, dict)
+        and value.get("mode", old.get("mode")) == old.get("mode")):
+      out[key] = _merge(old, value)
     else:
       out[key] = copy.deepcopy(value)
   return out
@@ -589,8 +606,8 @@ class SweepSpec:
 
   @functools.cached_property
   def hash(self) -> str:
-    """sha256 of the normalised spec without ``[run]``, which does not change results."""
-    content = {k: v for k, v in self.spec.items() if k != "run"}
+    """sha256 of the normalised spec without ``run`` and ``description`` (no effect on results)."""
+    content = {k: v for k, v in self.spec.items() if k not in IDENTITY_EXCLUDED}
     text = json.dumps(content, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 

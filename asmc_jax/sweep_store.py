@@ -23,12 +23,14 @@ renamed into place, so it exists either whole or not at all.
 (the sweep's dims; see ``asmc_jax.sweep_plan``).
 """
 
+import importlib
 import json
 import math
 import os
 import pathlib
 import shutil
 import uuid
+import warnings
 import numpy as np
 import xarray as xr
 import zarr
@@ -40,25 +42,32 @@ from asmc_jax.rollout import Series
 STORE_FORMAT = "asmc-jax-sweep-store/1"
 COMPLETED = "completed_chunks"
 SERIES_FIELDS = tuple(f for f in Series._fields if f != "t")
-_JOINT_FIELDS = ("max_abs_error", "rms_error", "iae", "max_abs_tau", "tau_variation",
-                 "final_psi_hat")
+
+
+def _dims(name: str, shape: tuple) -> tuple[str, ...]:
+  """Dims of a result leaf's axes: a last axis of length n is ``joint``."""
+  dims = [f"{name}_axis{k}" for k in range(len(shape))]
+  if shape and shape[-1] == sweep_spec.NUM_JOINTS:
+    dims[-1] = "joint"
+  return tuple(dims)
 
 
 def result_layout(plan) -> dict[str, tuple[tuple[str, ...], tuple[int, ...], np.dtype]]:
-  """name -> (trailing dims, trailing shape, dtype) of each per-rollout array."""
-  n = sweep_spec.NUM_JOINTS
-  dtype = np.dtype(plan.dtype)
+  """name -> (trailing dims, trailing shape, dtype) of each per-rollout array.
+
+  The names are the fields of ``Metrics`` and, with time series, ``series_``
+  and the fields of ``Series`` but ``t`` (dims ``time``, ``joint``).
+  """
+  result = plan.result_shapes
   layout = {}
   for field in Metrics._fields:
-    if field in _JOINT_FIELDS:
-      layout[field] = (("joint",), (n,), dtype)
-    elif field == "diverged":
-      layout[field] = ((), (), np.dtype(bool))
-    else:
-      layout[field] = ((), (), dtype)
-  if plan.config.record_every:
+    leaf = getattr(result.metrics, field)
+    layout[field] = (_dims(field, leaf.shape), leaf.shape, np.dtype(leaf.dtype))
+  if result.series is not None:
     for field in SERIES_FIELDS:
-      layout[f"series_{field}"] = (("time", "joint"), (plan.config.num_records, n), dtype)
+      leaf = getattr(result.series, field)
+      layout[f"series_{field}"] = (("time",) + _dims(field, leaf.shape[1:]), leaf.shape,
+                                   np.dtype(leaf.dtype))
   return layout
 
 
@@ -73,8 +82,6 @@ def chunk_values(result, layout) -> dict[str, np.ndarray]:
 
 def metadata(plan, batch_size: int) -> dict:
   """Attributes of a store (the same for every run of the same sweep)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import asmc_jax  # pylint: disable=import-outside-toplevel
   spec = plan.spec
   return {
       "format": STORE_FORMAT,
@@ -84,8 +91,8 @@ def metadata(plan, batch_size: int) -> dict:
       "spec_source": spec.source,
       "spec_hash": spec.hash,
       "spec_normalised": json.dumps(spec.spec, sort_keys=True),
-      "asmc_jax_version": asmc_jax.__version__,
-      "jax_version": jax.__version__,
+      "asmc_jax_version": _version("asmc_jax"),
+      "jax_version": _version("jax"),
       "seeds": json.dumps(spec.seeds(), sort_keys=True),
       "sweep_dims": list(plan.dims),
       "sweep_shape": [int(s) for s in plan.shape],
@@ -175,9 +182,10 @@ class ZarrStore:
     attrs = self.attrs
     if attrs["spec_hash"] != plan.spec.hash:
       stored = json.loads(attrs["spec_normalised"])
+      excluded = sweep_spec.IDENTITY_EXCLUDED
       changed = sweep_spec.differences(
-          {k: v for k, v in stored.items() if k != "run"},
-          {k: v for k, v in plan.spec.spec.items() if k != "run"})
+          {k: v for k, v in stored.items() if k not in excluded},
+          {k: v for k, v in plan.spec.spec.items() if k not in excluded})
       raise FileExistsError(
           f"{self.path} holds a different sweep ({attrs['name']!r}, spec hash "
           f"{attrs['spec_hash'][:12]}); this spec hashes to {plan.spec.hash[:12]} and differs "
@@ -186,8 +194,20 @@ class ZarrStore:
     if attrs["batch_size"] != batch_size:
       raise FileExistsError(
           f"{self.path} was written in chunks of batch_size={attrs['batch_size']}, not "
-          f"{batch_size}; rerun with --batch-size {attrs['batch_size']} to resume (the "
-          "results do not depend on it) or use another --out")
+          f"{batch_size}; rerun with --batch-size {attrs['batch_size']} to resume, or use "
+          "another --out")
+    layout = result_layout(plan)
+    if list(layout) != self.rollout_variables or any(
+        tuple(self.group[k].shape[1:]) != layout[k][1] for k in layout):
+      raise FileExistsError(
+          f"{self.path} was written by asmc_jax {attrs['asmc_jax_version']} with other "
+          f"result fields ({', '.join(self.rollout_variables)}); use another --out")
+    versions = {"asmc_jax": (attrs["asmc_jax_version"], _version("asmc_jax")),
+                "jax": (attrs["jax_version"], _version("jax"))}
+    for name, (stored, current) in versions.items():
+      if stored != current:
+        warnings.warn(f"{self.path} was started with {name} {stored}; resuming with "
+                      f"{current} may change the last bits of the new chunks' results")
 
   def completed(self) -> np.ndarray:
     return np.asarray(self.group[COMPLETED][...], bool)
@@ -246,6 +266,10 @@ def _create(path: pathlib.Path, plan, batch_size: int) -> None:
   finally:
     if tmp.exists():
       shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _version(module: str) -> str:
+  return importlib.import_module(module).__version__
 
 
 def _read_attrs(path: pathlib.Path) -> dict:

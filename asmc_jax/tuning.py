@@ -202,10 +202,16 @@ class TuneSpec:
 
 
 def paper_gains(controller: str, dtype=None) -> controllers.Gains:
-  """The paper's gains (Sec. 4) of ``"asmc"`` or ``"smc"``."""
+  """The paper's gains (Sec. 4) of ``"asmc"`` or ``"smc"``.
+
+  The leaves are strongly typed ``dtype`` arrays (JAX's default float if None),
+  as ``evaluate`` and ``loss_and_grad`` should get them: a weakly typed gain
+  would compile them a second time.
+  """
   validation.check_choice("controller", controller, CONTROLLERS)
-  return controllers.asmc_gains(dtype=dtype) if controller == "asmc" else \
-      controllers.smc_gains(dtype=dtype)
+  gains = controllers.asmc_gains() if controller == "asmc" else controllers.smc_gains()
+  dtype = dtype or jnp.zeros(()).dtype
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
 
 
 def check_spec(spec: TuneSpec) -> None:
@@ -279,10 +285,16 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_positive_scalar("half_dt_tolerance", spec.half_dt_tolerance)
   if spec.rollout.record_every:
     raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
-  if spec.init is not None:
-    validation.check_gains(spec.init, 6)
-    if spec.controller == "smc" and np.any(np.asarray(spec.init.delta) != 0):
-      raise ValueError("init.delta must be 0 for controller 'smc'")
+  init = spec.init if spec.init is not None else paper_gains(spec.controller)
+  validation.check_gains(init, 6)
+  if spec.controller == "smc" and np.any(np.asarray(init.delta) != 0):
+    raise ValueError("init.delta must be 0 for controller 'smc'")
+  for name in p.tune:
+    value = np.asarray(getattr(init, name))
+    if np.any(value <= 0):
+      raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
+                       f"(the {p.transform} reparameterisation needs a positive start); "
+                       f"set init.{name} > 0 in the config")
 
 
 # --- TOML ------------------------------------------------------------------------
@@ -479,6 +491,8 @@ class LossAux(NamedTuple):
 
   Attributes:
     costs: (B,) per-rollout costs.
+    performance: () the risk of the costs without the stability penalty (the
+      part of the loss that measures the closed loop, not the gains).
     terms: raw ``Terms``.
     stability_ratio: (B, n) dt max(psi_hat(T) / a, alpha).
     stability_penalty: (B,).
@@ -486,6 +500,7 @@ class LossAux(NamedTuple):
   """
 
   costs: jax.Array
+  performance: jax.Array
   terms: Terms
   stability_ratio: jax.Array
   stability_penalty: jax.Array
@@ -549,9 +564,11 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
   penalty = loss.stability_weight * jnp.sum(excess**2, axis=-1)
   lost = (config.horizon - jnp.minimum(metrics.divergence_time, config.horizon)) / config.horizon
   diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
-  costs = costs + penalty + jax.lax.stop_gradient(diverged)
+  costs = costs + jax.lax.stop_gradient(diverged)
+  performance = risk_measure(costs, loss.risk, loss.cvar_fraction)
+  costs = costs + penalty
   value = risk_measure(costs, loss.risk, loss.cvar_fraction)
-  return value, LossAux(costs, terms, ratio, penalty, metrics)
+  return value, LossAux(costs, performance, terms, ratio, penalty, metrics)
 
 
 evaluate = jax.jit(batch_loss, static_argnames=("config", "loss"))
@@ -664,8 +681,11 @@ def make_step(optimizer: optax.GradientTransformation, base: controllers.Gains,
 class StepRecord(NamedTuple):
   """One optimisation step.
 
-  ``loss`` is the training loss at the parameters before the step, ``val_loss``
-  the validation loss after it (None when not validated or rejected).
+  ``loss`` is the training loss at the parameters before the step, with its
+  batch-mean ``stability_penalty`` and the batch's ``max_stability_ratio``
+  (dt max(psi / a, alpha)); ``val_loss`` is the validation loss after the step
+  (None when not validated or rejected). ``step_time`` is the wall time of the
+  gradient and update [s], ``val_time`` that of the validation.
   """
 
   step: int
@@ -674,6 +694,9 @@ class StepRecord(NamedTuple):
   accepted: bool
   grad_norm: float
   step_time: float
+  val_time: float
+  stability_penalty: float
+  max_stability_ratio: float
 
 
 @dataclasses.dataclass
@@ -762,15 +785,19 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
       key, sub = jax.random.split(key)
       train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
     gains = gains_from_params(params, init, spec.params)
-    (loss, _), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
-                                    loss_spec)
+    (loss, aux), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
+                                      loss_spec)
     params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
     ok = bool(ok)
+    step_time = time.perf_counter() - start
     val_loss = None
     if ok and (i + 1) % opt_spec.eval_every == 0:
       val_loss = validate(gains_from_params(params, init, spec.params))
     record = StepRecord(step=i + 1, loss=float(loss), val_loss=val_loss, accepted=ok,
-                        grad_norm=float(grad_norm), step_time=time.perf_counter() - start)
+                        grad_norm=float(grad_norm), step_time=step_time,
+                        val_time=time.perf_counter() - start - step_time,
+                        stability_penalty=float(jnp.mean(aux.stability_penalty)),
+                        max_stability_ratio=float(jnp.max(aux.stability_ratio)))
     history.append(record)
     if on_step is not None:
       on_step(record)
@@ -803,21 +830,25 @@ def half_dt_config(config: RolloutConfig) -> RolloutConfig:
 
 def half_dt_check(gains: controllers.Gains, scenarios: Scenarios, model: Robot, reference,
                   normalizers, spec: TuneSpec) -> dict[str, float]:
-  """Loss of ``gains`` at dt and at dt / 2 on the same scenarios.
+  """Performance of ``gains`` at dt and at dt / 2 on the same scenarios.
 
-  Every term of the loss is a time integral or a dt-independent sum, so gains
-  that do not lean on the sampling give nearly the same value.
+  The performance is the loss without the stability penalty (which depends on
+  dt by design). Each of its terms is a time integral or a dt-independent sum,
+  so gains that do not lean on the sampling give nearly the same value.
 
   Returns:
-    ``{"loss", "loss_half_dt", "relative_change", "ok"}``.
+    ``{"performance", "performance_half_dt", "relative_change", "ok",
+    "loss", "loss_half_dt"}``.
   """
-  base = float(evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
-                        spec.loss)[0])
-  half = float(evaluate(gains, scenarios, model, reference, normalizers,
-                        half_dt_config(spec.rollout), spec.loss)[0])
+  loss, aux = evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
+                       spec.loss)
+  loss_half, aux_half = evaluate(gains, scenarios, model, reference, normalizers,
+                                 half_dt_config(spec.rollout), spec.loss)
+  base, half = float(aux.performance), float(aux_half.performance)
   change = abs(half - base) / max(abs(base), 1e-30)
-  return dict(loss=base, loss_half_dt=half, relative_change=change,
-              ok=bool(change <= spec.half_dt_tolerance))
+  return dict(performance=base, performance_half_dt=half, relative_change=change,
+              ok=bool(change <= spec.half_dt_tolerance), loss=float(loss),
+              loss_half_dt=float(loss_half))
 
 
 def discrete_time_report(gains: controllers.Gains, aux: LossAux, dt: float,
@@ -846,7 +877,7 @@ def summarize(aux: LossAux, loss: float) -> dict[str, Any]:
   live = ~np.asarray(m.diverged)
   mean = lambda x: float(np.mean(np.asarray(x)[live])) if live.any() else float("nan")
   return dict(
-      loss=float(loss),
+      loss=float(loss), performance=float(aux.performance),
       ise=mean(aux.terms.ise), soft_max=mean(aux.terms.soft_max),
       effort=mean(aux.terms.effort),
       chattering=mean(aux.terms.chattering),

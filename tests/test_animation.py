@@ -1,5 +1,6 @@
 """Animations: frame sampling, GIF writing, stick figures, MuJoCo offscreen rendering."""
 
+import ctypes.util
 import os
 import subprocess
 import sys
@@ -104,6 +105,8 @@ _RENDER_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.skipif(ctypes.util.find_library("EGL") is None,
+                    reason="no libEGL (Debian: apt-get install libegl1 libgl1-mesa-dri)")
 def test_mujoco_renders_offscreen_with_egl(tmp_path):
   """MuJoCo's renderer draws the MJCF (EGL from Mesa works without a GPU)."""
   path = tmp_path / "m.gif"

@@ -2,24 +2,24 @@
 
 Pinocchio (``pin``) is the independent reference: its CRBA, RNEA and Coriolis
 algorithms share no code with ``asmc_jax.dynamics``; only the model
-description (``to_pinocchio``) is ours, and that is checked separately by the
-flange pose against a plain product of DH matrices.
+description (``to_pinocchio``) is ours. Its kinematics are checked by the flange
+pose against a plain product of DH matrices, its inertias by the kinetic
+energy from link velocities and the potential energy from link positions.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pinocchio as pin
 import pytest
 
 import asmc_jax as aj
 from asmc_jax import integrators
+from asmc_jax.pinocchio_model import to_pinocchio
 from asmc_jax.robot import PERTURBABLE_FIELDS
 
-pin = pytest.importorskip("pinocchio")
-from asmc_jax.pinocchio_model import to_pinocchio  # pylint: disable=wrong-import-position
-
 NUM_STATES = 20
-# float64 agreement with Pinocchio, relative to max(1, |value|); observed ~1e-15.
+# float64 agreement with Pinocchio: |a - b| <= 1e-10 (1 + |b|); observed <= ~1e-14.
 PIN_RTOL = 1e-10
 PIN_ATOL = 1e-10
 # Algebraic identities of one implementation (round-off only); observed <= ~1e-13.

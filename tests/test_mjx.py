@@ -151,10 +151,11 @@ def _paper_setup():
   return nominal, aj.asmc_gains(dtype=jnp.float64), fault, aj.paper_reference(jnp.float64)
 
 
-def test_closed_loop_mjx_matches_jax_plant_and_batches_per_sample():
+def test_closed_loop_rk4_mjx_plant_matches_jax_plant():
+  """1 s of ASMC under the case 2 fault on two plants (masses x 1.1 and x 0.9)."""
   nominal, gains, fault, reference = _paper_setup()
-  masses = nominal.mass * jnp.array([[1.1], [0.9]])
-  plants = nominal._replace(mass=masses)          # (2, 6) masses, the rest shared
+  plants = jax.vmap(lambda s: aj.scale_parameters(nominal, s, fields=("mass",)))(
+      jnp.array([1.1, 0.9]))
   results = {}
   for backend in ("mjx", "jax"):
     config = aj.RolloutConfig(plant=backend, horizon=1.0, record_every=10)
@@ -165,12 +166,25 @@ def test_closed_loop_mjx_matches_jax_plant_and_batches_per_sample():
   assert np.abs(q_mjx[0] - q_mjx[1]).max() > 1e-4      # the two plants differ
   assert not np.asarray(results["mjx"].metrics.diverged).any()
 
-  # Sample 1 alone, unbatched, and through put_robots' in_axes pytree.
-  config = aj.RolloutConfig(plant="mjx", horizon=1.0, record_every=10)
-  single = nominal._replace(mass=masses[1])
-  run = jax.jit(aj.rollout, static_argnames="config")
-  alone = run(mjx_plant.put_robot(single), nominal, gains, fault, reference, config)
-  np.testing.assert_allclose(alone.series.q, q_mjx[1], rtol=0, atol=1e-12)
+
+# One dynamics evaluation per step (semi-implicit Euler) keeps the compiled
+# MJX code of the next two tests small; RK4 is covered above.
+SHORT = dict(horizon=0.05, integrator="semi_implicit_euler", transient=0.0)
+
+
+def test_batch_over_model_fields_equals_unbatched_runs():
+  nominal, gains, fault, reference = _paper_setup()
+  plants = jax.vmap(lambda s: aj.scale_parameters(nominal, s, fields=("mass",)))(
+      jnp.array([1.1, 0.9]))
+  config = aj.RolloutConfig(plant="mjx", record_every=1, **SHORT)
+  model, in_axes = mjx_plant.put_robots(plants)
+  one = lambda m: aj.rollout(m, nominal, gains, fault, reference, config).series.q
+  batched = jax.jit(jax.vmap(one, in_axes=(in_axes,)))(model)
+  unbatched = jax.jit(one)
+  for i in range(2):
+    alone = unbatched(mjx_plant.put_robot(jax.tree.map(lambda x: x[i], plants)))
+    np.testing.assert_allclose(batched[i], alone, rtol=0, atol=1e-13)
+  assert np.abs(batched[0] - batched[1]).max() > 0
 
 
 def test_put_robots_batches_parameter_fields_only():
@@ -188,16 +202,18 @@ def test_put_robots_batches_parameter_fields_only():
 
 
 def test_gradient_through_mjx_rollout_matches_jax_plant():
-  """d(IAE)/d(alpha, plant inertia scale) over 50 steps, both plants."""
+  """d(IAE)/d(alpha, plant inertia scale) over 50 steps, both plants.
+
+  The inertia scale reaches MJX through the principal-axes decomposition,
+  whose derivative must stay finite at link 6's repeated moments.
+  """
   nominal, gains, fault, reference = _paper_setup()
-  config = {b: aj.RolloutConfig(plant=b, horizon=0.05, record_every=0, transient=0.0)
-            for b in ("mjx", "jax")}
 
   def loss(backend, alpha, scale):
+    config = aj.RolloutConfig(plant=backend, record_every=0, **SHORT)
     plant = aj.scale_parameters(nominal, scale, fields=("inertia",))
-    params = plants.plant_params(backend, plant)
-    result = aj.rollout(params, nominal, gains._replace(alpha=alpha), fault,
-                        reference, config[backend])
+    result = aj.rollout(plants.plant_params(backend, plant), nominal,
+                        gains._replace(alpha=alpha), fault, reference, config)
     return jnp.sum(result.metrics.iae)
 
   args = (gains.alpha, jnp.asarray(1.1, jnp.float64))

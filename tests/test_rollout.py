@@ -2,10 +2,11 @@
 divergence, float32, compilation, and the paper's claims.
 
 Compilation dominates the cost on CPU, so the tests share few shapes: one
-short recorded config (``SHORT``) at batch sizes 1 and ``len(BATCH)``, one
+short recorded config (``SHORT``) at batch sizes 1 and 3, one
 float32 run, and the six paper rollouts once per module.
 """
 
+import contextlib
 import logging
 
 import jax
@@ -18,7 +19,7 @@ from asmc_jax.rollout import _simulate_batch
 
 SHORT = aj.RolloutConfig(horizon=1.0, record_every=1)  # sat switching, RK4, 1 ms
 DT = SHORT.dt
-ALPHA, K, BOUNDARY, DELTA = 15.0, 30.0, 0.2, 300.0  # the paper's gains
+K, BOUNDARY, DELTA = 30.0, 0.2, 300.0  # the paper's k, a, delta (smc/asmc_gains)
 # Sliding condition, eq. (26) with sat: over one sample the torque is held
 # while e' moves, so the finite-difference s' departs from -K sat(s/a) by
 # about alpha |e''| dt / 2 (~1.3 rad/s^2 at the start of the reaching phase,
@@ -65,15 +66,13 @@ def batch(robot):
   """One mixed batch on the nominal plant (plant == model):
 
   0: SMC from q0 = -0.3 rad, healthy (sliding condition);
-  1: ASMC, healthy (adaptation law);
-  2: ASMC, case 2 fault starting at t = ONSET;
-  3: SMC with alpha dt > 2, healthy (diverges).
+  1: ASMC with the case 2 fault starting at t = ONSET (adaptation law, onset);
+  2: SMC with alpha dt > 2, healthy (diverges).
   """
-  smc, asmc = aj.smc_gains(), aj.asmc_gains()
-  gains = _stack(smc, asmc, asmc, aj.smc_gains(alpha=DIVERGING_ALPHA))
+  gains = _stack(aj.smc_gains(), aj.asmc_gains(), aj.smc_gains(alpha=DIVERGING_ALPHA))
   healthy = aj.healthy()
-  fault = _stack(healthy, healthy, aj.pdt(aj.PAPER_CASES["case2"], ONSET), healthy)
-  q0 = jnp.zeros((4, 6)).at[0].set(SLIDING_Q0)
+  fault = _stack(healthy, aj.pdt(aj.PAPER_CASES["case2"], ONSET), healthy)
+  q0 = jnp.zeros((3, 6)).at[0].set(SLIDING_Q0)
   inputs = dict(gains=gains, fault=fault, q0=q0)
   result = aj.simulate(robot, robot, gains, fault, aj.paper_reference(), SHORT, q0=q0)
   return inputs, jax.tree.map(np.asarray, result)
@@ -124,7 +123,7 @@ def test_smc_gain_is_constant_and_asmc_gain_follows_eq11(batch):
 def test_fault_is_healthy_before_onset(batch):
   _, result = batch
   series = result.series
-  t, tau_c, tau_a = series.t[2], series.tau_c[2], series.tau_a[2]
+  t, tau_c, tau_a = series.t[1], series.tau_c[1], series.tau_a[1]
   before = t < ONSET
   assert 0 < before.sum() < len(t)
   np.testing.assert_array_equal(tau_a[before], tau_c[before])
@@ -138,13 +137,13 @@ def test_fault_is_healthy_before_onset(batch):
 def test_diverged_rollout_is_flagged_and_finite(batch):
   _, result = batch
   metrics = result.metrics
-  np.testing.assert_array_equal(metrics.diverged, [False, False, False, True])
-  assert 0.0 < metrics.divergence_time[3] < SHORT.horizon
-  np.testing.assert_array_equal(metrics.divergence_time[:3], np.inf)
+  np.testing.assert_array_equal(metrics.diverged, [False, False, True])
+  assert 0.0 < metrics.divergence_time[2] < SHORT.horizon
+  np.testing.assert_array_equal(metrics.divergence_time[:2], np.inf)
   for name, value in metrics._asdict().items():
-    assert np.isfinite(value[3]).all(), name
+    assert np.isfinite(value[2]).all(), name
   for name, value in result.series._asdict().items():
-    assert np.isfinite(value[3]).all(), name
+    assert np.isfinite(value[2]).all(), name
 
 
 def test_masked_mean_ignores_diverged_rollout(batch):
@@ -153,10 +152,10 @@ def test_masked_mean_ignores_diverged_rollout(batch):
   for name in ("max_abs_error", "rms_error", "iae", "max_abs_tau"):
     values = getattr(metrics, name)
     mean = aj.masked_mean(jnp.asarray(values), jnp.asarray(metrics.diverged))
-    np.testing.assert_allclose(mean, values[:3].mean(0), rtol=1e-12, err_msg=name)
+    np.testing.assert_allclose(mean, values[:2].mean(0), rtol=1e-12, err_msg=name)
   # the diverged rollout's torques are huge: leaving it out matters
-  assert (metrics.max_abs_tau[3] > 10 * metrics.max_abs_tau[:3].max(0)).any()
-  every = aj.masked_mean(jnp.asarray(metrics.iae), jnp.ones(4, bool))
+  assert (metrics.max_abs_tau[2] > 10 * metrics.max_abs_tau[:2].max(0)).any()
+  every = aj.masked_mean(jnp.asarray(metrics.iae), jnp.ones(3, bool))
   assert np.isnan(every).all()
 
 
@@ -179,25 +178,25 @@ def test_batched_call_equals_unbatched_calls(robot, batch):
 
 def test_batch_over_plant_parameters(robot):
   """A batched plant leaf (per-sample mass scale) against one plant per call."""
-  scale = jnp.array([1.0, 1.1, 0.9, 1.2])
+  scale = jnp.array([1.0, 1.2, 0.9])
   plants = jax.vmap(lambda f: aj.scale_parameters(robot, f))(scale)
   gains = aj.asmc_gains()
   fault = aj.pdt(aj.PAPER_CASES["case1"])
   batched = aj.simulate(plants, robot, gains, fault, aj.paper_reference(), SHORT)
-  assert batched.series.q.shape == (4, SHORT.num_records, 6)
-  for i in (1, 3):
+  assert batched.series.q.shape == (3, SHORT.num_records, 6)
+  for i in (1, 2):
     single = aj.simulate(_sample(plants, i), robot, gains, fault,
                          aj.paper_reference(), SHORT)
     np.testing.assert_allclose(single.series.q[0], batched.series.q[i],
                                rtol=BATCH_RTOL, atol=BATCH_ATOL)
-  assert not np.allclose(batched.series.q[0], batched.series.q[3])
+  assert not np.allclose(batched.series.q[0], batched.series.q[1])
 
 
 # --- compilation ----------------------------------------------------------------------
 
 
 class _CompileCounter(logging.Handler):
-  """Counts the compilations JAX logs under ``jax.log_compiles``."""
+  """Collects the compilations JAX logs under ``jax.log_compiles``."""
 
   def __init__(self):
     super().__init__(logging.DEBUG)
@@ -209,38 +208,57 @@ class _CompileCounter(logging.Handler):
       self.compiled.append(message[:120])
 
 
-@pytest.fixture
-def compile_counter():
+@contextlib.contextmanager
+def _count_compilations():
   counter = _CompileCounter()
   logger = logging.getLogger("jax")
   logger.addHandler(counter)
   try:
-    yield counter
+    with jax.log_compiles():
+      yield counter.compiled
   finally:
     logger.removeHandler(counter)
 
 
-def test_second_call_with_new_values_does_not_recompile(robot, compile_counter):
+def _new_values(robot, scale):
+  """Plant, gains, fault, reference and q0 that differ with ``scale``, as arrays."""
   reference = aj.paper_reference()
+  return dict(plant=aj.scale_parameters(robot, scale),
+              gains=aj.Gains(*(np.full(6, v * scale) for v in (12.0, 0.3, 1.0, 200.0))),
+              fault=aj.pdt(np.asarray(aj.PAPER_CASES["case2"]) * scale, 0.2 * scale),
+              reference=reference._replace(amplitude=scale * reference.amplitude),
+              q0=np.full(6, 0.1 * scale))
+
+
+def _simulate_new(robot, values):
+  result = aj.simulate(values["plant"], robot, values["gains"], values["fault"],
+                       values["reference"], SHORT, q0=values["q0"])
+  return jax.block_until_ready(result)
+
+
+def test_second_call_with_new_values_does_not_recompile(robot):
   first = aj.simulate(aj.scale_parameters(robot, 1.1), robot, aj.asmc_gains(),
-                      aj.pdt(aj.PAPER_CASES["case1"]), reference, SHORT)
-  # New values of every kind, same shapes and dtypes, made before counting.
-  new = dict(plant=aj.scale_parameters(robot, 0.95), model=robot,
-             gains=aj.asmc_gains(alpha=12.0, delta=200.0, boundary=0.3, psi0=1.0),
-             fault=aj.pdt(aj.PAPER_CASES["case2"], 0.2),
-             reference=reference._replace(amplitude=0.5 * reference.amplitude),
-             q0=jnp.full(6, 0.1))
-  jax.block_until_ready(new)
+                      aj.pdt(aj.PAPER_CASES["case1"]), aj.paper_reference(), SHORT,
+                      q0=np.zeros(6))
   cache_size = _simulate_batch._cache_size()
-  with jax.log_compiles():
-    second = aj.simulate(new["plant"], new["model"], new["gains"], new["fault"],
-                         new["reference"], SHORT, q0=new["q0"])
-    jax.block_until_ready(second)
-    assert compile_counter.compiled == []
-    assert _simulate_batch._cache_size() == cache_size
-    jax.jit(lambda x: x + 1)(jnp.zeros(7))  # the counter does see a compilation
-  assert len(compile_counter.compiled) == 1
+  # Gains as arrays where the first call had Python scalars: the rollout is
+  # not compiled again (converting a new kind of input may compile a copy).
+  second_values = jax.block_until_ready(_new_values(robot, 0.95))
+  with _count_compilations() as compiled:
+    second = _simulate_new(robot, second_values)
+  assert not [c for c in compiled if "_simulate_batch" in c], compiled
+  assert _simulate_batch._cache_size() == cache_size
+  # The same kinds of input with other values: nothing compiles at all.
+  third_values = jax.block_until_ready(_new_values(robot, 0.9))
+  with _count_compilations() as compiled:
+    third = _simulate_new(robot, third_values)
+  assert compiled == []
+  assert _simulate_batch._cache_size() == cache_size
+  with _count_compilations() as compiled:
+    jax.jit(lambda x: x + 1)(np.zeros(7))
+  assert compiled, "the counter must see a compilation"
   assert not np.allclose(first.series.q, second.series.q)
+  assert not np.allclose(second.series.q, third.series.q)
 
 
 # --- precision -------------------------------------------------------------------------

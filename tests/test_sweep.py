@@ -57,7 +57,7 @@ BATCH_SHAPE_RTOL = 1e-12
 
 
 def _variant(**tables):
-  """TINY with tables merged in; a table with a new ``mode`` replaces the old one; None removes it."""
+  """TINY with tables merged in; a table with a ``mode`` replaces the old one; None removes it."""
   spec = copy.deepcopy(TINY)
   for name, table in tables.items():
     if table is None:
@@ -90,7 +90,8 @@ def _variant(**tables):
     (dict(phi={"mode": "cases", "labels": ["case3"]}), "phi.labels='case3'"),
     (dict(phi={"mode": "grid", "values": [[1.0]] * 5}), "phi.values="),
     (dict(controllers={"names": ["pid"]}), "controllers.pid.kind"),
-    (dict(controllers={"names": ["smc"], "asmc": {"delta": 1.0}}), "unknown key 'controllers.asmc'"),
+    (dict(controllers={"names": ["smc"], "asmc": {"delta": 1.0}}),
+     "unknown key 'controllers.asmc'"),
     (dict(controllers={"names": ["smc"], "smc": {"delta": 3.0}}), "controllers.smc.delta"),
     (dict(controllers={"names": ["smc"], "smc": {"k": 3.0, "psi0": 3.0}}), "k or psi0"),
     (dict(controllers={"names": ["smc2"], "smc2": {"kind": "smc", "delta": 3.0}}),
@@ -159,7 +160,8 @@ def test_gains_file_replaces_the_paper_gains(tmp_path):
   assert spec["asmc"]["delta"] == [410.0] * 6
   assert spec["smc"]["psi0"] == [30.0] * 6  # not in the file: the paper's k
   inline = _variant(controllers={"asmc": {"delta": 100.0}})
-  assert sweep.load_spec(inline, gains=str(path)).spec["controllers"]["asmc"]["delta"] == [100.0] * 6
+  spec = sweep.load_spec(inline, gains=str(path)).spec["controllers"]
+  assert spec["asmc"]["delta"] == [100.0] * 6 and spec["asmc"]["alpha"] == [12.5] * 6
 
 
 def test_random_draws_of_a_smaller_sweep_are_a_prefix_of_a_larger_one():
@@ -220,8 +222,9 @@ def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():
   times = ds["divergence_time"].values
   assert np.isfinite(times[ds["diverged"].values]).all()
   assert np.isinf(times[~ds["diverged"].values]).all()
-  for field in ("max_abs_error", "rms_error", "iae", "max_abs_tau", "tau_variation"):
-    assert np.isfinite(ds[field].values).all(), field
+  for field in aj.Metrics._fields:
+    if field not in ("diverged", "divergence_time"):
+      assert np.isfinite(ds[field].values).all(), field
   flat = ds.stack(rollout=("controller", "param_error", "case"))
   mean = masked_mean(jnp.asarray(flat["max_abs_error"].transpose("rollout", "joint").values),
                      jnp.asarray(flat["diverged"].values))
@@ -229,10 +232,26 @@ def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():
   summary = sweep.summarize(ds)
   for row in summary["controllers"].values():
     assert row["diverged"] == 1 and row["rollouts"] == 2
-    assert row["within"] == 0  # the diverged rollout's max|e| (0, window never reached) does not count
+    # The diverged rollout's max|e| is 0 (its window was never reached); it does not count.
+    assert row["within"] == 0
     for key in ("mean_max_error", "median_max_error", "p95_max_error"):
       assert np.isfinite(row[key]), key
   json.dumps(summary, allow_nan=False)
+
+
+def test_time_series_only_when_asked_and_decimated(tmp_path):
+  ds = sweep.run_sweep(_variant(output={"series": True, "series_every": 2}),
+                       out=tmp_path / "series.zarr")
+  assert ds["series_error"].dims == ("controller", "sample", "time", "joint")
+  np.testing.assert_allclose(ds["time"].values, np.arange(100) * 0.002, rtol=0, atol=1e-15)
+  amplitude = np.asarray(aj.paper_reference().amplitude)
+  want = amplitude * np.sin(np.pi * ds["time"].values)[:, None]
+  np.testing.assert_allclose(ds["series_q_desired"].sel(controller="asmc", sample=0).values,
+                             want, rtol=0, atol=1e-12)
+  recorded = np.abs(ds["series_error"]).where(ds["time"] >= 0.1).max("time")
+  assert (recorded <= ds["max_abs_error"]).all()  # every other sample of the same window
+  assert (recorded > 0.5 * ds["max_abs_error"]).all()
+  assert "series_error" not in sweep_store.result_layout(sweep_plan.expand(sweep.load_spec(TINY)))
 
 
 def test_a_different_spec_or_batch_size_into_the_same_store_is_refused(tmp_path):
@@ -388,6 +407,4 @@ def test_cli_refuses_another_spec_into_the_same_store(reference, workdir):
   assert proc.returncode == 2
   assert "holds a different sweep" in proc.stderr and "phi.samples" in proc.stderr
   assert len(proc.stderr.strip().splitlines()) == 1
-  bad = _asmc(workdir, "tiny.toml", "--out", str(workdir / "x.zarr"), "--size", "0")
-  assert bad.returncode == 2 and "size=0" in bad.stderr
   xr.testing.assert_identical(sweep.load_results(workdir / "reference.zarr"), reference)

@@ -24,8 +24,7 @@ FD_RTOL = 1e-4
 FD_EPS = 1e-5  # relative (log-space) step: truncation ~eps^2, round-off ~1e-16 / eps
 HALF_DT_RTOL = 0.03
 
-CONFIG = aj.RolloutConfig(horizon=0.2, transient=0.1, switching="sat", record_every=0,
-                          checkpoint_every=50)
+CONFIG = aj.RolloutConfig(horizon=0.2, transient=0.1, switching="sat", record_every=0)
 LOSS = tuning.LossSpec(ise_weight=1.0, soft_max_weight=0.5, effort_weight=0.2,
                        chattering_weight=0.2, risk="cvar", cvar_fraction=0.5)
 
@@ -48,7 +47,7 @@ def problem():
   scenarios = tuning.sample_scenarios(jax.random.key(0), model,
                                       tuning.ScenarioSpec(onset_high=0.05), 2)
   ones = jnp.ones(4)
-  _, aux = tuning.evaluate(aj.asmc_gains(), scenarios, model, reference, ones, CONFIG, LOSS)
+  _, aux = tuning.evaluate(tuning.paper_gains("asmc"), scenarios, model, reference, ones, CONFIG, LOSS)
   return model, reference, scenarios, tuning.normalizers_for(aux)
 
 
@@ -104,7 +103,8 @@ def test_tuned_gains_give_nearly_the_same_loss_with_dt_halved(problem, tuned):
 def test_gains_at_the_sampling_limit_are_flagged(problem):
   model, reference, scenarios, norms = problem
   # k / a dt = 1.9: the sampled boundary layer rings at the Nyquist frequency.
-  gains = aj.smc_gains(k=380.0)
+  gains = tuning.paper_gains("smc")
+  gains = gains._replace(psi0=jnp.full(6, 380.0, gains.psi0.dtype))
   loss, aux = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, LOSS)
   report = tuning.discrete_time_report(gains, aux, CONFIG.dt, LOSS.stability_margin)
   assert not report["within_margin"]
@@ -144,7 +144,7 @@ def test_nan_in_the_rollout_is_rejected_by_the_step(problem):
   model, reference, scenarios, norms = problem
   bad = scenarios._replace(plant=scenarios.plant._replace(
       mass=scenarios.plant.mass.at[1, 2].set(jnp.nan)))
-  gains = aj.asmc_gains()
+  gains = tuning.paper_gains("asmc")
   spec = tuning.ParamSpec(tune=("alpha", "boundary", "delta"))
   params = tuning.init_params(gains, spec)
   optimizer = tuning.make_optimizer(tuning.OptimizerSpec())

@@ -114,7 +114,9 @@ def run(args) -> int:
     val = f"{r.val_loss:.5g}" if r.val_loss is not None else "-"
     status = "" if r.accepted else "  rejected (non-finite loss or gradient)"
     print(f"step {r.step:4d}/{spec.optimizer.steps}  loss {r.loss:.5g}  val {val}  "
-          f"|grad| {r.grad_norm:.3g}  {r.step_time:.2f} s{status}", flush=True)
+          f"(penalty {r.stability_penalty:.3g}, dt psi/a {r.max_stability_ratio:.3g})  "
+          f"|grad| {r.grad_norm:.3g}  step {r.step_time:.2f} s + val {r.val_time:.2f} s"
+          f"{status}", flush=True)
 
   result = tuning.tune(spec, on_step=progress)
   tuning_s = time.perf_counter() - started
@@ -141,11 +143,12 @@ def run(args) -> int:
   print(f"\nstopped: {result.stop_reason}; best validation loss at step {result.best_step}; "
         f"{tuning_s:.1f} s")
   print(f"\nvalidation batch ({spec.validation_size} held-out scenarios):")
-  keys = ["loss", "ise", "soft_max", "effort", "chattering", "max_abs_error",
+  keys = ["loss", "performance", "ise", "soft_max", "effort", "chattering", "max_abs_error",
           "worst_max_abs_error", "max_abs_tau", "diverged", "max_stability_ratio"]
   print(_table(["metric"] + names, [[k] + [validation_rows[n][k] for n in names]
                                     for k in keys]))
-  rows = [["loss at dt/2"] + [half_dt[n]["loss_half_dt"] for n in names],
+  rows = [["performance at dt"] + [half_dt[n]["performance"] for n in names],
+          ["performance at dt/2"] + [half_dt[n]["performance_half_dt"] for n in names],
           ["relative change"] + [half_dt[n]["relative_change"] for n in names]]
   print(_table([f"dt halved ({spec.rollout.dt / 2:g} s)"] + names, rows))
   print(f"\npaper cases, plant = nominal x {tuning.PAPER_PLANT_SCALE}: max |e| [rad] "
@@ -168,13 +171,14 @@ def run(args) -> int:
                     f"{tuned_dt['max_ratio']:.3g} > {spec.loss.stability_margin} "
                     "(the sampled loop is unstable at 2)")
   if not half_dt["tuned"]["ok"]:
-    warnings.append(f"the tuned loss changes by {half_dt['tuned']['relative_change']:.1%} "
+    warnings.append(f"the tuned performance changes by "
+                    f"{half_dt['tuned']['relative_change']:.1%} "
                     f"with dt halved (tolerance {spec.half_dt_tolerance:.0%}): the gains "
                     "may rely on the sampling")
   for w in warnings:
     print(f"warning: {w}", file=sys.stderr)
   print(f"\ndiscrete-time check: tuned dt max(psi/a, alpha) = {tuned_dt['max_ratio']:.3g} "
-        f"(margin {spec.loss.stability_margin}, limit 2); loss change with dt/2 "
+        f"(margin {spec.loss.stability_margin}, limit 2); performance change with dt/2 "
         f"{half_dt['tuned']['relative_change']:.2%}")
 
   metadata = dict(

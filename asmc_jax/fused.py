@@ -1,0 +1,547 @@
+"""Whole rollouts as one GPU kernel: the closed loop of ``rollout`` fused with Pallas.
+
+Under ``jit(vmap(rollout))`` XLA launches on the order of a thousand small
+kernels per control sample (3 x 3 products, stacks, the recursions' many short
+vector operations), so a GPU spends its time launching, not computing. Here
+the whole scan runs inside one Pallas (Triton) kernel: each GPU thread
+carries one closed loop through all samples, with the dynamics written as
+straight-line scalar code (recursive Newton-Euler, composite rigid body
+algorithm and an unrolled Cholesky solve, as in ``asmc_jax.dynamics``).
+
+Same maths and the same ``Metrics`` as ``rollout`` with ``record_every=0``:
+the controller is ``controllers.step`` (eqs. (6), (8), (11), (25)), the fault
+``faults.actuator_torque`` (eq. (2)), the plant ``integrators.INTEGRATORS``
+and the metrics ``metrics.update``; those are applied joint by joint to
+scalars, and only the dynamics are re-expressed. Limits: the pure-JAX plant
+only, a ``Sinusoid`` reference, metrics only, no reverse-mode gradient (use
+``rollout`` for ``grad``). ``simulate_fused`` is for sweeps on a GPU; on CPU
+it runs Pallas' interpreter (slow: use ``simulate``).
+"""
+
+import functools
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import controllers
+from asmc_jax import faults as faults_lib
+from asmc_jax import metrics as metrics_lib
+from asmc_jax.dynamics import body_inertias
+from asmc_jax.integrators import INTEGRATORS
+from asmc_jax.robot import Robot
+from asmc_jax.rollout import RolloutConfig, RolloutResult
+from asmc_jax.trajectory import Sinusoid
+
+# --- Per-joint vectors ---------------------------------------------------------
+
+
+@jax.tree_util.register_pytree_node_class
+class JointVector(tuple):
+  """A tuple of n per-joint scalars with elementwise +, -, * and /.
+
+  Lets the array-generic integrators of ``asmc_jax.integrators`` run on
+  per-joint scalars unchanged.
+  """
+
+  def _map(self, other, op):
+    if isinstance(other, JointVector):
+      return JointVector(op(a, b) for a, b in zip(self, other))
+    return JointVector(op(a, other) for a in self)
+
+  def __add__(self, other):
+    return self._map(other, lambda a, b: a + b)
+
+  __radd__ = __add__
+
+  def __sub__(self, other):
+    return self._map(other, lambda a, b: a - b)
+
+  def __rsub__(self, other):
+    return self._map(other, lambda a, b: b - a)
+
+  def __mul__(self, other):
+    return self._map(other, lambda a, b: a * b)
+
+  __rmul__ = __mul__
+
+  def __truediv__(self, other):
+    return self._map(other, lambda a, b: a / b)
+
+  def __neg__(self):
+    return JointVector(-a for a in self)
+
+  def tree_flatten(self):
+    return tuple(self), None
+
+  @classmethod
+  def tree_unflatten(cls, _, children):
+    return cls(children)
+
+
+# --- Scalar 3-vector algebra -----------------------------------------------------
+
+
+def _add(u, v):
+  return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
+
+
+def _scale(s, v):
+  return (s * v[0], s * v[1], s * v[2])
+
+
+def _cross(u, v):
+  return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _mat_vec(m, v):
+  return tuple(m[k][0] * v[0] + m[k][1] * v[1] + m[k][2] * v[2] for k in range(3))
+
+
+class _Joint(NamedTuple):
+  """B_i in B_{i-1}: rotation Rx(alpha_{i-1}) Rz(theta_i), origin (a_{i-1}, 0, d_{i-1}).
+
+  Twist and offset are None for the first joint (no parent link).
+  """
+
+  cos: jax.Array
+  sin: jax.Array
+  cos_twist: Optional[jax.Array]
+  sin_twist: Optional[jax.Array]
+  a: Optional[jax.Array]
+  d: Optional[jax.Array]
+
+
+class _Body(NamedTuple):
+  """Link inertia in its joint frame B_i: mass, centroid (3-tuple), 3 x 3 inertia about it."""
+
+  mass: jax.Array
+  com: tuple
+  inertia: tuple
+
+
+class _Arm(NamedTuple):
+  """Per-link constants of one robot as scalars (see ``_TABLE``)."""
+
+  theta_offset: tuple
+  cos_twist: tuple
+  sin_twist: tuple
+  a: tuple
+  d: tuple
+  bodies: tuple
+  gravity: jax.Array
+
+
+def _joints(arm: _Arm, q) -> list[_Joint]:
+  joints = []
+  for i, qi in enumerate(q):
+    theta = qi + arm.theta_offset[i]
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    if i == 0:
+      joints.append(_Joint(cos, sin, None, None, None, None))
+    else:
+      joints.append(_Joint(cos, sin, arm.cos_twist[i], arm.sin_twist[i], arm.a[i], arm.d[i]))
+  return joints
+
+
+def _to_child(j: _Joint, v):
+  """R^T v."""
+  x, y, z = v
+  if j.cos_twist is not None:
+    y, z = j.cos_twist * y + j.sin_twist * z, j.cos_twist * z - j.sin_twist * y
+  return (j.cos * x + j.sin * y, j.cos * y - j.sin * x, z)
+
+
+def _to_parent(j: _Joint, v):
+  """R v."""
+  x, y, z = v
+  x, y = j.cos * x - j.sin * y, j.sin * x + j.cos * y
+  if j.cos_twist is not None:
+    y, z = j.cos_twist * y - j.sin_twist * z, j.sin_twist * y + j.cos_twist * z
+  return (x, y, z)
+
+
+def _cross_offset(v, j: _Joint):
+  """v x p for p = (a, 0, d)."""
+  return (v[1] * j.d, v[2] * j.a - v[0] * j.d, -v[1] * j.a)
+
+
+def _offset_cross(j: _Joint, v):
+  """p x v for p = (a, 0, d)."""
+  return (-j.d * v[1], j.d * v[0] - j.a * v[2], j.a * v[1])
+
+
+def _rnea(arm: _Arm, joints, qd, qdd) -> list:
+  """tau of eq. (1) by recursive Newton-Euler, as n scalars; ``qdd`` None is q'' = 0."""
+  n = len(joints)
+  zero = jnp.zeros_like(joints[0].cos)
+  accel = (zero, zero, arm.gravity + zero)
+  omega = (zero, zero, qd[0])
+  omega_dot = (zero, zero, zero if qdd is None else qdd[0])
+  forces, moments = [], []
+  for i in range(n):
+    j = joints[i]
+    if i:
+      accel = _to_child(j, _add(_add(accel, _cross_offset(omega_dot, j)),
+                                _cross(omega, _cross_offset(omega, j))))
+      omega_in = _to_child(j, omega)
+      omega = (omega_in[0], omega_in[1], omega_in[2] + qd[i])
+      turned = _to_child(j, omega_dot)
+      omega_dot = (turned[0] + omega_in[1] * qd[i], turned[1] - omega_in[0] * qd[i],
+                   turned[2] if qdd is None else turned[2] + qdd[i])
+    body = arm.bodies[i]
+    accel_com = _add(_add(accel, _cross(omega_dot, body.com)),
+                     _cross(omega, _cross(omega, body.com)))
+    force = _scale(body.mass, accel_com)
+    moment = _add(_add(_mat_vec(body.inertia, omega_dot),
+                       _cross(omega, _mat_vec(body.inertia, omega))),
+                  _cross(body.com, force))
+    forces.append(force)
+    moments.append(moment)
+  tau = [None] * n
+  force, moment = forces[-1], moments[-1]
+  tau[-1] = moment[2]
+  for i in reversed(range(n - 1)):
+    j = joints[i + 1]
+    child_force = _to_parent(j, force)
+    moment = _add(_add(moments[i], _to_parent(j, moment)), _offset_cross(j, child_force))
+    force = _add(forces[i], child_force)
+    tau[i] = moment[2]
+  return tau
+
+
+# Symmetric 3 x 3 matrices are 6-tuples (xx, yy, zz, xy, xz, yz).
+
+
+def _sym_turn(c, s, a_, b_, aa, bb, ab):
+  """A plane rotation (c, s) of a symmetric matrix: in-plane aa, bb, ab; couplings a_, b_."""
+  cc, ss, cs = c * c, s * s, c * s
+  return (cc * aa - 2.0 * cs * ab + ss * bb, ss * aa + 2.0 * cs * ab + cc * bb,
+          cs * (aa - bb) + (cc - ss) * ab, c * a_ - s * b_, s * a_ + c * b_)
+
+
+def _sym_to_parent(j: _Joint, m):
+  """R S R^T for R = Rx(alpha) Rz(theta)."""
+  xx, yy, zz, xy, xz, yz = m
+  xx, yy, xy, xz, yz = _sym_turn(j.cos, j.sin, xz, yz, xx, yy, xy)
+  if j.cos_twist is not None:
+    yy, zz, yz, xy, xz = _sym_turn(j.cos_twist, j.sin_twist, xy, xz, yy, zz, yz)
+  return (xx, yy, zz, xy, xz, yz)
+
+
+def _crba(arm: _Arm, joints) -> list:
+  """M(q) of eq. (20) by the composite rigid body algorithm: n x n nested list."""
+  n = len(joints)
+  comp_m, comp_h, comp_i = [None] * n, [None] * n, [None] * n
+  first, about_origin = [], []
+  for body in arm.bodies:
+    first.append(_scale(body.mass, body.com))
+    x, y, z = body.com
+    sq = x * x + y * y + z * z
+    skew_sq = (sq - x * x, sq - y * y, sq - z * z, -x * y, -x * z, -y * z)
+    inertia = body.inertia
+    central = (inertia[0][0], inertia[1][1], inertia[2][2], inertia[0][1], inertia[0][2],
+               inertia[1][2])
+    about_origin.append(tuple(c + body.mass * s for c, s in zip(central, skew_sq)))
+  comp_m[-1], comp_h[-1], comp_i[-1] = arm.bodies[-1].mass, first[-1], about_origin[-1]
+  for i in reversed(range(n - 1)):
+    j = joints[i + 1]
+    m_c = comp_m[i + 1]
+    h = _to_parent(j, comp_h[i + 1])
+    dot = j.a * h[0] + j.d * h[2]
+    # m_c [p]^T[p] + 2 (p.h) I - h p^T - p h^T for p = (a, 0, d).
+    shift = (m_c * (j.d * j.d) + 2.0 * j.d * h[2], m_c * (j.a * j.a + j.d * j.d) + 2.0 * dot,
+             m_c * (j.a * j.a) + 2.0 * j.a * h[0], -j.a * h[1],
+             -m_c * (j.a * j.d) - (h[0] * j.d + j.a * h[2]), -h[1] * j.d)
+    comp_m[i] = arm.bodies[i].mass + m_c
+    comp_h[i] = _add(_add(first[i], h), (m_c * j.a, jnp.zeros_like(m_c), m_c * j.d))
+    turned = _sym_to_parent(j, comp_i[i + 1])
+    comp_i[i] = tuple(a + b + c for a, b, c in zip(about_origin[i], turned, shift))
+  entries = [[None] * n for _ in range(n)]
+  for i in range(n):
+    _, _, zz, _, xz, yz = comp_i[i]
+    moment = (xz, yz, zz)
+    force = (-comp_h[i][1], comp_h[i][0], jnp.zeros_like(zz))
+    entries[i][i] = zz
+    for k in reversed(range(i)):
+      j = joints[k + 1]
+      force = _to_parent(j, force)
+      moment = _add(_to_parent(j, moment), _offset_cross(j, force))
+      entries[i][k] = entries[k][i] = moment[2]
+  return entries
+
+
+def _solve_spd(a, b) -> list:
+  """Cholesky solve of a x = b for scalars (as ``linalg.cholesky_solve``)."""
+  n = len(b)
+  lower = [[None] * n for _ in range(n)]
+  inv_diag = [None] * n
+  for j in range(n):
+    d = a[j][j] - sum(lower[j][k] * lower[j][k] for k in range(j))
+    inv_diag[j] = jax.lax.rsqrt(d)
+    lower[j][j] = d * inv_diag[j]
+    for i in range(j + 1, n):
+      s = a[i][j] - sum(lower[i][k] * lower[j][k] for k in range(j))
+      lower[i][j] = s * inv_diag[j]
+  y = [None] * n
+  for i in range(n):
+    y[i] = (b[i] - sum(lower[i][k] * y[k] for k in range(i))) * inv_diag[i]
+  x = [None] * n
+  for i in reversed(range(n)):
+    x[i] = (y[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+  return x
+
+
+def _forward_dynamics(arm: _Arm, q, qd, tau) -> JointVector:
+  """q'' = M^{-1}(tau - C q' - g), eq. (3)."""
+  joints = _joints(arm, q)
+  bias = _rnea(arm, joints, qd, None)
+  return JointVector(_solve_spd(_crba(arm, joints), [t - b for t, b in zip(tau, bias)]))
+
+
+# --- Parameter table: one column per rollout ---------------------------------
+
+
+def _arm_rows(robot: Robot) -> dict:
+  """The per-link constants of ``_Arm`` for one unbatched robot, by name."""
+  mass, com, inertia = body_inertias(robot)
+  n = robot.num_joints
+  rows = {"gravity": robot.gravity}
+  for i in range(n):
+    parent = max(i - 1, 0)
+    rows[f"theta_offset{i}"] = robot.theta_offset[i]
+    rows[f"cos_twist{i}"] = jnp.cos(robot.dh_alpha[parent])
+    rows[f"sin_twist{i}"] = jnp.sin(robot.dh_alpha[parent])
+    rows[f"a{i}"] = robot.dh_a[parent]
+    rows[f"d{i}"] = robot.dh_d[parent]
+    rows[f"mass{i}"] = mass[i]
+    for k in range(3):
+      rows[f"com{i}_{k}"] = com[i, k]
+      for l in range(3):
+        rows[f"inertia{i}_{k}{l}"] = inertia[i, k, l]
+  return rows
+
+
+def _arm(get, prefix: str, n: int) -> _Arm:
+  row = lambda name: get(f"{prefix}.{name}")
+  bodies = tuple(
+      _Body(row(f"mass{i}"), tuple(row(f"com{i}_{k}") for k in range(3)),
+            tuple(tuple(row(f"inertia{i}_{k}{l}") for l in range(3)) for k in range(3)))
+      for i in range(n))
+  per_link = lambda name: tuple(row(f"{name}{i}") for i in range(n))
+  return _Arm(per_link("theta_offset"), per_link("cos_twist"), per_link("sin_twist"),
+              per_link("a"), per_link("d"), bodies, row("gravity"))
+
+
+_PER_JOINT = {
+    "gains": controllers.Gains._fields,
+    "reference": Sinusoid._fields,
+    "state": ("q0", "qd0"),
+}
+
+
+def _columns(plant, model, gains, fault, reference, q0, qd0) -> dict:
+  """All per-rollout inputs as named scalars (unbatched)."""
+  out = {}
+  for prefix, robot in (("plant", plant), ("model", model)):
+    out.update({f"{prefix}.{k}": v for k, v in _arm_rows(robot).items()})
+  for name, value in list(gains._asdict().items()) + list(reference._asdict().items()):
+    for i in range(value.shape[-1]):
+      out[f"{name}{i}"] = value[i]
+  for i in range(fault.phi.shape[-1]):
+    out[f"phi{i}"] = fault.phi[i]
+    out[f"q0{i}"] = q0[i]
+    out[f"qd0{i}"] = qd0[i]
+  out["onset"] = fault.onset
+  return out
+
+
+# --- The kernel --------------------------------------------------------------
+
+
+def _metric_layout(n: int, dtype):
+  """(name, per_joint, initial value) of every ``Accumulator`` field."""
+  acc = metrics_lib.init(n, dtype)
+  return [(name, np.ndim(value) == 1, np.asarray(value).reshape(-1)[0])
+          for name, value in acc._asdict().items()]
+
+
+def _step_fn(config: RolloutConfig, n: int, dtype, get):
+  """The scan body of ``rollout`` on per-joint scalars; ``get(name)`` reads an input row."""
+  dt = jnp.asarray(config.dt, dtype)
+  layout = _metric_layout(n, dtype)
+  integrate = INTEGRATORS[config.integrator]
+  h = config.dt / config.plant_substeps
+
+  def plant_step(plant, q, qd, tau_a):
+    substep = lambda _, s: integrate(_forward_dynamics, plant, s[0], s[1], tau_a, h)
+    if config.plant_substeps == 1:
+      return substep(0, (q, qd))
+    return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
+
+  def step(k, carry):
+    q, qd, psi_hat, acc = carry
+    plant, model = _arm(get, "plant", n), _arm(get, "model", n)
+    t = k.astype(dtype) * dt
+    outs, psi_next, tau_a = [], [], []
+    for i in range(n):
+      gains = controllers.Gains(*(get(f"{f}{i}") for f in controllers.Gains._fields))
+      desired = Sinusoid(*(get(f"{f}{i}") for f in Sinusoid._fields)).at(t)
+      error = desired[0] - q[i]
+      error_rate = desired[1] - qd[i]
+      surface = gains.alpha * error + error_rate  # eq. (6)
+      switch = controllers.SWITCHING[config.switching](surface, gains.boundary)
+      outs.append((error, surface, desired[2] + gains.alpha * error_rate
+                   + psi_hat[i] * switch))
+      psi_next.append(psi_hat[i] + dt * gains.delta * jnp.abs(surface))  # eq. (11)
+    tau = _rnea(model, _joints(model, q), qd, [o[2] for o in outs])  # eqs. (8) / (25)
+    fault = lambda i: faults_lib.Fault(get(f"phi{i}"), get("onset"))
+    tau_a = JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
+    q_next, qd_next = plant_step(plant, JointVector(q), JointVector(qd), tau_a)
+    ok = None
+    for i in range(n):
+      ok_i = (jnp.isfinite(q_next[i]) & jnp.isfinite(qd_next[i]) & jnp.isfinite(tau[i])
+              & (jnp.abs(q_next[i]) <= config.position_limit)
+              & (jnp.abs(qd_next[i]) <= config.velocity_limit))
+      ok = ok_i if ok is None else ok & ok_i
+    shared = {name: acc[name] for name, per_joint, _ in layout if not per_joint}
+    diverged = shared["diverged"] | ~ok
+    new_acc = {}
+    for i in range(n):
+      joint_acc = metrics_lib.Accumulator(**{
+          name: acc[name][i] if per_joint else acc[name] for name, per_joint, _ in layout})
+      updated = metrics_lib.update(joint_acc, t, outs[i][0], tau[i], dt, config.transient,
+                                   k == 0, ~ok)
+      for name, per_joint, _ in layout:
+        if per_joint:
+          new_acc.setdefault(name, []).append(getattr(updated, name))
+        elif i == 0:
+          new_acc[name] = getattr(updated, name)
+    new_acc = {name: tuple(v) if isinstance(v, list) else v for name, v in new_acc.items()}
+    keep = lambda old, new: tuple(jnp.where(diverged, o, v) for o, v in zip(old, new))
+    return (keep(q, q_next), keep(qd, qd_next), keep(psi_hat, psi_next), new_acc)
+
+  def init(like):
+    acc = {}
+    for name, per_joint, value in layout:
+      full = jnp.full(like.shape, value, jnp.asarray(value).dtype)
+      acc[name] = tuple(full for _ in range(n)) if per_joint else full
+    q0 = tuple(get(f"q0{i}") for i in range(n))
+    qd0 = tuple(get(f"qd0{i}") for i in range(n))
+    return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
+
+  return step, init
+
+
+def _metric_fields(n: int, dtype) -> list:
+  """(name, per_joint) of every ``Metrics`` field."""
+  metrics = metrics_lib.finalize(metrics_lib.init(n, dtype), jnp.zeros(n, dtype))
+  return [(name, np.ndim(value) == 1) for name, value in metrics._asdict().items()]
+
+
+def _outputs(carry, n: int, dtype) -> list:
+  """Rows written by the kernel: every ``Metrics`` field, per joint or shared."""
+  _, _, psi_hat, acc = carry
+  per_joint = [metrics_lib.finalize(
+      metrics_lib.Accumulator(**{k: (v[i] if isinstance(v, tuple) else v)
+                                 for k, v in acc.items()}), psi_hat[i]) for i in range(n)]
+  rows = []
+  for name, joint_field in _metric_fields(n, dtype):
+    values = [getattr(m, name) for m in per_joint]
+    rows.extend(values if joint_field else values[:1])
+  return [jnp.asarray(r).astype(dtype) for r in rows]
+
+
+def _next_pow2(x: int) -> int:
+  return 1 << max(0, (x - 1).bit_length())
+
+
+@functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "interpret"))
+def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
+                 interpret):
+  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
+
+  n = model.dh_d.shape[-1]
+  dtype = model.mass.dtype
+  columns = jax.vmap(_columns)(plant, model, gains, fault, reference, q0, qd0)
+  names = sorted(columns)
+  index = {name: r for r, name in enumerate(names)}
+  batch = q0.shape[0]
+  padded = -(-batch // block) * block
+  table = jnp.stack([jnp.asarray(columns[name], dtype) for name in names])
+  rows = _next_pow2(len(names))
+  # Padding columns repeat rollout 0, so they stay finite.
+  table = jnp.pad(table, ((0, rows - len(names)), (0, 0)))
+  table = jnp.concatenate([table, jnp.repeat(table[:, :1], padded - batch, axis=1)], axis=1)
+  num_out = sum(n if joint_field else 1 for _, joint_field in _metric_fields(n, dtype))
+  out_rows = _next_pow2(num_out)
+
+  def kernel(table_ref, out_ref):
+    get = lambda name: table_ref[index[name], :]
+    step, init = _step_fn(config, n, dtype, get)
+    carry = jax.lax.fori_loop(0, config.num_steps, step, init(get("onset")))
+    for r, value in enumerate(_outputs(carry, n, dtype)):
+      out_ref[r, :] = value
+
+  extra = {}
+  if not interpret:
+    from jax.experimental.pallas import triton as plgpu  # pylint: disable=import-outside-toplevel
+    extra["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+  out = pl.pallas_call(
+      kernel,
+      out_shape=jax.ShapeDtypeStruct((out_rows, padded), dtype),
+      grid=(padded // block,),
+      in_specs=[pl.BlockSpec((rows, block), lambda i: (0, i))],
+      out_specs=pl.BlockSpec((out_rows, block), lambda i: (0, i)),
+      interpret=interpret, **extra)(table)[:, :batch]
+  return _unpack_metrics(out, n, dtype)
+
+
+def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
+  fields, r = {}, 0
+  for name, joint_field in _metric_fields(n, dtype):
+    fields[name] = out[r:r + n].T if joint_field else out[r]
+    r += n if joint_field else 1
+  fields["diverged"] = fields["diverged"] > 0.5
+  return metrics_lib.Metrics(**fields)
+
+
+def supported(config: RolloutConfig) -> bool:
+  """Whether ``simulate_fused`` runs ``config``: the pure-JAX plant, metrics only."""
+  return config.plant == "jax" and config.record_every == 0
+
+
+def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
+                   fault: faults_lib.Fault, reference: Sinusoid,
+                   config: RolloutConfig = RolloutConfig(record_every=0), q0=None, qd0=None,
+                   block: int = 32, num_warps: int = 1) -> RolloutResult:
+  """Batched rollouts (metrics only) in one GPU kernel; same results as ``simulate``.
+
+  Args:
+    plant, model, gains, fault, reference: as for ``simulate``, every leaf with a
+      leading batch axis B (the same B for all); ``reference`` a ``Sinusoid``.
+    config: static options; needs ``plant="jax"`` and ``record_every=0``.
+    q0, qd0: (B, n) initial states; zero by default.
+    block: rollouts per GPU program (a power of two).
+    num_warps: warps per program.
+
+  Returns:
+    ``RolloutResult`` with batched ``metrics`` and ``series=None``.
+  """
+  if not supported(config):
+    raise ValueError(f"simulate_fused needs plant='jax' and record_every=0, got "
+                     f"plant={config.plant!r}, record_every={config.record_every}")
+  if not isinstance(reference, Sinusoid):
+    raise ValueError(f"simulate_fused needs a Sinusoid reference, got {type(reference).__name__}")
+  if block < 1 or block & (block - 1):
+    raise ValueError(f"block={block} must be a power of two")
+  batch = gains.alpha.shape[0]
+  n = model.dh_d.shape[-1]
+  dtype = model.mass.dtype
+  q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
+  qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
+  interpret = jax.default_backend() != "gpu"
+  metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
+                         block=block, num_warps=num_warps, interpret=interpret)
+  return RolloutResult(metrics=metrics, series=None)

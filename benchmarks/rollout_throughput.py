@@ -1,0 +1,140 @@
+"""Closed-loop rollout throughput: robot-steps per second, after compilation.
+
+The paper's scenario (ASMC, RK4 at 1 ms, 4 s, sat switching, case-2 PDT fault,
+metrics only: ``record_every=0``); each batch element is the nominal
+controller on its own plant with +-10 % errors in masses, centroids and
+inertias. For each implementation, dtype and batch size it reports the
+compile time, the median run time of ``--repeats`` runs (after a warm-up,
+``jax.block_until_ready``) and robot-steps/s = batch x steps / time:
+
+* ``rollout``: ``jit(vmap(asmc_jax.rollout))``, the library's XLA path (what
+  ``simulate`` runs);
+* ``fused``: ``asmc_jax.fused.simulate_fused``, the whole rollout as one GPU
+  kernel (Pallas/Triton), when the platform supports it;
+* ``mjx``: the peer a user would otherwise write: MJX for the plant and for
+  the controller's model (``peers.mjx_rollout``), same loop, same device.
+
+Usage:
+  python benchmarks/rollout_throughput.py --impls rollout --batches 1 256 --dtypes float64
+  python benchmarks/rollout_throughput.py --impls rollout fused mjx \\
+      --batches 1 256 4096 16384 65536 --dtypes float32 float64 --mjx-max-batch 16384
+"""
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+import common
+import asmc_jax as aj
+
+
+def _is_oom(err: Exception) -> bool:
+  text = str(err)
+  return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def _runner(impl: str, config: aj.RolloutConfig, inputs):
+  """(jitted function, its arguments) for one implementation."""
+  plant, model, gains, fault, reference = inputs
+  if impl == "rollout":
+    return common.batched_rollout(config), inputs
+  if impl == "fused":
+    from asmc_jax import fused  # pylint: disable=import-outside-toplevel
+    fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config).metrics)
+    return fn, inputs
+  if impl == "mjx":
+    import peers  # pylint: disable=import-outside-toplevel
+    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+    plant_models, axes = mjx_plant.put_robots(plant)
+    controller_model = mjx_plant.put_robot(jax.tree.map(lambda x: x[0], model))
+    fn = jax.jit(jax.vmap(
+        lambda p, g, f, r: peers.mjx_rollout(p, controller_model, g, f, r, config),
+        in_axes=(axes, 0, 0, 0)))
+    return fn, (plant_models, gains, fault, reference)
+  raise ValueError(f"unknown implementation {impl!r}")
+
+
+def _iae(result) -> np.ndarray:
+  iae = result.iae if hasattr(result, "iae") else result[0]
+  return np.asarray(iae, np.float64)
+
+
+def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int) -> dict:
+  config = common.paper_config(horizon=horizon)
+  row = dict(impl=impl, dtype=dtype, batch=batch, steps=config.num_steps)
+  inputs = common.paper_batch(batch, dtype)
+  try:
+    fn, args = _runner(impl, config, inputs)
+    compiled, lower_s, compile_s = common.compile_timed(fn, *args)
+    row["compile_s"] = lower_s + compile_s
+    timing = common.time_median(compiled, *args, repeats=repeats)
+    row["run_s"] = timing["median_s"]
+    row["spread"] = (timing["max_s"] - timing["min_s"]) / timing["median_s"]
+    row["robot_steps_per_s"] = batch * config.num_steps / timing["median_s"]
+    row["iae_mean"] = float(np.mean(_iae(compiled(*args))))
+    row["temp_MB"] = common.compiled_memory(compiled).get("temp_bytes", float("nan")) / 2**20
+    row["status"] = "ok"
+  except Exception as err:  # pylint: disable=broad-except
+    if not _is_oom(err):
+      raise
+    row["status"] = "OOM"
+  return row
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--impls", nargs="+", default=["rollout"],
+                      choices=("rollout", "fused", "mjx"))
+  parser.add_argument("--batches", type=int, nargs="+", default=[1, 256])
+  parser.add_argument("--dtypes", nargs="+", default=["float32"],
+                      choices=("float32", "float64"))
+  parser.add_argument("--horizon", type=float, default=4.0, help="[s]; the paper's is 4")
+  parser.add_argument("--mjx-horizon", type=float, default=None,
+                      help="shorter horizon for the MJX peer (robot-steps/s is per step)")
+  parser.add_argument("--mjx-max-batch", type=int, default=16384)
+  parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
+  parser.add_argument("--name", default="rollout_throughput")
+  args = parser.parse_args(argv)
+  common.enable_x64_if_needed(args.dtypes)
+  info = common.device_info()
+  rows = []
+  for dtype in args.dtypes:
+    for impl in args.impls:
+      for batch in args.batches:
+        if impl == "mjx" and batch > args.mjx_max_batch:
+          continue
+        horizon = args.mjx_horizon if impl == "mjx" and args.mjx_horizon else args.horizon
+        start = time.perf_counter()
+        try:
+          row = run_case(impl, dtype, batch, horizon, args.repeats)
+        except Exception as err:  # pylint: disable=broad-except
+          row = dict(impl=impl, dtype=dtype, batch=batch,
+                     status="failed: " + str(err).splitlines()[0][:200])
+        row["wall_s"] = time.perf_counter() - start
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+  # Ratios against the MJX peer and the library path at the same dtype and batch.
+  by_key = {(r["impl"], r["dtype"], r["batch"]): r for r in rows if r.get("status") == "ok"}
+  for row in rows:
+    mjx = by_key.get(("mjx", row["dtype"], row["batch"]))
+    if mjx and row.get("status") == "ok":
+      row["x_mjx"] = row["robot_steps_per_s"] / mjx["robot_steps_per_s"]
+  columns = ["impl", "dtype", "batch", "steps", "status", "compile_s", "run_s",
+             "robot_steps_per_s", "x_mjx", "iae_mean", "temp_MB"]
+  notes = ("ASMC, RK4, dt = 1 ms, sat switching, case-2 fault, +-10 % plants, "
+           "record_every=0. run_s: median of the timed runs after a warm-up; "
+           "x_mjx: robot-steps/s over the MJX peer's at the same dtype and batch; "
+           "iae_mean: mean IAE [rad s], a check that the implementations agree.")
+  common.write_results(args.name, "Closed-loop rollout throughput", info, rows, columns,
+                       out_dir=args.out_dir, notes=notes)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
