@@ -34,6 +34,7 @@ TRAIL_RGBA = (0.85, 0.1, 0.1, 1.0)
 TOOL_RGBA = (0.9, 0.45, 0.1, 1.0)
 REFERENCE_TRAIL_RGBA = (0.25, 0.55, 1.0, 0.6)
 
+
 def frame_indices(t, fps: float, speed: float = 1.0) -> np.ndarray:
   """(F,) indices of the samples of ``t`` nearest to the frame times.
 
@@ -207,7 +208,7 @@ def render_side_by_side(series_by_controller: Mapping[str, object], robot: Robot
   except Exception as err:  # the GL backends raise several unrelated types
     raise RuntimeError(_mujoco_context_error()) from err
   cam = mujoco.MjvCamera()
-  settings = dict(lookat=(0.0, 0.0, 0.25), distance=1.45, azimuth=135.0, elevation=-20.0)
+  settings = dict(lookat=(0.0, 0.0, 0.3), distance=1.65, azimuth=135.0, elevation=-18.0)
   settings.update(camera or {})
   cam.lookat[:] = settings["lookat"]
   cam.distance, cam.azimuth, cam.elevation = (

@@ -362,7 +362,8 @@ def _columns(plant, model, gains, fault, reference, q0, qd0) -> dict:
 
 def _metric_layout(n: int, dtype):
   """(name, per_joint, initial value) of every ``Accumulator`` field."""
-  acc = metrics_lib.init(n, dtype)
+  with jax.ensure_compile_time_eval():
+    acc = metrics_lib.init(n, dtype)
   return [(name, np.ndim(value) == 1, np.asarray(value).reshape(-1)[0])
           for name, value in acc._asdict().items()]
 
@@ -436,7 +437,8 @@ def _step_fn(config: RolloutConfig, n: int, dtype, get):
 
 def _metric_fields(n: int, dtype) -> list:
   """(name, per_joint) of every ``Metrics`` field."""
-  metrics = metrics_lib.finalize(metrics_lib.init(n, dtype), jnp.zeros(n, dtype))
+  metrics = jax.eval_shape(
+      lambda: metrics_lib.finalize(metrics_lib.init(n, dtype), jnp.zeros(n, dtype)))
   return [(name, np.ndim(value) == 1) for name, value in metrics._asdict().items()]
 
 

@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+import traceback
 
 import jax
 import numpy as np
@@ -37,6 +38,9 @@ def _is_oom(err: Exception) -> bool:
   return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
+FUSED_OPTIONS = dict(block=32, num_warps=1)
+
+
 def _runner(impl: str, config: aj.RolloutConfig, inputs):
   """(jitted function, its arguments) for one implementation."""
   plant, model, gains, fault, reference = inputs
@@ -44,7 +48,7 @@ def _runner(impl: str, config: aj.RolloutConfig, inputs):
     return common.batched_rollout(config), inputs
   if impl == "fused":
     from asmc_jax import fused  # pylint: disable=import-outside-toplevel
-    fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config).metrics)
+    fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, **FUSED_OPTIONS).metrics)
     return fn, inputs
   if impl == "mjx":
     import peers  # pylint: disable=import-outside-toplevel
@@ -63,9 +67,22 @@ def _iae(result) -> np.ndarray:
   return np.asarray(iae, np.float64)
 
 
-def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int) -> dict:
+def _max_rel_diff(metrics, reference) -> float:
+  """Largest relative difference of IAE, max |e| and final psi_hat between two runs."""
+  worst = 0.0
+  for field in ("iae", "max_abs_error", "final_psi_hat"):
+    a = np.asarray(getattr(metrics, field), np.float64)
+    b = np.asarray(getattr(reference, field), np.float64)
+    worst = max(worst, float(np.max(np.abs(a - b) / (np.abs(b) + 1e-12))))
+  return worst
+
+
+def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
+             references: dict) -> dict:
   config = common.paper_config(horizon=horizon)
   row = dict(impl=impl, dtype=dtype, batch=batch, steps=config.num_steps)
+  if impl == "fused":
+    row["impl"] = "fused (block {block}, {num_warps} warp)".format(**FUSED_OPTIONS)
   inputs = common.paper_batch(batch, dtype)
   try:
     fn, args = _runner(impl, config, inputs)
@@ -75,8 +92,15 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int) ->
     row["run_s"] = timing["median_s"]
     row["spread"] = (timing["max_s"] - timing["min_s"]) / timing["median_s"]
     row["robot_steps_per_s"] = batch * config.num_steps / timing["median_s"]
-    row["iae_mean"] = float(np.mean(_iae(compiled(*args))))
+    result = compiled(*args)
+    row["iae_mean"] = float(np.mean(_iae(result)))
+    if impl in ("rollout", "fused"):
+      references[(impl, dtype, batch, config.num_steps)] = result
     row["temp_MB"] = common.compiled_memory(compiled).get("temp_bytes", float("nan")) / 2**20
+    if impl in ("rollout", "mjx"):
+      import hlo_stats  # pylint: disable=import-outside-toplevel
+      stats = hlo_stats.step_stats(compiled.as_text(), config.num_steps)
+      row["kernels_per_step"] = stats.get("launches")
     row["status"] = "ok"
   except Exception as err:  # pylint: disable=broad-except
     if not _is_oom(err):
@@ -91,6 +115,10 @@ def main(argv=None) -> int:
   parser.add_argument("--impls", nargs="+", default=["rollout"],
                       choices=("rollout", "fused", "mjx"))
   parser.add_argument("--batches", type=int, nargs="+", default=[1, 256])
+  parser.add_argument("--rollout-batches", type=int, nargs="+", default=None,
+                      help="batches of the XLA rollout (default: --batches)")
+  parser.add_argument("--mjx-batches", type=int, nargs="+", default=None,
+                      help="batches of the MJX peer (default: --batches up to --mjx-max-batch)")
   parser.add_argument("--dtypes", nargs="+", default=["float32"],
                       choices=("float32", "float64"))
   parser.add_argument("--horizon", type=float, default=4.0, help="[s]; the paper's is 4")
@@ -98,39 +126,57 @@ def main(argv=None) -> int:
                       help="shorter horizon for the MJX peer (robot-steps/s is per step)")
   parser.add_argument("--mjx-max-batch", type=int, default=16384)
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--rollout-repeats", type=int, default=None,
+                      help="timed runs of the XLA rollout and MJX (default: --repeats)")
+  parser.add_argument("--fused-block", type=int, default=32, help="rollouts per GPU program")
+  parser.add_argument("--fused-warps", type=int, default=1, help="warps per GPU program")
   parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
   parser.add_argument("--name", default="rollout_throughput")
   args = parser.parse_args(argv)
   common.enable_x64_if_needed(args.dtypes)
+  FUSED_OPTIONS.update(block=args.fused_block, num_warps=args.fused_warps)
   info = common.device_info()
-  rows = []
+  rows, references = [], {}
+  batches = dict(rollout=args.rollout_batches or args.batches, fused=args.batches,
+                 mjx=args.mjx_batches or [b for b in args.batches if b <= args.mjx_max_batch])
   for dtype in args.dtypes:
     for impl in args.impls:
-      for batch in args.batches:
-        if impl == "mjx" and batch > args.mjx_max_batch:
-          continue
+      for batch in batches[impl]:
         horizon = args.mjx_horizon if impl == "mjx" and args.mjx_horizon else args.horizon
         start = time.perf_counter()
         try:
-          row = run_case(impl, dtype, batch, horizon, args.repeats)
+          repeats = args.repeats if impl == "fused" else (args.rollout_repeats or args.repeats)
+          row = run_case(impl, dtype, batch, horizon, repeats, references)
         except Exception as err:  # pylint: disable=broad-except
+          traceback.print_exc()
           row = dict(impl=impl, dtype=dtype, batch=batch,
-                     status="failed: " + str(err).splitlines()[0][:200])
+                     status="failed: " + (str(err).splitlines() or ["?"])[0][:200])
         row["wall_s"] = time.perf_counter() - start
         print(json.dumps(row), flush=True)
         rows.append(row)
   # Ratios against the MJX peer and the library path at the same dtype and batch.
-  by_key = {(r["impl"], r["dtype"], r["batch"]): r for r in rows if r.get("status") == "ok"}
+  by_key = {(r["impl"].split(" ")[0], r["dtype"], r["batch"]): r for r in rows
+            if r.get("status") == "ok"}
   for row in rows:
+    result = references.get(("fused", row["dtype"], row["batch"], row.get("steps")))
+    reference = references.get(("rollout", row["dtype"], row["batch"], row.get("steps")))
+    if row["impl"].startswith("fused") and result is not None and reference is not None:
+      row["rel_diff_vs_rollout"] = _max_rel_diff(result, reference)
     mjx = by_key.get(("mjx", row["dtype"], row["batch"]))
     if mjx and row.get("status") == "ok":
       row["x_mjx"] = row["robot_steps_per_s"] / mjx["robot_steps_per_s"]
+    xla = by_key.get(("rollout", row["dtype"], row["batch"]))
+    if xla and row.get("status") == "ok":
+      row["x_rollout"] = row["robot_steps_per_s"] / xla["robot_steps_per_s"]
   columns = ["impl", "dtype", "batch", "steps", "status", "compile_s", "run_s",
-             "robot_steps_per_s", "x_mjx", "iae_mean", "temp_MB"]
+             "robot_steps_per_s", "x_mjx", "x_rollout", "kernels_per_step", "iae_mean",
+             "rel_diff_vs_rollout", "temp_MB"]
   notes = ("ASMC, RK4, dt = 1 ms, sat switching, case-2 fault, +-10 % plants, "
            "record_every=0. run_s: median of the timed runs after a warm-up; "
            "x_mjx: robot-steps/s over the MJX peer's at the same dtype and batch; "
-           "iae_mean: mean IAE [rad s], a check that the implementations agree.")
+           "iae_mean: mean IAE [rad s] (a check, same horizon only); rel_diff_vs_rollout: "
+           "largest relative difference of IAE, max |e| and final psi_hat from the XLA "
+           "rollout at the same dtype, batch and horizon.")
   common.write_results(args.name, "Closed-loop rollout throughput", info, rows, columns,
                        out_dir=args.out_dir, notes=notes)
   return 0

@@ -22,10 +22,11 @@ NUM_STATES = 20
 # float64 agreement with Pinocchio: |a - b| <= 1e-10 (1 + |b|); observed <= ~1e-14.
 PIN_RTOL = 1e-10
 PIN_ATOL = 1e-10
-# Algebraic identities of one implementation (round-off only); observed <= ~1e-13.
+# Algebraic identities of one implementation (round-off only); observed <= ~1e-14.
 IDENTITY_ATOL = 1e-10
-# forward_dynamics(inverse_dynamics(qdd)) == qdd: round-off amplified by cond(M).
-ROUNDTRIP_ATOL = 1e-8
+# forward_dynamics(inverse_dynamics(qdd)) == qdd [rad/s^2]: round-off amplified
+# by cond(M) (link 6 inertias are ~1e-6 kg m^2); observed <= 3e-14.
+ROUNDTRIP_ATOL = 1e-10
 # float32 mass matrix vs float64, relative to max |M|.
 FLOAT32_RTOL = 1e-5
 # Energy conservation over 1 s at dt = 1 ms: RK4 observed ~2e-12, semi-implicit

@@ -61,7 +61,7 @@ def _table(header: list[str], rows: list[list]) -> str:
   return "\n".join(lines)
 
 
-def plot_loss_curve(history, path) -> None:
+def plot_loss_curve(history, path, initial_val_loss=None) -> None:
   """Training and validation loss against the optimisation step (log scale)."""
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
@@ -71,6 +71,8 @@ def plot_loss_curve(history, path) -> None:
   steps = [r.step for r in history]
   ax.plot(steps, [r.loss for r in history], label="training (before the step)")
   val = [(r.step, r.val_loss) for r in history if r.val_loss is not None]
+  if initial_val_loss is not None:
+    val.insert(0, (0, initial_val_loss))
   if val:
     ax.plot(*zip(*val), marker=".", label="validation (after the step)")
   rejected = [r.step for r in history if not r.accepted]
@@ -188,7 +190,7 @@ def run(args) -> int:
       best_step=result.best_step, steps_run=len(result.history),
       horizon=spec.rollout.horizon, dt=spec.rollout.dt, switching=spec.rollout.switching)
   gains_io.save_gains(out / "gains.json", {spec.controller: result.gains}, metadata)
-  plot_loss_curve(result.history, out / "loss_curve.png")
+  plot_loss_curve(result.history, out / "loss_curve.png", result.initial_val_loss)
   step_times = [r.step_time for r in result.history]
   report = dict(
       metadata=metadata,
@@ -197,6 +199,8 @@ def run(args) -> int:
       tuning_seconds=tuning_s,
       median_step_seconds=float(np.median(step_times[1:] or step_times or [float("nan")])),
       first_step_seconds=step_times[0] if step_times else None,
+      median_validation_seconds=float(np.median([r.val_time for r in result.history]))
+      if result.history else None,
       normalizers=np.asarray(result.normalizers).tolist(),
       history=[r._asdict() for r in result.history],
       gains={n: gains_io.gains_to_dict(g) for n, g in candidates.items()},

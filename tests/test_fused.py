@@ -1,0 +1,65 @@
+"""The one-kernel rollout (``asmc_jax.fused``) against ``rollout``.
+
+On CPU the kernel runs in Pallas' interpreter, which is slow for the 6-joint
+arm; the checks use the first two links of the IRB 120 (the code is generic
+in n) and short horizons.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asmc_jax as aj
+from asmc_jax import fused
+
+TOLERANCE = 1e-10  # float64, relative
+
+
+def _two_link(robot):
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], robot)
+
+
+def _inputs(batch, dtype=jnp.float64):
+  nominal = _two_link(aj.irb120(dtype))
+  plant = aj.random_parameter_errors(jax.random.key(3), nominal, 0.1, batch)
+  tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tree)
+  gains = tile(aj.asmc_gains(num_joints=2, dtype=dtype))
+  fault = aj.Fault(jnp.array([[0.5, 0.8]] * batch, dtype), jnp.linspace(0.0, 0.05, batch, dtype=dtype))
+  reference = tile(aj.Sinusoid(jnp.array([2.0, 1.5], dtype), jnp.full(2, jnp.pi, dtype),
+                               jnp.zeros(2, dtype), jnp.zeros(2, dtype)))
+  return plant, tile(nominal), gains, fault, reference
+
+
+def test_fused_matches_rollout():
+  config = aj.RolloutConfig(horizon=0.06, transient=0.02, record_every=0)
+  inputs = _inputs(3)
+  expected = aj.simulate(*inputs, config=config).metrics
+  got = fused.simulate_fused(*inputs, config=config, block=2).metrics
+  for name in aj.Metrics._fields:
+    a, b = np.asarray(getattr(got, name)), np.asarray(getattr(expected, name))
+    assert a.shape == b.shape, name
+    if a.dtype == bool:
+      np.testing.assert_array_equal(a, b, err_msg=name)
+    else:
+      np.testing.assert_allclose(a, b, rtol=TOLERANCE, atol=1e-14, err_msg=name)
+
+
+def test_fused_divergence_matches_rollout():
+  config = aj.RolloutConfig(horizon=0.05, record_every=0, position_limit=0.01)
+  inputs = _inputs(2)
+  expected = aj.simulate(*inputs, config=config).metrics
+  got = fused.simulate_fused(*inputs, config=config, block=2).metrics
+  np.testing.assert_array_equal(np.asarray(got.diverged), np.asarray(expected.diverged))
+  np.testing.assert_allclose(np.asarray(got.divergence_time),
+                             np.asarray(expected.divergence_time))
+  assert bool(np.all(np.asarray(got.diverged)))
+
+
+def test_fused_rejects_unsupported_config():
+  inputs = _inputs(2)
+  with pytest.raises(ValueError, match="record_every"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=1))
+  with pytest.raises(ValueError, match="block"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+                         block=3)
