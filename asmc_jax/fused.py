@@ -29,6 +29,7 @@ from asmc_jax import controllers
 from asmc_jax import faults as faults_lib
 from asmc_jax import metrics as metrics_lib
 from asmc_jax.dynamics import body_inertias
+from asmc_jax import integrators
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import RolloutConfig, RolloutResult
@@ -372,7 +373,8 @@ def _step_fn(config: RolloutConfig, n: int, dtype, get):
   """The scan body of ``rollout`` on per-joint scalars; ``get(name)`` reads an input row."""
   dt = jnp.asarray(config.dt, dtype)
   layout = _metric_layout(n, dtype)
-  integrate = INTEGRATORS[config.integrator]
+  # Written out: inside the kernel a loop over the stages would only add overhead.
+  integrate = dict(INTEGRATORS, rk4=integrators.unrolled_rk4)[config.integrator]
   h = config.dt / config.plant_substeps
 
   def plant_step(plant, q, qd, tau_a):

@@ -18,6 +18,7 @@ eq. (11). ``alpha`` and ``boundary`` must be > 0, ``psi0`` and ``delta`` >= 0.
 import json
 import math
 import os
+import re
 from typing import Any, Mapping, Optional
 
 import jax.numpy as jnp
@@ -30,6 +31,8 @@ CONTROLLERS = ("asmc", "smc")
 NUM_JOINTS = 6
 _POSITIVE = ("alpha", "boundary")
 _NONNEGATIVE = ("psi0", "delta")
+_NUMBER = r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
+_NUMBER_LIST = re.compile(rf"\[\s*({_NUMBER}(?:,\s*{_NUMBER})*)\s*\]")  # one line each
 
 
 def _check_values(where: str, values) -> list[float]:
@@ -68,8 +71,12 @@ def _check_gains_dict(controller: str, entry) -> dict[str, list[float]]:
 
 
 def gains_to_dict(gains: Gains) -> dict[str, list[float]]:
-  """The (n,) leaves of ``gains`` as lists of Python floats."""
-  return {f: [float(v) for v in np.asarray(getattr(gains, f)).reshape(-1)]
+  """The (n,) leaves of ``gains`` as lists of Python floats.
+
+  Each value is the shortest decimal that reads back as the same number in
+  the leaf's dtype (0.2, not 0.20000000298023224, for float32).
+  """
+  return {f: [float(str(v)) for v in np.asarray(getattr(gains, f)).reshape(-1)]
           for f in Gains._fields}
 
 
@@ -94,6 +101,7 @@ def save_gains(path, gains_by_controller: Mapping[str, Gains],
     document[controller] = _check_gains_dict(controller, gains_to_dict(gains))
   document["metadata"] = dict(metadata or {})
   text = json.dumps(document, indent=2, allow_nan=False)
+  text = _NUMBER_LIST.sub(lambda m: "[" + re.sub(r",\s*", ", ", m.group(1)) + "]", text)
   with open(os.fspath(path), "w", encoding="utf-8") as f:
     f.write(text + "\n")
 

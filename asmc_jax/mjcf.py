@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import dynamics
+from asmc_jax import validation
 from asmc_jax.robot import Robot
 
 # Gap between principal moments, relative to the largest, below which two
@@ -219,6 +220,7 @@ def to_mjcf(robot: Robot, name: str = "robot", actuators: bool = True) -> str:
   """
   if robot.dh_d.ndim != 1:
     raise ValueError(f"to_mjcf needs an unbatched Robot; dh_d has shape {robot.dh_d.shape}")
+  validation.check_robot("robot", robot)
   robot = jax.tree.map(_shortest_float64, robot)
   with (jax.ensure_compile_time_eval(), jax.enable_x64(True),
         jax.default_device(jax.devices("cpu")[0])):
@@ -254,7 +256,7 @@ def to_mjcf(robot: Robot, name: str = "robot", actuators: bool = True) -> str:
         f'{indent}  {_link_geom(ends[i], f"link{i + 1}_geom")}',
     ]
     indent += "  "
-  for i in reversed(range(n)):
+  for _ in range(n):
     indent = indent[:-2]
     lines.append(f"{indent}</body>")
   lines.append("  </worldbody>")
@@ -268,7 +270,11 @@ def to_mjcf(robot: Robot, name: str = "robot", actuators: bool = True) -> str:
 
 
 def save_mjcf(robot: Robot, path, name: str = "robot", actuators: bool = True) -> None:
-  """Writes ``to_mjcf(robot)`` to ``path`` (open it with ``python -m mujoco.viewer``)."""
+  """Writes ``to_mjcf(robot)`` to ``path``.
+
+  View it with ``python -m mujoco.viewer --mjcf=PATH`` (or, with MuJoCo 4,
+  ``mujoco-studio PATH``); the motors' sliders apply joint torques.
+  """
   with open(path, "w", encoding="utf-8") as f:
     f.write(to_mjcf(robot, name=name, actuators=actuators))
 

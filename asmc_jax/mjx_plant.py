@@ -35,6 +35,11 @@ as it integrates the pure-JAX plant, so the two plants differ only in how
 eq. (1) is evaluated. ``mjx_rk4_step`` steps MuJoCo's own RK4 (``mjx.step``)
 for comparison; it uses the same Butcher tableau and a zero-order hold on the
 torque, so it agrees with ours to rounding.
+
+Cost: the MJX plant is the independent check, not the fast path. On CPU a
+closed-loop step with it is about two orders of magnitude slower than with
+the pure-JAX plant, and it compiles several times longer
+(``benchmarks/mjx_vs_jax.py`` measures both on any device).
 """
 
 import contextlib

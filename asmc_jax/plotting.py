@@ -17,7 +17,10 @@ CONTROLLER_STYLES = {"SMC": dict(color="tab:blue"), "ASMC": dict(color="tab:red"
 
 
 def _grid(num_joints: int, title: str, figsize=(11, 7.5)):
-  fig = Figure(figsize=figsize, layout="constrained")
+  # Fixed margins rather than layout="constrained": the solver measures every tick
+  # label of every panel and is half the cost of writing the paper's figures.
+  fig = Figure(figsize=figsize)
+  fig.subplots_adjust(left=0.08, right=0.985, bottom=0.07, top=0.93, hspace=0.22, wspace=0.25)
   axes = fig.subplots(int(np.ceil(num_joints / 2)), 2, sharex=True, squeeze=False).ravel()
   fig.suptitle(title)
   for ax in axes[-2:]:

@@ -37,7 +37,6 @@ clipping, Adam, the finite guard) is a third, small jitted function.
 """
 
 import dataclasses
-import functools
 import math
 import time
 import tomllib
@@ -282,6 +281,9 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_int("seed", spec.seed, minimum=0)
   validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
   validation.check_positive_scalar("paper_horizon", spec.paper_horizon)
+  if spec.paper_horizon <= 1.0:
+    raise ValueError(f"paper_horizon={spec.paper_horizon} is not allowed; the paper cases "
+                     "report max |e| for t >= 1 s, so it must exceed 1")
   validation.check_positive_scalar("half_dt_tolerance", spec.half_dt_tolerance)
   if spec.rollout.record_every:
     raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
@@ -572,7 +574,10 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
 
 
 evaluate = jax.jit(batch_loss, static_argnames=("config", "loss"))
-evaluate.__doc__ = "``batch_loss``, jit-compiled (forward only)."
+evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only).
+
+Pass gains of the model's dtype, strongly typed (``paper_gains``, or
+``jnp.asarray(x, dtype)``): weakly typed leaves compile a second program."""
 
 loss_and_grad = jax.jit(jax.value_and_grad(batch_loss, has_aux=True),
                         static_argnames=("config", "loss"))
@@ -657,7 +662,7 @@ def guarded_update(optimizer: optax.GradientTransformation, params: Params, opt_
   ok = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(new_params)
   keep = lambda new, old: jnp.where(ok, new, old)
   return (jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_state, opt_state),
-          ok, optax.global_norm(grads))
+          ok, optax.tree_utils.tree_norm(grads))
 
 
 def make_step(optimizer: optax.GradientTransformation, base: controllers.Gains,

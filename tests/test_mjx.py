@@ -242,3 +242,6 @@ def test_batched_robot_is_rejected_with_a_clear_message():
     mjcf.to_mjcf(batch)
   with pytest.raises(ValueError, match="batched Robot"):
     mjx_plant.put_robots(aj.irb120(jnp.float64))
+  robot = aj.irb120(jnp.float64)
+  with pytest.raises(ValueError, match=r"robot.mass\[2\]=-1.0"):
+    mjcf.to_mjcf(robot._replace(mass=robot.mass.at[2].set(-1.0)))

@@ -5,14 +5,12 @@ Every rollout here shares one static configuration (0.2 s, batch 2, sat
 switching), so the jitted loss and its gradient compile once for the module.
 """
 
-import dataclasses
 import json
 import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 import asmc_jax as aj

@@ -8,16 +8,6 @@ import time
 
 from asmc_jax.cli.main import enable_compilation_cache, set_dtype
 
-CASE_TITLES = {
-    "normal": "normal case (no fault)",
-    "case1": "case 1: 10% torque loss in all actuators",
-    "case2": "case 2: 50% loss in actuators 1, 4, 5, 6 and 20% in 2, 3",
-}
-# Paper figure numbers: (responses, errors, SMC torques, ASMC torques) per case.
-FIGURE_NUMBERS = {"normal": (2, 3, None, None), "case1": (4, 5, 6, 7),
-                  "case2": (8, 9, 10, 11)}
-
-
 def add_parser(subparsers) -> None:
   parser = subparsers.add_parser(
       "paper", help="reproduce the paper's case study (Figs. 2-11, summary table)",
@@ -63,42 +53,22 @@ def _load_gains(path, dtype):
   return renamed
 
 
-def _series(result, index):
-  import jax  # pylint: disable=import-outside-toplevel
-
-  return jax.tree.map(lambda x: x[index], result.series)
-
-
 def write_figures(study, out: str) -> list[str]:
   """Writes the paper's Figs. 2-11 (and two extra summaries) as PNG into ``out``."""
+  import jax  # pylint: disable=import-outside-toplevel
   from asmc_jax import plotting  # pylint: disable=import-outside-toplevel
 
-  index = {label: i for i, label in enumerate(study.labels)}
+  figures = plotting.paper_figures(study.labels, study.result.series)
+  figures["max_error_summary"] = plotting.max_error_bars_figure(
+      study.table, "max |e| after the transient, per joint (dotted: 0.005 rad)")
+  asmc2 = study.labels.index(("case2", "ASMC"))
+  figures["psi_hat_case2"] = plotting.adaptive_gains_figure(
+      jax.tree.map(lambda x: x[asmc2], study.result.series), "ASMC adaptive gains, case 2")
   written = []
-
-  def save(fig, name):
-    path = os.path.join(out, name)
+  for stem, fig in figures.items():
+    path = os.path.join(out, f"{stem}.png")
     fig.savefig(path, dpi=100)
     written.append(path)
-
-  for case, (f_resp, f_err, f_smc, f_asmc) in FIGURE_NUMBERS.items():
-    series = {c: _series(study.result, index[(case, c)]) for c in ("SMC", "ASMC")}
-    title = CASE_TITLES[case]
-    save(plotting.responses_figure(series, f"Fig. {f_resp}: references and responses, {title}"),
-         f"fig{f_resp:02d}_{case}_responses.png")
-    save(plotting.errors_figure(series, f"Fig. {f_err}: tracking errors, {title}"),
-         f"fig{f_err:02d}_{case}_errors.png")
-    for number, name in ((f_smc, "SMC"), (f_asmc, "ASMC")):
-      if number is not None:
-        save(plotting.torques_figure(
-            series[name], f"Fig. {number}: control and actuator torque, {name}, {title}"),
-             f"fig{number:02d}_{case}_{name.lower()}_torques.png")
-  save(plotting.max_error_bars_figure(
-      study.table, "max |e| after the transient, per joint (dotted: 0.005 rad)"),
-       "max_error_summary.png")
-  asmc2 = _series(study.result, index[("case2", "ASMC")])
-  save(plotting.adaptive_gains_figure(asmc2, "ASMC adaptive gains, case 2"),
-       "psi_hat_case2.png")
   return written
 
 
