@@ -1,8 +1,8 @@
 """Running a sweep: chunks of ``jit(vmap(rollout))`` sharded over the local devices.
 
 * A chunk is ``batch_size`` consecutive rollouts (the last may be shorter).
-  It is padded to a multiple of the local device count (repeating its last
-  rollout), laid out on a 1-D ``Mesh`` over ``jax.local_devices()`` with
+  It is padded to min(batch_size, rollouts in the sweep), rounded up to a
+  multiple of the local device count (repeating its last rollout), laid out on a 1-D ``Mesh`` over ``jax.local_devices()`` with
   ``NamedSharding(mesh, P("batch"))``, run, and the padding dropped. Every
   chunk has the same padded shape, so the sweep compiles once.
 * Under ``jax.distributed`` with P processes, chunk i belongs to process
@@ -151,7 +151,8 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
                    processes=processes)
   if not chunks:
     return stats
-  padded = padded_batch(batch_size, mesh.size)
+  # A sweep smaller than one chunk runs at its own size, not padded up to batch_size.
+  padded = padded_batch(min(batch_size, plan.num_rollouts), mesh.size)
   batch = NamedSharding(mesh, P(BATCH_AXIS))
   replicated = NamedSharding(mesh, P())
   model = jax.device_put(plan.model, replicated)

@@ -37,6 +37,7 @@ clipping, Adam, the finite guard) is a third, small jitted function.
 """
 
 import dataclasses
+import functools
 import math
 import time
 import tomllib
@@ -129,6 +130,11 @@ class LossSpec:
     stability_weight: weight of the squared hinge past the margin.
     divergence_penalty: cost added to a diverged rollout (no gradient; it
       keeps truncated accumulators from looking cheap).
+    trust_ratio: a rollout whose largest dt max(psi / a, alpha) exceeds this
+      contributes to the gradient only through its stability penalty, taken
+      with the trajectory held fixed: the derivative through a loop this close
+      to the sampling limit grows geometrically with the horizon (measured on
+      the IRB 120 over 2 s: |grad| ~1e3 below 1.25, 1e9 to inf above 1.5).
   """
 
   ise_weight: float = 1.0
@@ -140,6 +146,7 @@ class LossSpec:
   stability_margin: float = 0.5
   stability_weight: float = 100.0
   divergence_penalty: float = 10.0
+  trust_ratio: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,6 +270,7 @@ def check_spec(spec: TuneSpec) -> None:
     raise ValueError("loss weights are all zero; give ise_weight, soft_max_weight, "
                      "effort_weight or chattering_weight > 0")
   validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
+  validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
   if l.soft_max_weight > 0 and spec.rollout.horizon <= spec.rollout.transient:
     raise ValueError(f"loss.soft_max_weight > 0 uses t >= transient={spec.rollout.transient} "
                      f"s, but horizon={spec.rollout.horizon} s leaves no samples; "
@@ -499,6 +507,9 @@ class LossAux(NamedTuple):
     stability_ratio: (B, n) dt max(psi_hat(T) / a, alpha).
     stability_penalty: (B,).
     metrics: the rollouts' ``Metrics`` (leading axis B).
+    dropped: (B,) rollouts whose trajectory derivative was left out of the
+      gradient: past ``trust_ratio``, or a finite cost with a non-finite
+      gradient (``loss_and_grad``; all False from ``evaluate``).
   """
 
   costs: jax.Array
@@ -507,6 +518,7 @@ class LossAux(NamedTuple):
   stability_ratio: jax.Array
   stability_penalty: jax.Array
   metrics: Metrics
+  dropped: jax.Array
 
 
 def batch_metrics(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
@@ -531,12 +543,73 @@ def stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: float) -> ja
   return dt * jnp.maximum(psi_max / gains.boundary, gains.alpha)
 
 
+def _direct_stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: float):
+  """``stability_ratio`` in value; in derivative, the gains' direct effect only.
+
+  psi_hat(T) = psi_hat(0) + delta int |s| dt (eq. 11) enters with the
+  integral held constant, so no derivative goes through the trajectory.
+  """
+  active = gains.delta > 0
+  safe_delta = jnp.where(active, gains.delta, 1.0)
+  surface_integral = jax.lax.stop_gradient(
+      jnp.where(active, (metrics.final_psi_hat - gains.psi0) / safe_delta, 0.0))
+  psi_max = jnp.maximum(gains.psi0 + gains.delta * surface_integral, gains.psi0)
+  return dt * jnp.maximum(psi_max / gains.boundary, gains.alpha)
+
+
+def stability_penalty(ratio: jax.Array, loss: LossSpec) -> jax.Array:
+  """weight x sum_j (relu(ratio_j - margin) / margin)^2 over the last axis."""
+  excess = jax.nn.relu(ratio - loss.stability_margin) / loss.stability_margin
+  return loss.stability_weight * jnp.sum(excess**2, axis=-1)
+
+
 def risk_measure(costs: jax.Array, risk: str, fraction: float) -> jax.Array:
   """Mean of ``costs`` (B,), or CVaR: the mean of the worst ceil(fraction B)."""
   if risk == "mean":
     return jnp.mean(costs)
   worst = max(1, math.ceil(fraction * costs.shape[0]))
   return jnp.mean(jax.lax.top_k(costs, worst)[0])
+
+
+class RolloutCost(NamedTuple):
+  """One rollout's share of the loss: ``cost = performance + penalty``."""
+
+  cost: jax.Array
+  performance: jax.Array
+  penalty: jax.Array
+  ratio: jax.Array
+  metrics: Metrics
+
+
+def rollout_cost(gains: controllers.Gains, plant, fault: Fault, model: Robot, reference,
+                 normalizers: jax.Array, config: RolloutConfig,
+                 loss: LossSpec) -> tuple[jax.Array, RolloutCost]:
+  """One rollout's cost: weighted normalised terms + divergence + stability penalty.
+
+  A diverged rollout adds ``divergence_penalty`` x (1 + the share of the
+  horizon lost), with no gradient. Returns (cost, its parts).
+  """
+  metrics = rollout(plant, model, gains, fault, reference, config).metrics
+  terms = cost_terms(metrics)
+  weights = (loss.ise_weight, loss.soft_max_weight, loss.effort_weight,
+             loss.chattering_weight)
+  cost = sum(w * term / norm for w, term, norm in zip(weights, terms, normalizers) if w)
+  lost = (config.horizon - jnp.minimum(metrics.divergence_time, config.horizon)) / config.horizon
+  diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
+  performance = cost + jax.lax.stop_gradient(diverged)
+  ratio = stability_ratio(gains, metrics, config.dt)
+  penalty = stability_penalty(ratio, loss)
+  total = performance + penalty
+  return total, RolloutCost(total, performance, penalty, ratio, metrics)
+
+
+def _loss_from_parts(parts: RolloutCost, loss: LossSpec, dropped=None) -> tuple[jax.Array,
+                                                                               LossAux]:
+  value = risk_measure(parts.cost, loss.risk, loss.cvar_fraction)
+  performance = risk_measure(parts.performance, loss.risk, loss.cvar_fraction)
+  dropped = jnp.zeros(parts.cost.shape, bool) if dropped is None else dropped
+  return value, LossAux(parts.cost, performance, cost_terms(parts.metrics), parts.ratio,
+                        parts.penalty, parts.metrics, dropped)
 
 
 def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
@@ -556,21 +629,45 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
   Returns:
     () loss and diagnostics.
   """
-  metrics = batch_metrics(gains, scenarios, model, reference, config)
-  terms = cost_terms(metrics)
-  weights = (loss.ise_weight, loss.soft_max_weight, loss.effort_weight,
-             loss.chattering_weight)
-  costs = sum(w * term / norm for w, term, norm in zip(weights, terms, normalizers) if w)
-  ratio = stability_ratio(gains, metrics, config.dt)
-  excess = jax.nn.relu(ratio - loss.stability_margin) / loss.stability_margin
-  penalty = loss.stability_weight * jnp.sum(excess**2, axis=-1)
-  lost = (config.horizon - jnp.minimum(metrics.divergence_time, config.horizon)) / config.horizon
-  diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
-  costs = costs + jax.lax.stop_gradient(diverged)
-  performance = risk_measure(costs, loss.risk, loss.cvar_fraction)
-  costs = costs + penalty
-  value = risk_measure(costs, loss.risk, loss.cvar_fraction)
-  return value, LossAux(costs, performance, terms, ratio, penalty, metrics)
+  one = lambda plant, fault: rollout_cost(gains, plant, fault, model, reference, normalizers,
+                                          config, loss)[1]
+  return _loss_from_parts(jax.vmap(one)(scenarios.plant, scenarios.fault), loss)
+
+
+def _all_finite_per_row(tree) -> jax.Array:
+  leaves = [jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in jax.tree.leaves(tree)]
+  return functools.reduce(jnp.logical_and, leaves)
+
+
+def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
+                         reference, normalizers: jax.Array, config: RolloutConfig,
+                         loss: LossSpec):
+  """``batch_loss`` and its gradient, assembled from per-rollout gradients.
+
+  d loss / d gains = sum_b (d risk / d c_b) (d c_b / d gains). A rollout past
+  ``loss.trust_ratio``, or whose cost is finite but whose gradient is not, is
+  "dropped" (``aux.dropped``): its d c_b / d gains is replaced by the
+  derivative of its stability penalty with the trajectory held fixed, which
+  still pushes its gains back from the limit. With nothing dropped this is
+  ``grad(batch_loss)``.
+  """
+  def one(g, plant, fault):
+    return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss)
+
+  (costs, parts), per_rollout = jax.vmap(jax.value_and_grad(one, has_aux=True),
+                                         in_axes=(None, 0, 0))(
+      gains, scenarios.plant, scenarios.fault)
+  weights = jax.grad(lambda c: risk_measure(c, loss.risk, loss.cvar_fraction))(costs)
+  untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
+  dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(per_rollout))
+  metrics = jax.lax.stop_gradient(parts.metrics)
+  direct = jax.vmap(jax.grad(lambda g, m: stability_penalty(
+      _direct_stability_ratio(g, m, config.dt), loss)), in_axes=(None, 0))(gains, metrics)
+  mask = lambda x: dropped.reshape((-1,) + (1,) * (x.ndim - 1))
+  grad = jax.tree.map(
+      lambda g, d: jnp.tensordot(weights, jnp.where(mask(g), d, g), axes=1),
+      per_rollout, direct)
+  return _loss_from_parts(parts, loss, dropped), grad
 
 
 evaluate = jax.jit(batch_loss, static_argnames=("config", "loss"))
@@ -579,10 +676,10 @@ evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only).
 Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 ``jnp.asarray(x, dtype)``): weakly typed leaves compile a second program."""
 
-loss_and_grad = jax.jit(jax.value_and_grad(batch_loss, has_aux=True),
-                        static_argnames=("config", "loss"))
+loss_and_grad = jax.jit(_batch_loss_and_grad, static_argnames=("config", "loss"))
 loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
-                         "jit-compiled; gradients for every ``Gains`` field.")
+                         "jit-compiled; gradients for every ``Gains`` field, rollouts "
+                         "with a non-finite gradient left out (``aux.dropped``).")
 
 
 def normalizers_for(aux: LossAux) -> jax.Array:
@@ -690,7 +787,9 @@ class StepRecord(NamedTuple):
   batch-mean ``stability_penalty`` and the batch's ``max_stability_ratio``
   (dt max(psi / a, alpha)); ``val_loss`` is the validation loss after the step
   (None when not validated or rejected). ``step_time`` is the wall time of the
-  gradient and update [s], ``val_time`` that of the validation.
+  gradient and update [s], ``val_time`` that of the validation. ``dropped``
+  counts training rollouts left out of the gradient (finite cost, non-finite
+  gradient).
   """
 
   step: int
@@ -702,6 +801,7 @@ class StepRecord(NamedTuple):
   val_time: float
   stability_penalty: float
   max_stability_ratio: float
+  dropped: int = 0
 
 
 @dataclasses.dataclass
@@ -802,7 +902,8 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
                         grad_norm=float(grad_norm), step_time=step_time,
                         val_time=time.perf_counter() - start - step_time,
                         stability_penalty=float(jnp.mean(aux.stability_penalty)),
-                        max_stability_ratio=float(jnp.max(aux.stability_ratio)))
+                        max_stability_ratio=float(jnp.max(aux.stability_ratio)),
+                        dropped=int(jnp.sum(aux.dropped)))
     history.append(record)
     if on_step is not None:
       on_step(record)

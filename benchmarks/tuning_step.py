@@ -53,6 +53,24 @@ def _is_oom(err: Exception) -> bool:
   return "RESOURCE_EXHAUSTED" in text or "Out of memory" in text or "out of memory" in text
 
 
+def compile_case(batch: int, horizon: float, checkpoint_every: int, dtype: str) -> dict:
+  """Compiled memory of value-and-grad for one case, without running it.
+
+  XLA's memory analysis is static, so this sizes problems larger than the
+  machine (e.g. 4 000 steps x 4 096 rollouts on a laptop CPU).
+  """
+  dtype = jnp.dtype(dtype)
+  spec, args = _problem(batch, horizon, checkpoint_every, dtype)
+  row = dict(batch=batch, horizon=horizon, steps=spec.rollout.num_steps,
+             checkpoint_every=checkpoint_every, dtype=str(dtype))
+  grad, grad_lower, grad_compile = common.compile_timed(tuning.loss_and_grad, *args,
+                                                        spec.rollout, spec.loss)
+  row["grad_compile_s"] = grad_lower + grad_compile
+  row["grad_temp_MB"] = common.compiled_memory(grad).get("temp_bytes", float("nan")) / 2**20
+  row["status"] = "compiled only"
+  return row
+
+
 def run_case(batch: int, horizon: float, checkpoint_every: int, dtype: str,
              repeats: int) -> dict:
   """Times and memory of one (batch, horizon, checkpoint_every)."""
@@ -114,9 +132,22 @@ def main(argv=None) -> int:
   parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
   parser.add_argument("--no-isolate", action="store_true",
                       help="run every case in this process (GPU peaks then accumulate)")
+  parser.add_argument("--compile-only", action="store_true",
+                      help="compile value-and-grad and report its memory; run nothing")
   parser.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
   common.enable_x64_if_needed([args.dtype])
+  if args.compile_only:
+    rows = [compile_case(b, h, c, args.dtype) for h in args.horizon for b in args.batch
+            for c in args.checkpoint_every]
+    for row in rows:
+      print(json.dumps(row), flush=True)
+    common.write_results("tuning_memory", "Tuning gradient: compiled memory", common.device_info(),
+                         rows, ["batch", "horizon", "checkpoint_every", "grad_temp_MB",
+                                "grad_compile_s"], out_dir=args.out_dir,
+                         notes=f"XLA compiled temporaries of value-and-grad, dtype {args.dtype}; "
+                               "nothing run.")
+    return 0
 
   cases = [(b, h, c) for h in args.horizon for b in args.batch for c in args.checkpoint_every]
   if args.single:

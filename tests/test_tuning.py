@@ -5,6 +5,7 @@ Every rollout here shares one static configuration (0.2 s, batch 2, sat
 switching), so the jitted loss and its gradient compile once for the module.
 """
 
+import dataclasses
 import json
 import pathlib
 
@@ -23,8 +24,10 @@ FD_EPS = 1e-5  # relative (log-space) step: truncation ~eps^2, round-off ~1e-16 
 HALF_DT_RTOL = 0.03
 
 CONFIG = aj.RolloutConfig(horizon=0.2, transient=0.1, switching="sat", record_every=0)
+# The paper's ASMC reaches dt psi_hat / a = 1.3 within these 0.2 s: trust_ratio = 2 keeps
+# every rollout's trajectory derivative, so the gradient is the exact one.
 LOSS = tuning.LossSpec(ise_weight=1.0, soft_max_weight=0.5, effort_weight=0.2,
-                       chattering_weight=0.2, risk="cvar", cvar_fraction=0.5)
+                       chattering_weight=0.2, risk="cvar", cvar_fraction=0.5, trust_ratio=2.0)
 
 
 def _spec(controller, **optimizer):
@@ -138,17 +141,29 @@ def test_nonfinite_update_leaves_optimizer_state_untouched():
   assert int(adam.count) == 2 and np.all(np.isfinite(adam.mu["alpha"]))
 
 
-def test_nan_in_the_rollout_is_rejected_by_the_step(problem):
+def test_nan_in_a_rollout_is_dropped_and_a_nan_loss_is_rejected(problem):
   model, reference, scenarios, norms = problem
-  bad = scenarios._replace(plant=scenarios.plant._replace(
-      mass=scenarios.plant.mass.at[1, 2].set(jnp.nan)))
   gains = tuning.paper_gains("asmc")
   spec = tuning.ParamSpec(tune=("alpha", "boundary", "delta"))
   params = tuning.init_params(gains, spec)
   optimizer = tuning.make_optimizer(tuning.OptimizerSpec())
   state = optimizer.init(params)
   step = tuning.make_step(optimizer, gains, spec)
-  (loss, _), grad = tuning.loss_and_grad(gains, bad, model, reference, norms, CONFIG, LOSS)
+  # A NaN plant: that rollout diverges at once, costs the divergence penalty and
+  # is left out of the gradient; the step goes ahead on the other rollout.
+  bad = scenarios._replace(plant=scenarios.plant._replace(
+      mass=scenarios.plant.mass.at[1, 2].set(jnp.nan)))
+  (loss, aux), grad = tuning.loss_and_grad(gains, bad, model, reference, norms, CONFIG, LOSS)
+  np.testing.assert_array_equal(aux.metrics.diverged, [False, True])
+  np.testing.assert_array_equal(aux.dropped, [False, True])
+  assert float(aux.costs[1]) >= LOSS.divergence_penalty
+  new_params, _, ok, _ = step(params, state, loss, grad)
+  assert bool(ok)
+  assert all(np.isfinite(v).all() for v in jax.tree.leaves(new_params))
+  # A NaN loss (here a NaN normaliser) is rejected and leaves the state as it was.
+  (loss, _), grad = tuning.loss_and_grad(gains, scenarios, model, reference,
+                                         norms.at[0].set(jnp.nan), CONFIG, LOSS)
+  assert not np.isfinite(float(loss))
   new_params, new_state, ok, _ = step(params, state, loss, grad)
   assert not bool(ok)
   jax.tree.map(np.testing.assert_array_equal, (new_params, new_state), (params, state))
@@ -275,3 +290,91 @@ def test_cli_reports_a_missing_config(tmp_path, capsys):
   from asmc_jax.cli.main import main  # pylint: disable=import-outside-toplevel
   assert main(["tune", str(tmp_path / "none.toml"), "--out", str(tmp_path / "o")]) == 2
   assert "no such config" in capsys.readouterr().err
+
+
+def test_gradient_equals_grad_of_the_batch_loss(problem):
+  model, reference, scenarios, norms = problem
+  gains = tuning.paper_gains("asmc")
+  (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                          CONFIG, LOSS)
+  (ref_value, _), ref_grad = jax.value_and_grad(tuning.batch_loss, has_aux=True)(
+      gains, scenarios, model, reference, norms, CONFIG, LOSS)
+  assert not bool(jnp.any(aux.dropped))
+  np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-12)
+  for field in ("alpha", "boundary", "delta", "psi0"):
+    np.testing.assert_allclose(getattr(grad, field), getattr(ref_grad, field), rtol=1e-9,
+                               atol=1e-12 * float(jnp.max(jnp.abs(getattr(ref_grad, field)))))
+
+
+@jax.custom_jvp
+def _zero_with_inf_derivative(x, flag):
+  """0 x x in value; derivative inf where ``flag`` (a stand-in for an exploding one)."""
+  return 0.0 * x
+
+
+@_zero_with_inf_derivative.defjvp
+def _zero_with_inf_derivative_jvp(primals, tangents):
+  x, flag = primals
+  return 0.0 * x, tangents[0] * jnp.where(flag, jnp.inf, 0.0)
+
+
+def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(problem):
+  model, reference, scenarios, norms = problem
+  gains = tuning.paper_gains("asmc")
+  strict = dataclasses.replace(LOSS, trust_ratio=1.0)  # drops the rollout at 1.3, keeps 0.76
+  (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                          CONFIG, strict)
+  ratio = np.asarray(aux.stability_ratio).max(-1)
+  np.testing.assert_array_equal(aux.dropped, ratio > 1.0)
+  assert aux.dropped.any() and not aux.dropped.all()
+  (ref_value, _), _ = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
+                                           LOSS)
+  assert float(value) == float(ref_value)
+  weights = jax.grad(lambda c: tuning.risk_measure(c, "cvar", LOSS.cvar_fraction))(aux.costs)
+  expected = 0.0
+  for b in range(2):
+    one = jax.tree.map(lambda x: x[b], scenarios)
+    if aux.dropped[b]:
+      metrics = jax.tree.map(lambda x: x[b], aux.metrics)
+      g = jax.grad(lambda g_: tuning.stability_penalty(
+          tuning._direct_stability_ratio(g_, metrics, CONFIG.dt), strict))(gains)
+    else:
+      g = jax.grad(lambda g_: tuning.rollout_cost(g_, one.plant, one.fault, model, reference,
+                                                  norms, CONFIG, strict)[0])(gains)
+    expected = jax.tree.map(lambda e, x: e + weights[b] * x, expected, g) if b else \
+        jax.tree.map(lambda x: weights[b] * x, g)
+  for field in ("alpha", "boundary", "delta"):
+    np.testing.assert_allclose(getattr(grad, field), getattr(expected, field), rtol=1e-10)
+
+
+@pytest.mark.parametrize("poisoned", ["worst", "other"])
+def test_a_rollout_with_a_nonfinite_gradient_is_left_out(problem, monkeypatch, poisoned):
+  model, reference, scenarios, norms = problem
+  gains = tuning.paper_gains("asmc")
+  (value, aux), clean = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                             CONFIG, LOSS)
+  worst = int(jnp.argmax(aux.costs))  # CVaR of the worst half of 2 = that rollout alone
+  target = worst if poisoned == "worst" else 1 - worst
+  mass = scenarios.plant.mass[target, 0]
+  original = tuning.rollout_cost
+
+  def poisoned_cost(g, plant, fault, *args):
+    cost, metrics = original(g, plant, fault, *args)
+    return cost + _zero_with_inf_derivative(g.alpha[0], plant.mass[0] == mass), metrics
+
+  monkeypatch.setattr(tuning, "rollout_cost", poisoned_cost)
+  fresh = jax.jit(lambda *a: tuning._batch_loss_and_grad(*a, CONFIG, LOSS))  # traces the patch
+  (value_p, aux_p), grad = fresh(gains, scenarios, model, reference, norms)
+  assert float(value_p) == float(value)
+  np.testing.assert_array_equal(aux_p.dropped, np.arange(2) == target)
+  for field in ("alpha", "boundary", "delta"):
+    g = np.asarray(getattr(grad, field))
+    assert np.isfinite(g).all(), field
+    if poisoned == "other":  # the dropped rollout had no weight: nothing changes
+      np.testing.assert_array_equal(g, getattr(clean, field))
+    else:  # only the direct derivative of the worst rollout's stability penalty is left
+      ratio = lambda gains_: tuning._direct_stability_ratio(
+          gains_, jax.tree.map(lambda x: x[target], aux.metrics), CONFIG.dt)
+      direct = jax.grad(lambda gains_: tuning.stability_penalty(ratio(gains_), LOSS))(gains)
+      np.testing.assert_allclose(g, getattr(direct, field), rtol=1e-12, atol=0)
+      assert field == "alpha" or np.any(g != 0.0), field

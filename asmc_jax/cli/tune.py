@@ -115,6 +115,8 @@ def run(args) -> int:
   def progress(r):
     val = f"{r.val_loss:.5g}" if r.val_loss is not None else "-"
     status = "" if r.accepted else "  rejected (non-finite loss or gradient)"
+    if r.dropped:
+      status += f"  ({r.dropped} rollouts steered by the penalty alone)"
     print(f"step {r.step:4d}/{spec.optimizer.steps}  loss {r.loss:.5g}  val {val}  "
           f"(penalty {r.stability_penalty:.3g}, dt psi/a {r.max_stability_ratio:.3g})  "
           f"|grad| {r.grad_norm:.3g}  step {r.step_time:.2f} s + val {r.val_time:.2f} s"
