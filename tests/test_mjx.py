@@ -245,3 +245,22 @@ def test_batched_robot_is_rejected_with_a_clear_message():
   robot = aj.irb120(jnp.float64)
   with pytest.raises(ValueError, match=r"robot.mass\[2\]=-1.0"):
     mjcf.to_mjcf(robot._replace(mass=robot.mass.at[2].set(-1.0)))
+
+
+def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+
+  def spec(plant):
+    return {"name": f"mjx_{plant}",
+            "simulation": {"horizon": 0.05, "transient": 0.02, "plant": plant},
+            "controllers": {"names": ["asmc"]},
+            "phi": {"mode": "random", "samples": 2, "low": 0.4, "high": 1.0, "seed": 1},
+            "parameter_error": {"mode": "random", "levels": [0.1], "seed": 1},
+            "run": {"batch_size": 2}}
+
+  with_mjx, with_jax = sweep.run_sweep(spec("mjx")), sweep.run_sweep(spec("jax"))
+  assert 'plant = "mjx"' in with_mjx.attrs["spec"]
+  np.testing.assert_array_equal(with_mjx["phi"].values, with_jax["phi"].values)
+  for name in ("max_abs_error", "iae", "final_psi_hat"):
+    np.testing.assert_allclose(with_mjx[name].values, with_jax[name].values, rtol=1e-9,
+                               atol=1e-12, err_msg=name)
