@@ -29,6 +29,10 @@ pushed psi / a up would "win" on integration artefacts. The stability penalty
 (psi_hat is non-decreasing, so its final value is its maximum) keeps the gains
 below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluates tuned gains
 with dt halved, and ``discrete_time_report`` flags gains past the margin.
+Near the limit the derivative through the rollout itself explodes, so the
+gradient is assembled per rollout: one with r above ``trust_ratio`` (1 by
+default) or with a non-finite gradient contributes only its penalty's
+derivative at a fixed trajectory (``_batch_loss_and_grad``).
 
 Everything heavy is one of two jitted functions of the gains,
 ``loss_and_grad`` and ``evaluate``; both call the one ``rollout`` under
@@ -521,14 +525,6 @@ class LossAux(NamedTuple):
   dropped: jax.Array
 
 
-def batch_metrics(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
-                  reference, config: RolloutConfig) -> Metrics:
-  """``rollout`` vmapped over the scenarios with shared gains; leaves (B, ...)."""
-  def one(plant, fault):
-    return rollout(plant, model, gains, fault, reference, config).metrics
-  return jax.vmap(one)(scenarios.plant, scenarios.fault)
-
-
 def cost_terms(metrics: Metrics) -> Terms:
   """The raw tracking, effort and chattering terms of each rollout."""
   return Terms(ise=jnp.sum(metrics.ise, axis=-1),
@@ -678,8 +674,10 @@ Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 
 loss_and_grad = jax.jit(_batch_loss_and_grad, static_argnames=("config", "loss"))
 loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
-                         "jit-compiled; gradients for every ``Gains`` field, rollouts "
-                         "with a non-finite gradient left out (``aux.dropped``).")
+                         "jit-compiled; gradients for every ``Gains`` field. Rollouts "
+                         "past ``loss.trust_ratio`` or with a non-finite gradient count "
+                         "only through their stability penalty (``aux.dropped``; see "
+                         "``_batch_loss_and_grad``).")
 
 
 def normalizers_for(aux: LossAux) -> jax.Array:
@@ -788,8 +786,8 @@ class StepRecord(NamedTuple):
   (dt max(psi / a, alpha)); ``val_loss`` is the validation loss after the step
   (None when not validated or rejected). ``step_time`` is the wall time of the
   gradient and update [s], ``val_time`` that of the validation. ``dropped``
-  counts training rollouts left out of the gradient (finite cost, non-finite
-  gradient).
+  counts training rollouts whose trajectory derivative was left out of the
+  gradient (past ``loss.trust_ratio``, or not finite).
   """
 
   step: int
