@@ -30,6 +30,7 @@ from asmc_jax import faults as faults_lib
 from asmc_jax import metrics as metrics_lib
 from asmc_jax.dynamics import body_inertias
 from asmc_jax import integrators
+from asmc_jax import linalg
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import RolloutConfig, RolloutResult
@@ -273,32 +274,12 @@ def _crba(arm: _Arm, joints) -> list:
   return entries
 
 
-def _solve_spd(a, b) -> list:
-  """Cholesky solve of a x = b for scalars (as ``linalg.cholesky_solve``)."""
-  n = len(b)
-  lower = [[None] * n for _ in range(n)]
-  inv_diag = [None] * n
-  for j in range(n):
-    d = a[j][j] - sum(lower[j][k] * lower[j][k] for k in range(j))
-    inv_diag[j] = jax.lax.rsqrt(d)
-    lower[j][j] = d * inv_diag[j]
-    for i in range(j + 1, n):
-      s = a[i][j] - sum(lower[i][k] * lower[j][k] for k in range(j))
-      lower[i][j] = s * inv_diag[j]
-  y = [None] * n
-  for i in range(n):
-    y[i] = (b[i] - sum(lower[i][k] * y[k] for k in range(i))) * inv_diag[i]
-  x = [None] * n
-  for i in reversed(range(n)):
-    x[i] = (y[i] - sum(lower[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
-  return x
-
-
 def _forward_dynamics(arm: _Arm, q, qd, tau) -> JointVector:
   """q'' = M^{-1}(tau - C q' - g), eq. (3)."""
   joints = _joints(arm, q)
   bias = _rnea(arm, joints, qd, None)
-  return JointVector(_solve_spd(_crba(arm, joints), [t - b for t, b in zip(tau, bias)]))
+  rhs = [t - b for t, b in zip(tau, bias)]
+  return JointVector(linalg.cholesky_solve_entries(_crba(arm, joints), rhs))
 
 
 # --- Parameter table: one column per rollout ---------------------------------

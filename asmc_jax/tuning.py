@@ -303,12 +303,7 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_gains(init, 6)
   if spec.controller == "smc" and np.any(np.asarray(init.delta) != 0):
     raise ValueError("init.delta must be 0 for controller 'smc'")
-  for name in p.tune:
-    value = np.asarray(getattr(init, name))
-    if np.any(value <= 0):
-      raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
-                       f"(the {p.transform} reparameterisation needs a positive start); "
-                       f"set init.{name} > 0 in the config")
+  _check_positive_start(init, p)
 
 
 # --- TOML ------------------------------------------------------------------------
@@ -699,19 +694,24 @@ def _inverse(transform: str, gain):
   return jnp.log(gain) if transform == "log" else gain + jnp.log(-jnp.expm1(-gain))
 
 
-def init_params(gains: controllers.Gains, spec: ParamSpec) -> Params:
-  """Unconstrained parameters reproducing ``gains`` (shared fields: their mean).
-
-  Raises:
-    ValueError: a tuned gain is not > 0 (log / softplus need a positive start).
-  """
-  params = {}
+def _check_positive_start(gains: controllers.Gains, spec: ParamSpec) -> None:
   for name in spec.tune:
     value = np.asarray(getattr(gains, name))
     if np.any(value <= 0):
       raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
                        f"(the {spec.transform} reparameterisation needs a positive "
                        f"start); set init.{name} > 0 in the config")
+
+
+def init_params(gains: controllers.Gains, spec: ParamSpec) -> Params:
+  """Unconstrained parameters reproducing ``gains`` (shared fields: their mean).
+
+  Raises:
+    ValueError: a tuned gain is not > 0 (log / softplus need a positive start).
+  """
+  _check_positive_start(gains, spec)
+  params = {}
+  for name in spec.tune:
     value = jnp.asarray(getattr(gains, name))
     if name in spec.shared:
       value = jnp.mean(value, keepdims=True)
