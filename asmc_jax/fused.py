@@ -342,6 +342,9 @@ def _columns(plant, model, gains, fault, reference, q0, qd0) -> dict:
 # --- The kernel --------------------------------------------------------------
 
 
+STAGE_FORMS = {"loop": integrators.looped_rk4, "unrolled": integrators.unrolled_rk4}
+
+
 def _metric_layout(n: int, dtype):
   """(name, per_joint, initial value) of every ``Accumulator`` field."""
   with jax.ensure_compile_time_eval():
@@ -350,12 +353,11 @@ def _metric_layout(n: int, dtype):
           for name, value in acc._asdict().items()]
 
 
-def _step_fn(config: RolloutConfig, n: int, dtype, get):
+def _step_fn(config: RolloutConfig, n: int, dtype, get, stage_form: str):
   """The scan body of ``rollout`` on per-joint scalars; ``get(name)`` reads an input row."""
   dt = jnp.asarray(config.dt, dtype)
   layout = _metric_layout(n, dtype)
-  # Written out: inside the kernel a loop over the stages would only add overhead.
-  integrate = dict(INTEGRATORS, rk4=integrators.unrolled_rk4)[config.integrator]
+  integrate = dict(INTEGRATORS, rk4=STAGE_FORMS[stage_form])[config.integrator]
   h = config.dt / config.plant_substeps
 
   def plant_step(plant, q, qd, tau_a):
@@ -442,9 +444,10 @@ def _next_pow2(x: int) -> int:
   return 1 << max(0, (x - 1).bit_length())
 
 
-@functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "interpret"))
+@functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
+                                             "interpret"))
 def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
-                 interpret):
+                 stage_form, interpret):
   from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
 
   n = model.dh_d.shape[-1]
@@ -464,7 +467,7 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
 
   def kernel(table_ref, out_ref):
     get = lambda name: table_ref[index[name], :]
-    step, init = _step_fn(config, n, dtype, get)
+    step, init = _step_fn(config, n, dtype, get, stage_form)
     carry = jax.lax.fori_loop(0, config.num_steps, step, init(get("onset")))
     for r, value in enumerate(_outputs(carry, n, dtype)):
       out_ref[r, :] = value
@@ -500,7 +503,9 @@ def supported(config: RolloutConfig) -> bool:
 def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    fault: faults_lib.Fault, reference: Sinusoid,
                    config: RolloutConfig = RolloutConfig(record_every=0), q0=None, qd0=None,
-                   block: int = 32, num_warps: int = 1) -> RolloutResult:
+                   block: int = 32, num_warps: int = 1,
+                   stage_form: str = "loop",
+                   interpret: Optional[bool] = None) -> RolloutResult:
   """Batched rollouts (metrics only) in one GPU kernel; same results as ``simulate``.
 
   Args:
@@ -510,6 +515,11 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     q0, qd0: (B, n) initial states; zero by default.
     block: rollouts per GPU program (a power of two).
     num_warps: warps per program.
+    stage_form: the RK4 stages as a loop inside the kernel (``"loop"``: the
+      dynamics compiled once) or written out (``"unrolled"``: four copies,
+      no loop overhead, a far longer GPU compile).
+    interpret: run Pallas' interpreter instead of the GPU kernel; None: when
+      JAX's backend is not a GPU.
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -521,12 +531,16 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"simulate_fused needs a Sinusoid reference, got {type(reference).__name__}")
   if block < 1 or block & (block - 1):
     raise ValueError(f"block={block} must be a power of two")
+  if stage_form not in STAGE_FORMS:
+    raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   batch = gains.alpha.shape[0]
   n = model.dh_d.shape[-1]
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
-  interpret = jax.default_backend() != "gpu"
+  if interpret is None:
+    interpret = jax.default_backend() != "gpu"
   metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
-                         block=block, num_warps=num_warps, interpret=interpret)
+                         block=block, num_warps=num_warps, stage_form=stage_form,
+                         interpret=interpret)
   return RolloutResult(metrics=metrics, series=None)

@@ -34,7 +34,8 @@ __all__ = ("SweepRun", "SweepSpec", "execute", "format_summary", "load_results",
 
 
 def load_spec(spec_or_path, *, quick: bool = False, size: Optional[int] = None,
-              batch_size: Optional[int] = None, gains: Optional[str] = None) -> SweepSpec:
+              batch_size: Optional[int] = None, gains: Optional[str] = None,
+              engine: Optional[str] = None) -> SweepSpec:
   """A validated ``SweepSpec`` from a TOML path, a dict or a ``SweepSpec``.
 
   Args:
@@ -44,11 +45,13 @@ def load_spec(spec_or_path, *, quick: bool = False, size: Optional[int] = None,
     batch_size: rollouts per chunk (replaces ``run.batch_size``).
     gains: a gains JSON file (``asmc_jax.gains_io`` format) replacing
       ``controllers.gains_file``.
+    engine: ``"xla"`` or ``"fused"`` (replaces ``run.engine``).
 
   Raises:
     ValueError: naming the bad key or value.
   """
-  return parse(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains_file=gains)
+  return parse(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains_file=gains,
+               engine=engine)
 
 
 @dataclasses.dataclass
@@ -102,6 +105,7 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
   if spec.spec["simulation"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
     jax.config.update("jax_enable_x64", True)
   plan = sweep_plan.expand(spec)
+  sweep_run.ENGINES[spec.engine](plan.config, sweep_run.local_mesh())  # refuses before any write
   if out is None:
     if jax.process_count() > 1:
       raise ValueError("out=None keeps results in one process; give a shared out "
@@ -119,14 +123,14 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
 
 def run_sweep(spec_or_path, out=None, quick: bool = False, *, size: Optional[int] = None,
               batch_size: Optional[int] = None, gains: Optional[str] = None,
-              progress: bool = False) -> xr.Dataset:
+              engine: Optional[str] = None, progress: bool = False) -> xr.Dataset:
   """Runs a sweep and returns its labelled results.
 
   Args:
     spec_or_path: TOML path, dict or ``SweepSpec``.
     out: zarr folder to write (resumed if it holds the same sweep); None keeps
       the results in memory.
-    quick, size, batch_size, gains: as in ``load_spec``.
+    quick, size, batch_size, gains, engine: as in ``load_spec``.
     progress: show a progress bar on stderr.
 
   Returns:
@@ -135,7 +139,8 @@ def run_sweep(spec_or_path, out=None, quick: bool = False, *, size: Optional[int
   Note:
     a ``float64`` spec turns on ``jax_enable_x64``.
   """
-  spec = load_spec(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains=gains)
+  spec = load_spec(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains=gains,
+                   engine=engine)
   return execute(spec, out, progress=progress).dataset
 
 

@@ -26,6 +26,7 @@ import time
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
@@ -120,6 +121,44 @@ def batched_rollout(config: RolloutConfig, mesh: Mesh):
                  out_shardings=batch)
 
 
+@functools.lru_cache(maxsize=16)
+def fused_rollout(config: RolloutConfig, mesh: Mesh, interpret: Optional[bool] = None):
+  """``batched_rollout``'s signature and metrics, each device's rows as one fused kernel.
+
+  ``asmc_jax.fused.simulate_fused`` under ``shard_map`` (the kernel is not
+  partitioned by XLA, so each device runs its own block of rollouts).
+  ``interpret`` None: the GPU kernel, refused on other backends; True: Pallas'
+  interpreter (slow; for checks).
+
+  Raises:
+    ValueError: ``interpret`` is None and the backend is not a GPU.
+  """
+  from asmc_jax import fused  # pylint: disable=import-outside-toplevel
+
+  if interpret is None:
+    if jax.default_backend() != "gpu":
+      raise ValueError(f"run.engine='fused' needs a GPU, but JAX's backend is "
+                       f"{jax.default_backend()!r}; use run.engine='xla' (--engine xla)")
+    interpret = False
+  batch = P(BATCH_AXIS)
+
+  def local(plant, model, gains, fault, reference):
+    rows = gains.alpha.shape[0]
+    tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (rows,) + x.shape), tree)
+    return fused.simulate_fused(plant, tile(model), gains, fault, tile(reference), config,
+                                interpret=interpret)
+
+  sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch, P(), batch, batch, P()),
+                          out_specs=batch, check_vma=False)
+  return jax.jit(sharded,
+                 in_shardings=tuple(NamedSharding(mesh, s) for s in (batch, P(), batch, batch,
+                                                                      P())),
+                 out_shardings=NamedSharding(mesh, batch))
+
+
+ENGINES = {"xla": batched_rollout, "fused": fused_rollout}
+
+
 def padded_batch(batch_size: int, num_devices: int) -> int:
   return -(-batch_size // num_devices) * num_devices
 
@@ -158,7 +197,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   model = jax.device_put(plan.model, replicated)
   reference = jax.device_put(plan.reference, replicated)
   layout = sweep_store.result_layout(plan)
-  fn = batched_rollout(plan.config, mesh)
+  fn = ENGINES[plan.spec.engine](plan.config, mesh)
 
   def launch(index):
     start, stop, inputs = chunk_inputs(plan, index, batch_size, padded)

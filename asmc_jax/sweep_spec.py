@@ -57,6 +57,9 @@ inclusive ``linspace``)::
 
   [run]
   batch_size = 1024               # [1024] rollouts per chunk (not part of the result)
+  engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": the whole
+                                  # rollout as one GPU kernel (asmc_jax.fused: GPU only,
+                                  # plant "jax", no series; same results to rounding)
 
   [summary]
   tolerance = 0.005               # [0.005] rad, the max|e| bound of the summary
@@ -121,7 +124,8 @@ PHI_KEYS = {"random": ("samples", "low", "high", "seed"),
 ERROR_KEYS = {"none": (), "scale": ("levels", "fields"),
               "random": ("levels", "fields", "seed", "draws")}
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
-RUN_DEFAULTS = {"batch_size": 1024}
+RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla"}
+ENGINES = ("xla", "fused")
 SUMMARY_DEFAULTS = {"tolerance": 0.005}
 
 # Keys of a normalised spec that do not change what a sweep computes.
@@ -462,7 +466,17 @@ def _output(table: dict) -> dict:
 def _run(table: dict) -> dict:
   _check_keys("run", table, RUN_DEFAULTS)
   t = {**RUN_DEFAULTS, **table}
-  return {"batch_size": _integer("run.batch_size", t["batch_size"], 1)}
+  return {"batch_size": _integer("run.batch_size", t["batch_size"], 1),
+          "engine": _choice("run.engine", t["engine"], ENGINES)}
+
+
+def _check_engine(run: dict, simulation: dict, output: dict) -> None:
+  if run["engine"] != "fused":
+    return
+  if simulation["plant"] != "jax":
+    _fail("run.engine", "fused", f"it needs simulation.plant='jax', got {simulation['plant']!r}")
+  if output["series"]:
+    _fail("run.engine", "fused", "it computes metrics only; set output.series = false")
 
 
 def _summary(table: dict) -> dict:
@@ -486,7 +500,8 @@ def _merge(base: dict, override: dict) -> dict:
 
 def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] = None,
               quick: bool = False, size: Optional[int] = None,
-              gains_file: Optional[str] = None, batch_size: Optional[int] = None) -> dict:
+              gains_file: Optional[str] = None, batch_size: Optional[int] = None,
+              engine: Optional[str] = None) -> dict:
   """The validated spec with every default filled in.
 
   Args:
@@ -497,6 +512,7 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
     size: number of random phi samples, or of points per phi level range.
     gains_file: a gains JSON file that replaces ``controllers.gains_file``.
     batch_size: replaces ``run.batch_size``.
+    engine: replaces ``run.engine``.
 
   Returns:
     a dict of plain Python values (see the module docstring).
@@ -528,6 +544,10 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
   run = _run(raw.get("run", {}))
   if batch_size is not None:
     run["batch_size"] = _integer("batch_size", batch_size, 1)
+  if engine is not None:
+    run["engine"] = _choice("engine", engine, ENGINES)
+  output = _output(raw.get("output", {}))
+  _check_engine(run, simulation, output)
   return {
       "format": FORMAT,
       "name": spec_name,
@@ -537,7 +557,7 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
       "phi": phi,
       "onset": _onset(raw.get("onset", {}), simulation["horizon"]),
       "parameter_error": _parameter_error(raw.get("parameter_error", {}), phi),
-      "output": _output(raw.get("output", {})),
+      "output": output,
       "run": run,
       "summary": _summary(raw.get("summary", {})),
   }
@@ -604,6 +624,10 @@ class SweepSpec:
   def batch_size(self) -> int:
     return self.spec["run"]["batch_size"]
 
+  @property
+  def engine(self) -> str:
+    return self.spec["run"]["engine"]
+
   @functools.cached_property
   def hash(self) -> str:
     """sha256 of the normalised spec without ``run`` and ``description`` (no effect on results)."""
@@ -630,8 +654,8 @@ def parse(source, **overrides) -> SweepSpec:
     source: path of a TOML spec (``str`` or ``os.PathLike``), a dict shaped
       like the parsed TOML, or a ``SweepSpec`` (re-normalised with the
       overrides).
-    **overrides: ``quick``, ``size``, ``gains_file``, ``batch_size`` as in
-      ``normalise``.
+    **overrides: ``quick``, ``size``, ``gains_file``, ``batch_size``,
+      ``engine`` as in ``normalise``.
 
   Raises:
     ValueError: the spec is invalid; FileNotFoundError: no such file.

@@ -38,7 +38,7 @@ def _is_oom(err: Exception) -> bool:
   return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
-FUSED_OPTIONS = dict(block=32, num_warps=1)
+FUSED_OPTIONS = dict(block=32, num_warps=1, stage_form="loop")
 
 
 def _runner(impl: str, config: aj.RolloutConfig, inputs):
@@ -82,12 +82,15 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
   config = common.paper_config(horizon=horizon)
   row = dict(impl=impl, dtype=dtype, batch=batch, steps=config.num_steps)
   if impl == "fused":
-    row["impl"] = "fused (block {block}, {num_warps} warp)".format(**FUSED_OPTIONS)
+    row["impl"] = "fused (block {block}, {num_warps} warp, {stage_form} RK4)".format(
+        **FUSED_OPTIONS)
   inputs = common.paper_batch(batch, dtype)
   try:
     fn, args = _runner(impl, config, inputs)
+    print(f"# {row['impl']} {dtype} batch {batch}: compiling", flush=True)
     compiled, lower_s, compile_s = common.compile_timed(fn, *args)
     row["compile_s"] = lower_s + compile_s
+    print(f"# compiled in {row['compile_s']:.1f} s (lowering {lower_s:.1f} s)", flush=True)
     timing = common.time_median(compiled, *args, repeats=repeats)
     row["run_s"] = timing["median_s"]
     row["spread"] = (timing["max_s"] - timing["min_s"]) / timing["median_s"]
@@ -130,11 +133,14 @@ def main(argv=None) -> int:
                       help="timed runs of the XLA rollout and MJX (default: --repeats)")
   parser.add_argument("--fused-block", type=int, default=32, help="rollouts per GPU program")
   parser.add_argument("--fused-warps", type=int, default=1, help="warps per GPU program")
+  parser.add_argument("--fused-stage-form", default="loop", choices=("loop", "unrolled"),
+                      help="RK4 stages of the fused kernel: a loop or written out")
   parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
   parser.add_argument("--name", default="rollout_throughput")
   args = parser.parse_args(argv)
   common.enable_x64_if_needed(args.dtypes)
-  FUSED_OPTIONS.update(block=args.fused_block, num_warps=args.fused_warps)
+  FUSED_OPTIONS.update(block=args.fused_block, num_warps=args.fused_warps,
+                       stage_form=args.fused_stage_form)
   info = common.device_info()
   rows, references = [], {}
   batches = dict(rollout=args.rollout_batches or args.batches, fused=args.batches,

@@ -319,3 +319,23 @@ def test_semi_implicit_euler_energy_drift_is_bounded():
 
   drift = np.abs(_relative_energy(robot, *trajectory(q0, qd0), q0, qd0))
   assert drift.max() < EULER_ENERGY_DRIFT, drift.max()
+
+
+@pytest.mark.parametrize("form", [integrators.rk4, integrators.looped_rk4])
+def test_rk4_forms_match_the_written_out_stages(form):
+  """The scanned and looped stages do unrolled_rk4's arithmetic, in its order.
+
+  Equal up to the compiler's choice of fused multiply-adds: a few ulp (a
+  wrong stage offset or weight moves q' by ~1e-4).
+  """
+  robot = ROBOTS["perturbed_dh"]
+  key_q, key_qd, key_tau = jax.random.split(jax.random.key(11), 3)
+  q = jax.random.uniform(key_q, (6,), jnp.float64, -2.0, 2.0)
+  qd = jax.random.uniform(key_qd, (6,), jnp.float64, -3.0, 3.0)
+  tau = jax.random.uniform(key_tau, (6,), jnp.float64, -20.0, 20.0)
+  step = lambda integrate: jax.jit(
+      lambda *s: integrate(aj.forward_dynamics, robot, *s, tau, 1e-3))(q, qd)
+  expected, got = step(integrators.unrolled_rk4), step(form)
+  np.testing.assert_allclose(got[0], expected[0], rtol=1e-14, atol=1e-14)
+  np.testing.assert_allclose(got[1], expected[1], rtol=1e-14, atol=1e-14)
+  assert not np.allclose(got[1], qd)  # the step moved the state

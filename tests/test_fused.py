@@ -31,11 +31,12 @@ def _inputs(batch, dtype=jnp.float64):
   return plant, tile(nominal), gains, fault, reference
 
 
-def test_fused_matches_rollout():
+@pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
+def test_fused_matches_rollout(stage_form):
   config = aj.RolloutConfig(horizon=0.06, transient=0.02, record_every=0)
   inputs = _inputs(3)
   expected = aj.simulate(*inputs, config=config).metrics
-  got = fused.simulate_fused(*inputs, config=config, block=2).metrics
+  got = fused.simulate_fused(*inputs, config=config, block=2, stage_form=stage_form).metrics
   for name in aj.Metrics._fields:
     a, b = np.asarray(getattr(got, name)), np.asarray(getattr(expected, name))
     assert a.shape == b.shape, name
@@ -63,3 +64,20 @@ def test_fused_rejects_unsupported_config():
   with pytest.raises(ValueError, match="block"):
     fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
                          block=3)
+  with pytest.raises(ValueError, match="stage_form='scan'"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+                         stage_form="scan")
+
+
+@pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
+def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
+  """The GPU form (not the interpreter) lowers: Triton rejects some scalar ops."""
+  plant, model, gains, fault, reference = _inputs(4, jnp.float32)
+  q0 = jnp.zeros((4, 2), jnp.float32)
+  config = aj.RolloutConfig(horizon=0.01, record_every=0)
+  run = jax.jit(lambda *a: fused._fused_batch(
+      *a, q0, q0, config=config, block=2, num_warps=1, stage_form=stage_form,
+      interpret=False).iae)
+  text = run.trace(plant, model, gains, fault, reference).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert "triton" in text

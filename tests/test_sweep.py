@@ -23,7 +23,7 @@ import pytest
 import xarray as xr
 
 import asmc_jax as aj
-from asmc_jax import sweep, sweep_plan, sweep_store
+from asmc_jax import sweep, sweep_plan, sweep_run, sweep_store
 from asmc_jax.metrics import masked_mean
 
 TINY_TOML = """
@@ -110,6 +110,10 @@ def _variant(**tables):
      "parameter_error.draws='sample'"),
     (dict(parameter_error={"mode": "scale", "levels": [-1.0]}), "parameter_error.levels[0]=-1.0"),
     (dict(run={"batch_size": 0}), "run.batch_size=0"),
+    (dict(run={"engine": "gpu"}), "run.engine='gpu'"),
+    (dict(run={"engine": "fused"}, simulation={"plant": "mjx"}), "simulation.plant='jax'"),
+    (dict(run={"engine": "fused"}, output={"series": True}), "output.series = false"),
+    (dict(run={"engine": "fused"}), None),
     (dict(output={"series": "yes"}), "output.series='yes'"),
     (dict(summary={"tolerance": -1.0}), "summary.tolerance=-1.0"),
     (dict(phi=None), "[phi] table"),
@@ -208,6 +212,27 @@ def test_chunked_run_equals_one_big_vmap():
   # Both controllers saw the same faults and plants.
   np.testing.assert_array_equal(fault.phi[:8], fault.phi[8:])
   np.testing.assert_array_equal(ds["phi"].values, fault.phi[:8])
+
+
+def test_fused_engine_matches_the_xla_engine(monkeypatch):
+  """``run.engine = "fused"`` (here Pallas' interpreter: CI has no GPU) = ``"xla"``."""
+  spec = _variant(simulation={"horizon": 0.03, "transient": 0.01, "integrator": "rk4"},
+                  phi={"samples": 3}, run={"batch_size": 4})  # 6 rollouts, chunks of 4 and 2
+  expected = sweep.run_sweep(spec)
+  monkeypatch.setitem(sweep_run.ENGINES, "fused",
+                      functools.partial(sweep_run.fused_rollout, interpret=True))
+  got = sweep.run_sweep(spec, engine="fused")
+  assert got["completed"].all()
+  for field in aj.Metrics._fields:
+    np.testing.assert_allclose(got[field].values, expected[field].values, rtol=1e-12,
+                               atol=0, err_msg=field)
+  assert np.isfinite(got["iae"].values).all() and (got["iae"].values > 0).all()
+
+
+@pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal is for non-GPU backends")
+def test_fused_engine_is_refused_without_a_gpu():
+  with pytest.raises(ValueError, match="run.engine='fused' needs a GPU, but JAX's backend is"):
+    sweep.run_sweep(_variant(run={"engine": "fused"}))
 
 
 def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():

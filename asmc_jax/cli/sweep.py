@@ -27,6 +27,9 @@ def add_parser(subparsers) -> None:
                      help="rollouts per chunk (default: the spec's run.batch_size)")
   group.add_argument("--batch-per-device", type=int, default=None,
                      help="rollouts per chunk and local device (batch size = this x devices)")
+  parser.add_argument("--engine", default=None, choices=("xla", "fused"),
+                      help="xla: jit(vmap(rollout)); fused: each rollout as one GPU thread "
+                           "(GPU only, metrics only; default: the spec's run.engine)")
   parser.add_argument("--gains", default=None,
                       help="gains JSON file (format asmc-jax-gains/1) replacing "
                            "controllers.gains_file")
@@ -59,7 +62,7 @@ def run(args) -> int:
                        "it must be an integer >= 1")
     batch_size = args.batch_per_device * jax.local_device_count()
   spec = sweep.load_spec(args.spec, quick=args.quick, size=args.size,
-                         batch_size=batch_size, gains=args.gains)
+                         batch_size=batch_size, gains=args.gains, engine=args.engine)
   set_dtype(spec.spec["simulation"]["dtype"])
   main_process = jax.process_index() == 0
   if args.dry_run:
