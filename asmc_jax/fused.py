@@ -1,12 +1,12 @@
 """Whole rollouts as one GPU kernel: the closed loop of ``rollout`` fused with Pallas.
 
-Under ``jit(vmap(rollout))`` XLA launches on the order of a thousand small
-kernels per control sample (3 x 3 products, stacks, the recursions' many short
-vector operations), so a GPU spends its time launching, not computing. Here
-the whole scan runs inside one Pallas (Triton) kernel: each GPU thread
-carries one closed loop through all samples, with the dynamics written as
-straight-line scalar code (recursive Newton-Euler, composite rigid body
-algorithm and an unrolled Cholesky solve, as in ``asmc_jax.dynamics``).
+Under ``jit(vmap(rollout))`` each control sample is a chain of 30-40 small
+dependent GPU kernels (the 3 x 3 and 6 x 6 algebra of the recursions), so a
+GPU waits on latency rather than computing. Here the whole scan runs inside
+one Pallas (Triton) kernel: each GPU thread carries one closed loop through
+all samples, with the dynamics written as straight-line scalar code
+(recursive Newton-Euler, composite rigid body algorithm and an unrolled
+Cholesky solve, as in ``asmc_jax.dynamics``).
 
 Same maths and the same ``Metrics`` as ``rollout`` with ``record_every=0``:
 the controller is ``controllers.step`` (eqs. (6), (8), (11), (25)), the fault
@@ -14,8 +14,9 @@ the controller is ``controllers.step`` (eqs. (6), (8), (11), (25)), the fault
 and the metrics ``metrics.update``; those are applied joint by joint to
 scalars, and only the dynamics are re-expressed. Limits: the pure-JAX plant
 only, a ``Sinusoid`` reference, metrics only, no reverse-mode gradient (use
-``rollout`` for ``grad``). ``simulate_fused`` is for sweeps on a GPU; on CPU
-it runs Pallas' interpreter (slow: use ``simulate``).
+``rollout`` for ``grad``). Off the GPU the same step runs as ordinary XLA
+code on (B,) arrays (``backend="xla"``), which on a CPU also beats
+``simulate`` once compiled (benchmarks/NOTES.md).
 """
 
 import functools
@@ -444,15 +445,27 @@ def _next_pow2(x: int) -> int:
   return 1 << max(0, (x - 1).bit_length())
 
 
-@functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
-                                             "interpret"))
-def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
-                 stage_form, interpret):
-  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
+BACKENDS = ("triton", "interpret", "xla")
 
+
+@functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
+                                             "backend"))
+def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
+                 stage_form, backend):
   n = model.dh_d.shape[-1]
   dtype = model.mass.dtype
   columns = jax.vmap(_columns)(plant, model, gains, fault, reference, q0, qd0)
+
+  def body(get):
+    step, init = _step_fn(config, n, dtype, get, stage_form)
+    carry = jax.lax.fori_loop(0, config.num_steps, step, init(get("onset")))
+    return _outputs(carry, n, dtype)
+
+  if backend == "xla":  # every per-joint scalar a (B,) array: batch-wide vector code
+    out = jnp.stack(body(lambda name: jnp.asarray(columns[name], dtype)))
+    return _unpack_metrics(out, n, dtype)
+
+  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
   names = sorted(columns)
   index = {name: r for r, name in enumerate(names)}
   batch = q0.shape[0]
@@ -466,14 +479,11 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
   out_rows = _next_pow2(num_out)
 
   def kernel(table_ref, out_ref):
-    get = lambda name: table_ref[index[name], :]
-    step, init = _step_fn(config, n, dtype, get, stage_form)
-    carry = jax.lax.fori_loop(0, config.num_steps, step, init(get("onset")))
-    for r, value in enumerate(_outputs(carry, n, dtype)):
+    for r, value in enumerate(body(lambda name: table_ref[index[name], :])):
       out_ref[r, :] = value
 
   extra = {}
-  if not interpret:
+  if backend == "triton":
     from jax.experimental.pallas import triton as plgpu  # pylint: disable=import-outside-toplevel
     extra["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
   out = pl.pallas_call(
@@ -482,7 +492,7 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
       grid=(padded // block,),
       in_specs=[pl.BlockSpec((rows, block), lambda i: (0, i))],
       out_specs=pl.BlockSpec((out_rows, block), lambda i: (0, i)),
-      interpret=interpret, **extra)(table)[:, :batch]
+      interpret=backend == "interpret", **extra)(table)[:, :batch]
   return _unpack_metrics(out, n, dtype)
 
 
@@ -505,21 +515,25 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    config: RolloutConfig = RolloutConfig(record_every=0), q0=None, qd0=None,
                    block: int = 32, num_warps: int = 1,
                    stage_form: str = "loop",
-                   interpret: Optional[bool] = None) -> RolloutResult:
-  """Batched rollouts (metrics only) in one GPU kernel; same results as ``simulate``.
+                   backend: Optional[str] = None) -> RolloutResult:
+  """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
   Args:
     plant, model, gains, fault, reference: as for ``simulate``, every leaf with a
       leading batch axis B (the same B for all); ``reference`` a ``Sinusoid``.
     config: static options; needs ``plant="jax"`` and ``record_every=0``.
     q0, qd0: (B, n) initial states; zero by default.
-    block: rollouts per GPU program (a power of two).
-    num_warps: warps per program.
+    block: rollouts per GPU program (a power of two; ``"triton"`` and
+      ``"interpret"`` only).
+    num_warps: warps per program (``"triton"``).
     stage_form: the RK4 stages as a loop inside the kernel (``"loop"``: the
       dynamics compiled once) or written out (``"unrolled"``: four copies,
       no loop overhead, a far longer GPU compile).
-    interpret: run Pallas' interpreter instead of the GPU kernel; None: when
-      JAX's backend is not a GPU.
+    backend: ``"triton"``: one GPU thread per rollout (a Pallas kernel);
+      ``"xla"``: the same straight-line step as ordinary XLA operations on
+      (B,) arrays, one per per-joint scalar (fast on CPU); ``"interpret"``:
+      the Pallas kernel in Pallas' interpreter (slow; checks the kernel's
+      plumbing without a GPU). None: ``"triton"`` on a GPU, else ``"xla"``.
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -531,6 +545,10 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"simulate_fused needs a Sinusoid reference, got {type(reference).__name__}")
   if block < 1 or block & (block - 1):
     raise ValueError(f"block={block} must be a power of two")
+  if backend is None:
+    backend = "triton" if jax.default_backend() == "gpu" else "xla"
+  if backend not in BACKENDS:
+    raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS)}")
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   batch = gains.alpha.shape[0]
@@ -538,9 +556,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
-  if interpret is None:
-    interpret = jax.default_backend() != "gpu"
   metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
                          block=block, num_warps=num_warps, stage_form=stage_form,
-                         interpret=interpret)
+                         backend=backend)
   return RolloutResult(metrics=metrics, series=None)

@@ -105,7 +105,6 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
   if spec.spec["simulation"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
     jax.config.update("jax_enable_x64", True)
   plan = sweep_plan.expand(spec)
-  sweep_run.ENGINES[spec.engine](plan.config, sweep_run.local_mesh())  # refuses before any write
   if out is None:
     if jax.process_count() > 1:
       raise ValueError("out=None keeps results in one process; give a shared out "

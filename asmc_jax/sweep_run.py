@@ -122,31 +122,23 @@ def batched_rollout(config: RolloutConfig, mesh: Mesh):
 
 
 @functools.lru_cache(maxsize=16)
-def fused_rollout(config: RolloutConfig, mesh: Mesh, interpret: Optional[bool] = None):
+def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = None):
   """``batched_rollout``'s signature and metrics, each device's rows as one fused kernel.
 
   ``asmc_jax.fused.simulate_fused`` under ``shard_map`` (the kernel is not
   partitioned by XLA, so each device runs its own block of rollouts).
-  ``interpret`` None: the GPU kernel, refused on other backends; True: Pallas'
-  interpreter (slow; for checks).
-
-  Raises:
-    ValueError: ``interpret`` is None and the backend is not a GPU.
+  ``backend`` as for ``simulate_fused`` (None: the GPU kernel on a GPU, the
+  same step as XLA vector code elsewhere).
   """
   from asmc_jax import fused  # pylint: disable=import-outside-toplevel
 
-  if interpret is None:
-    if jax.default_backend() != "gpu":
-      raise ValueError(f"run.engine='fused' needs a GPU, but JAX's backend is "
-                       f"{jax.default_backend()!r}; use run.engine='xla' (--engine xla)")
-    interpret = False
   batch = P(BATCH_AXIS)
 
   def local(plant, model, gains, fault, reference):
     rows = gains.alpha.shape[0]
     tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (rows,) + x.shape), tree)
     return fused.simulate_fused(plant, tile(model), gains, fault, tile(reference), config,
-                                interpret=interpret)
+                                backend=backend)
 
   sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch, P(), batch, batch, P()),
                           out_specs=batch, check_vma=False)

@@ -57,9 +57,10 @@ inclusive ``linspace``)::
 
   [run]
   batch_size = 1024               # [1024] rollouts per chunk (not part of the result)
-  engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": the whole
-                                  # rollout as one GPU kernel (asmc_jax.fused: GPU only,
-                                  # plant "jax", no series; same results to rounding)
+  engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": asmc_jax.fused,
+                                  # one GPU thread per rollout (on CPU the same step as
+                                  # vector code); plant "jax" and no series only; the same
+                                  # results to rounding (not part of the result)
 
   [summary]
   tolerance = 0.005               # [0.005] rad, the max|e| bound of the summary

@@ -4,6 +4,7 @@
 #   PART=fused (default): the XLA rollout, the fused kernel and the MJX peer side by side
 #     in one process (float32, the paper's 4 s scenario; MJX over 50 steps), then the
 #     full-size Monte-Carlo sweep with --engine fused (float64);
+#   PART=side: only the first step of PART=fused, MJX first;
 #   PART=tuning: value-and-grad vs forward cost and memory (tuning_step.py).
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
 # few files). Wheels for packages the GPU image lacks are expected in .whl/.
@@ -41,6 +42,13 @@ case "${PART:-fused}" in
     step 300 monte_carlo_fused python3 -m asmc_jax.cli.main sweep sweeps/monte_carlo.toml \
       --engine fused --batch-size 10000 --out /tmp/mc_fused.zarr --no-progress \
       --summary-json "$RES/monte_carlo_fused_summary.json"
+    ;;
+  side)
+    cd benchmarks
+    step ${LIMIT:-380} side_by_side_f32 python3 rollout_throughput.py --impls mjx rollout fused \
+      --dtypes float32 --batches 16384 --mjx-batches 16384 --horizon 4.0 --mjx-horizon 0.05 \
+      --repeats 3 --rollout-repeats 2 --name side_by_side_f32 --out-dir "$RES"
+    cd ..
     ;;
   tuning)
     step 200 tuning_step python3 benchmarks/tuning_step.py --batch 1024 --horizon 1.0 \

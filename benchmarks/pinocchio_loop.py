@@ -7,6 +7,8 @@ against ``asmc_jax.rollout`` (float64) and, with ``--compare``, times the
 library's batched rollout on the same machine for the ratio.
 
   python benchmarks/pinocchio_loop.py --steps 2000 --compare 256
+  python benchmarks/pinocchio_loop.py --steps 1000 --impls rollout fused \
+      --dtypes float32 float64 --cpu-devices 2
 """
 
 import argparse
@@ -18,6 +20,7 @@ import numpy as np
 
 import common
 import peers
+import rollout_throughput
 
 
 def main(argv=None) -> int:
@@ -27,9 +30,16 @@ def main(argv=None) -> int:
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--compare", type=int, nargs="*", default=[256],
                       help="batch sizes of the library rollout to time beside it")
+  parser.add_argument("--impls", nargs="+", default=["rollout"], choices=("rollout", "fused"),
+                      help="library paths to time beside it (see rollout_throughput.py)")
+  parser.add_argument("--dtypes", nargs="+", default=["float64"],
+                      choices=("float32", "float64"), help="dtypes of the library paths")
+  parser.add_argument("--cpu-devices", type=int, default=1,
+                      help="JAX devices the CPU is split into for the library paths")
   parser.add_argument("--out-dir", default=None)
   args = parser.parse_args(argv)
   jax.config.update("jax_enable_x64", True)
+  jax.config.update("jax_num_cpu_devices", args.cpu_devices)
   info = common.device_info()
   inputs = common.paper_batch(1, "float64")
   plant, model, gains, fault, reference = jax.tree.map(lambda x: x[0], inputs)
@@ -42,21 +52,17 @@ def main(argv=None) -> int:
   loop_s = float(np.median(times))
   config = common.paper_config(horizon=args.steps * 1e-3)
   check = common.batched_rollout(config)(*inputs)
-  rows = [dict(impl="pinocchio loop", dtype="float64", batch=1, steps=args.steps,
+  rows = [dict(impl="pinocchio loop", dtype="float64", batch=1, devices=1, steps=args.steps,
                run_s=loop_s, robot_steps_per_s=args.steps / loop_s,
                iae_vs_rollout=float(np.max(np.abs(iae - np.asarray(check.iae[0])))),
                x_pinocchio=1.0)]
-  for batch in args.compare:
-    batch_inputs = common.paper_batch(batch, "float64")
-    compiled, lower_s, compile_s = common.compile_timed(common.batched_rollout(config),
-                                                        *batch_inputs)
-    timing = common.time_median(compiled, *batch_inputs, repeats=args.repeats)
-    rate = batch * config.num_steps / timing["median_s"]
-    rows.append(dict(impl="asmc_jax rollout", dtype="float64", batch=batch,
-                     steps=config.num_steps, run_s=timing["median_s"],
-                     compile_s=lower_s + compile_s, robot_steps_per_s=rate,
-                     x_pinocchio=rate / rows[0]["robot_steps_per_s"]))
-  columns = ["impl", "dtype", "batch", "steps", "compile_s", "run_s", "robot_steps_per_s",
+  for dtype in args.dtypes:
+    for impl in args.impls:
+      for batch in args.compare:
+        row = rollout_throughput.run_case(impl, dtype, batch, config.horizon, args.repeats, {})
+        row["x_pinocchio"] = row["robot_steps_per_s"] / rows[0]["robot_steps_per_s"]
+        rows.append(row)
+  columns = ["impl", "dtype", "batch", "devices", "steps", "compile_s", "run_s", "robot_steps_per_s",
              "x_pinocchio", "iae_vs_rollout"]
   notes = ("ASMC, RK4 at 1 ms, sat, case-2 fault, one +-10 % plant. The Pinocchio loop is "
            f"serial Python (pin {_pin_version()}); iae_vs_rollout is its max IAE difference "

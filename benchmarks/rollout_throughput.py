@@ -82,11 +82,18 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
   config = common.paper_config(horizon=horizon)
   row = dict(impl=impl, dtype=dtype, batch=batch, steps=config.num_steps)
   if impl == "fused":
-    row["impl"] = "fused (block {block}, {num_warps} warp, {stage_form} RK4)".format(
-        **FUSED_OPTIONS)
+    row["impl"] = ("fused (block {block}, {num_warps} warp, {stage_form} RK4)" if
+                   jax.default_backend() == "gpu" else
+                   "fused (XLA vector form, {stage_form} RK4)").format(**FUSED_OPTIONS)
   inputs = common.paper_batch(batch, dtype)
   try:
     fn, args = _runner(impl, config, inputs)
+    devices = jax.local_devices()
+    if len(devices) > 1 and batch % len(devices) == 0 and impl != "mjx":
+      mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+      args = jax.device_put(args, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
+          "batch")))
+    row["devices"] = len(devices) if batch % len(devices) == 0 and impl != "mjx" else 1
     print(f"# {row['impl']} {dtype} batch {batch}: compiling", flush=True)
     compiled, lower_s, compile_s = common.compile_timed(fn, *args)
     row["compile_s"] = lower_s + compile_s
@@ -135,10 +142,14 @@ def main(argv=None) -> int:
   parser.add_argument("--fused-warps", type=int, default=1, help="warps per GPU program")
   parser.add_argument("--fused-stage-form", default="loop", choices=("loop", "unrolled"),
                       help="RK4 stages of the fused kernel: a loop or written out")
+  parser.add_argument("--cpu-devices", type=int, default=1,
+                      help="JAX devices the CPU is split into (the batch is sharded over "
+                           "them: one per core uses every core); no effect on a GPU")
   parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
   parser.add_argument("--name", default="rollout_throughput")
   args = parser.parse_args(argv)
   common.enable_x64_if_needed(args.dtypes)
+  jax.config.update("jax_num_cpu_devices", args.cpu_devices)
   FUSED_OPTIONS.update(block=args.fused_block, num_warps=args.fused_warps,
                        stage_form=args.fused_stage_form)
   info = common.device_info()
@@ -174,7 +185,7 @@ def main(argv=None) -> int:
     xla = by_key.get(("rollout", row["dtype"], row["batch"]))
     if xla and row.get("status") == "ok":
       row["x_rollout"] = row["robot_steps_per_s"] / xla["robot_steps_per_s"]
-  columns = ["impl", "dtype", "batch", "steps", "status", "compile_s", "run_s",
+  columns = ["impl", "dtype", "batch", "devices", "steps", "status", "compile_s", "run_s",
              "robot_steps_per_s", "x_mjx", "x_rollout", "kernels_per_step", "iae_mean",
              "rel_diff_vs_rollout", "temp_MB"]
   notes = ("ASMC, RK4, dt = 1 ms, sat switching, case-2 fault, +-10 % plants, "

@@ -31,12 +31,14 @@ def _inputs(batch, dtype=jnp.float64):
   return plant, tile(nominal), gains, fault, reference
 
 
-@pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
-def test_fused_matches_rollout(stage_form):
+@pytest.mark.parametrize("stage_form, backend", [("loop", "interpret"),
+                                                 ("unrolled", "interpret"), ("loop", "xla")])
+def test_fused_matches_rollout(stage_form, backend):
   config = aj.RolloutConfig(horizon=0.06, transient=0.02, record_every=0)
   inputs = _inputs(3)
   expected = aj.simulate(*inputs, config=config).metrics
-  got = fused.simulate_fused(*inputs, config=config, block=2, stage_form=stage_form).metrics
+  got = fused.simulate_fused(*inputs, config=config, block=2, stage_form=stage_form,
+                             backend=backend).metrics
   for name in aj.Metrics._fields:
     a, b = np.asarray(getattr(got, name)), np.asarray(getattr(expected, name))
     assert a.shape == b.shape, name
@@ -46,11 +48,12 @@ def test_fused_matches_rollout(stage_form):
       np.testing.assert_allclose(a, b, rtol=TOLERANCE, atol=1e-14, err_msg=name)
 
 
-def test_fused_divergence_matches_rollout():
+@pytest.mark.parametrize("backend", ["interpret", "xla"])
+def test_fused_divergence_matches_rollout(backend):
   config = aj.RolloutConfig(horizon=0.05, record_every=0, position_limit=0.01)
   inputs = _inputs(2)
   expected = aj.simulate(*inputs, config=config).metrics
-  got = fused.simulate_fused(*inputs, config=config, block=2).metrics
+  got = fused.simulate_fused(*inputs, config=config, block=2, backend=backend).metrics
   np.testing.assert_array_equal(np.asarray(got.diverged), np.asarray(expected.diverged))
   np.testing.assert_allclose(np.asarray(got.divergence_time),
                              np.asarray(expected.divergence_time))
@@ -67,6 +70,9 @@ def test_fused_rejects_unsupported_config():
   with pytest.raises(ValueError, match="stage_form='scan'"):
     fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
                          stage_form="scan")
+  with pytest.raises(ValueError, match="backend='cuda'"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+                         backend="cuda")
 
 
 @pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
@@ -77,7 +83,7 @@ def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
   config = aj.RolloutConfig(horizon=0.01, record_every=0)
   run = jax.jit(lambda *a: fused._fused_batch(
       *a, q0, q0, config=config, block=2, num_warps=1, stage_form=stage_form,
-      interpret=False).iae)
+      backend="triton").iae)
   text = run.trace(plant, model, gains, fault, reference).lower(
       lowering_platforms=("cuda",)).as_text()
   assert "triton" in text

@@ -214,25 +214,21 @@ def test_chunked_run_equals_one_big_vmap():
   np.testing.assert_array_equal(ds["phi"].values, fault.phi[:8])
 
 
-def test_fused_engine_matches_the_xla_engine(monkeypatch):
-  """``run.engine = "fused"`` (here Pallas' interpreter: CI has no GPU) = ``"xla"``."""
+@pytest.mark.parametrize("backend", [None, "interpret"])
+def test_fused_engine_matches_the_xla_engine(monkeypatch, backend):
+  """``run.engine = "fused"`` = ``"xla"``: on CPU the fused step as XLA vector code
+  (the default off a GPU) and the Pallas kernel in its interpreter (CI has no GPU)."""
   spec = _variant(simulation={"horizon": 0.03, "transient": 0.01, "integrator": "rk4"},
                   phi={"samples": 3}, run={"batch_size": 4})  # 6 rollouts, chunks of 4 and 2
   expected = sweep.run_sweep(spec)
   monkeypatch.setitem(sweep_run.ENGINES, "fused",
-                      functools.partial(sweep_run.fused_rollout, interpret=True))
+                      functools.partial(sweep_run.fused_rollout, backend=backend))
   got = sweep.run_sweep(spec, engine="fused")
   assert got["completed"].all()
   for field in aj.Metrics._fields:
     np.testing.assert_allclose(got[field].values, expected[field].values, rtol=1e-12,
                                atol=0, err_msg=field)
   assert np.isfinite(got["iae"].values).all() and (got["iae"].values > 0).all()
-
-
-@pytest.mark.skipif(jax.default_backend() == "gpu", reason="the refusal is for non-GPU backends")
-def test_fused_engine_is_refused_without_a_gpu():
-  with pytest.raises(ValueError, match="run.engine='fused' needs a GPU, but JAX's backend is"):
-    sweep.run_sweep(_variant(run={"engine": "fused"}))
 
 
 def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():

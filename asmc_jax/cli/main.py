@@ -27,6 +27,28 @@ def enable_compilation_cache() -> None:
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
+def set_cpu_devices(count) -> None:
+  """Splits the host CPU into ``count`` JAX devices, so sharded sweeps use every core.
+
+  ``count`` None: one device per core this process may run on, unless
+  ``XLA_FLAGS`` already sets ``--xla_force_host_platform_device_count``. Only
+  the CPU backend is affected; in a process whose JAX backend is already up
+  (an in-process call of ``main``) the devices stay as they are.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+
+  if count is None:
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+      return
+    count = len(os.sched_getaffinity(0))
+  if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+    raise ValueError(f"cpu_devices={count!r} is not allowed; it must be an integer >= 1")
+  try:
+    jax.config.update("jax_num_cpu_devices", count)
+  except RuntimeError:
+    pass
+
+
 def set_dtype(dtype: str) -> None:
   """Enables 64-bit JAX for ``dtype == "float64"``; call before any array is made."""
   import jax  # pylint: disable=import-outside-toplevel

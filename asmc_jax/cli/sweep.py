@@ -28,8 +28,12 @@ def add_parser(subparsers) -> None:
   group.add_argument("--batch-per-device", type=int, default=None,
                      help="rollouts per chunk and local device (batch size = this x devices)")
   parser.add_argument("--engine", default=None, choices=("xla", "fused"),
-                      help="xla: jit(vmap(rollout)); fused: each rollout as one GPU thread "
-                           "(GPU only, metrics only; default: the spec's run.engine)")
+                      help="xla: jit(vmap(rollout)); fused: one GPU thread per rollout, on "
+                           "CPU the same step as vector code (metrics only; default: the "
+                           "spec's run.engine)")
+  parser.add_argument("--cpu-devices", type=int, default=None,
+                      help="JAX devices the CPU is split into, each running its share of a "
+                           "chunk (default: one per core; no effect on a GPU)")
   parser.add_argument("--gains", default=None,
                       help="gains JSON file (format asmc-jax-gains/1) replacing "
                            "controllers.gains_file")
@@ -49,8 +53,9 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
   from asmc_jax import sweep_run
-  from asmc_jax.cli.main import enable_compilation_cache, set_dtype
+  from asmc_jax.cli.main import enable_compilation_cache, set_cpu_devices, set_dtype
 
+  set_cpu_devices(args.cpu_devices)
   sweep_run.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
   import jax
   from asmc_jax import sweep
