@@ -1,8 +1,10 @@
 """The one-kernel rollout (``asmc_jax.fused``) against ``rollout``.
 
-On CPU the kernel runs in Pallas' interpreter, which is slow for the 6-joint
-arm; the checks use the first two links of the IRB 120 (the code is generic
-in n) and short horizons.
+CI has no GPU: the kernel runs in Pallas' interpreter (``backend="interpret"``,
+which exercises its table and padding) and as XLA vector code
+(``backend="xla"``); the Triton form is only lowered for CUDA. The checks use
+the first two links of the IRB 120 (the code is generic in n) and short
+horizons; the 6-joint arm is checked by the sweep tests (``test_sweep.py``).
 """
 
 import jax
