@@ -32,6 +32,7 @@ from asmc_jax import metrics as metrics_lib
 from asmc_jax.dynamics import body_inertias
 from asmc_jax import integrators
 from asmc_jax import linalg
+from asmc_jax import validation
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import RolloutConfig, RolloutResult
@@ -515,7 +516,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    config: RolloutConfig = RolloutConfig(record_every=0), q0=None, qd0=None,
                    block: int = 32, num_warps: int = 1,
                    stage_form: str = "loop",
-                   backend: Optional[str] = None) -> RolloutResult:
+                   backend: Optional[str] = None, validate: bool = True) -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
   Args:
@@ -534,6 +535,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       (B,) arrays, one per per-joint scalar (fast on CPU); ``"interpret"``:
       the Pallas kernel in Pallas' interpreter (slow; checks the kernel's
       plumbing without a GPU). None: ``"triton"`` on a GPU, else ``"xla"``.
+    validate: check the inputs as ``simulate`` does (phi in [0, 1], positive
+      alpha and a, finite parameters, shapes); False for traced inputs that
+      were checked upstream (``asmc_jax.sweep_run``).
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -556,6 +560,20 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
+  if validate:
+    validation.check_robot("model", model)
+    validation.check_robot("plant", plant)
+    validation.check_gains(gains, n)
+    validation.check_fault(fault, n)
+    validation.check_state("q0", q0, n)
+    validation.check_state("qd0", qd0, n)
+    inputs = dict(plant=plant, model=model, gains=gains, fault=fault, reference=reference,
+                  q0=q0, qd0=qd0)
+    unbatched = sorted({name for name, tree in inputs.items() for leaf in jax.tree.leaves(tree)
+                        if np.ndim(leaf) == 0 or np.shape(leaf)[0] != batch})
+    if unbatched:
+      raise ValueError(f"simulate_fused needs every input batched along a leading axis of "
+                       f"B={batch} (that of gains.alpha); {', '.join(unbatched)} are not")
   metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
                          block=block, num_warps=num_warps, stage_form=stage_form,
                          backend=backend)

@@ -138,7 +138,7 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
     rows = gains.alpha.shape[0]
     tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (rows,) + x.shape), tree)
     return fused.simulate_fused(plant, tile(model), gains, fault, tile(reference), config,
-                                backend=backend)
+                                backend=backend, validate=False)
 
   sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch, P(), batch, batch, P()),
                           out_specs=batch, check_vma=False)

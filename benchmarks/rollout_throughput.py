@@ -48,7 +48,8 @@ def _runner(impl: str, config: aj.RolloutConfig, inputs):
     return common.batched_rollout(config), inputs
   if impl == "fused":
     from asmc_jax import fused  # pylint: disable=import-outside-toplevel
-    fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, **FUSED_OPTIONS).metrics)
+    fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, validate=False,
+                                                 **FUSED_OPTIONS).metrics)
     return fn, inputs
   if impl == "mjx":
     import peers  # pylint: disable=import-outside-toplevel

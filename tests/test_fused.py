@@ -89,3 +89,14 @@ def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
   text = run.trace(plant, model, gains, fault, reference).lower(
       lowering_platforms=("cuda",)).as_text()
   assert "triton" in text
+
+
+def test_fused_rejects_bad_inputs_naming_them():
+  plant, model, gains, fault, reference = _inputs(2)
+  config = aj.RolloutConfig(horizon=0.01, record_every=0)
+  bad_phi = fault._replace(phi=fault.phi.at[1, 0].set(1.5))
+  with pytest.raises(ValueError, match="fault.phi"):
+    fused.simulate_fused(plant, model, gains, bad_phi, reference, config)
+  unbatched = jax.tree.map(lambda x: x[0], model)
+  with pytest.raises(ValueError, match="B=2 .*; model are not"):
+    fused.simulate_fused(plant, unbatched, gains, fault, reference, config)
