@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from asmc_jax import controllers
 from asmc_jax import validation
@@ -845,6 +846,22 @@ def setup(spec: TuneSpec):
   return model, reference, init, key_train, val
 
 
+def device_shardings(*batch_sizes: int) -> Optional[tuple[NamedSharding, NamedSharding]]:
+  """(rows, replicated) shardings over this process's devices, or None.
+
+  None with one device or when a batch size does not divide evenly. With
+  scenarios placed by ``rows`` and everything else by ``replicated``,
+  ``loss_and_grad`` and ``evaluate`` run each device's rollouts there (XLA's
+  partitioner follows the input shardings); the loss is the same up to the
+  order of the final reductions.
+  """
+  devices = jax.local_devices()
+  if len(devices) < 2 or any(size % len(devices) for size in batch_sizes):
+    return None
+  mesh = Mesh(np.array(devices), ("batch",))
+  return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+
+
 def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
          train: Optional[Scenarios] = None, val: Optional[Scenarios] = None) -> TuneResult:
   """Runs the optimisation described by ``spec``.
@@ -864,6 +881,14 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
   if train is None:
     key, sub = jax.random.split(key)
     train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+  shardings = device_shardings(train.fault.onset.shape[0], val.fault.onset.shape[0])
+  if shardings is None:
+    place_rows = place_shared = lambda tree: tree
+  else:  # committed from the start, so no step sees new input shardings (a recompile)
+    place_rows = lambda tree: jax.device_put(tree, shardings[0])
+    place_shared = lambda tree: jax.device_put(tree, shardings[1])
+  train, val = place_rows(train), place_rows(val)
+  model, reference, init = place_shared((model, reference, init))
   config, loss_spec, opt_spec = spec.rollout, spec.loss, spec.optimizer
   dtype = model.mass.dtype
 
@@ -872,9 +897,9 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
   opt_state = optimizer.init(params)
   update = make_step(optimizer, init, spec.params)
 
-  ones = jnp.ones(len(Terms._fields), dtype)
+  ones = place_shared(jnp.ones(len(Terms._fields), dtype))
   (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec)
-  normalizers = normalizers_for(aux0)
+  normalizers = place_shared(normalizers_for(aux0))
 
   def validate(gains):
     return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec)[0])
@@ -886,7 +911,7 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
     start = time.perf_counter()
     if opt_spec.resample and fixed_train is None and i:
       key, sub = jax.random.split(key)
-      train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+      train = place_rows(sample_scenarios(sub, model, spec.scenarios, spec.train_size))
     gains = gains_from_params(params, init, spec.params)
     (loss, aux), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
                                       loss_spec)
@@ -918,9 +943,12 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
           stop = f"no validation improvement in {stale} evaluations"
           break
   gains = gains_from_params(best["params"], init, spec.params)
-  return TuneResult(gains=gains, initial_gains=init, params=best["params"], history=history,
+  # Back to one device: later single-case work (paper cases, checks) is not replicated.
+  local = lambda tree: jax.tree.map(jnp.asarray, jax.device_get(tree))
+  return TuneResult(gains=local(gains), initial_gains=local(init),
+                    params=local(best["params"]), history=history,
                     best_val_loss=best["val"], initial_val_loss=initial_val,
-                    best_step=best["step"], normalizers=normalizers, stop_reason=stop,
+                    best_step=best["step"], normalizers=local(normalizers), stop_reason=stop,
                     train=train, val=val)
 
 

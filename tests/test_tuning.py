@@ -7,7 +7,10 @@ switching), so the jitted loss and its gradient compile once for the module.
 
 import dataclasses
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -378,3 +381,32 @@ def test_a_rollout_with_a_nonfinite_gradient_is_left_out(problem, monkeypatch, p
       direct = jax.grad(lambda gains_: tuning.stability_penalty(ratio(gains_), LOSS))(gains)
       np.testing.assert_allclose(g, getattr(direct, field), rtol=1e-12, atol=0)
       assert field == "alpha" or np.any(g != 0.0), field
+
+
+SHARDED_RUN = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, {tests!r})
+import test_tuning
+from asmc_jax import tuning
+result = tuning.tune(test_tuning._spec("asmc"))
+print(json.dumps(dict(
+    devices=len(result.train.fault.phi.sharding.device_set),
+    losses=[r.loss for r in result.history], val=[r.val_loss for r in result.history],
+    alpha=result.gains.alpha.tolist(), delta=result.gains.delta.tolist())))
+"""
+
+
+def test_tuning_with_scenarios_split_over_two_devices_equals_one(tuned):
+  """The CLI splits a CPU into devices; tune() then shards the scenarios over them."""
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  proc = subprocess.run([sys.executable, "-c", SHARDED_RUN.format(tests=str(REPO / "tests"))],
+                        capture_output=True, text=True, env=env, timeout=600, check=False)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  got = json.loads(proc.stdout.strip().splitlines()[-1])
+  assert got["devices"] == 2
+  np.testing.assert_allclose(got["losses"], [r.loss for r in tuned.history], rtol=1e-9)
+  np.testing.assert_allclose(got["val"], [r.val_loss for r in tuned.history], rtol=1e-9)
+  np.testing.assert_allclose(got["alpha"], tuned.gains.alpha, rtol=1e-9)
+  np.testing.assert_allclose(got["delta"], tuned.gains.delta, rtol=1e-9)

@@ -25,6 +25,9 @@ def add_parser(subparsers) -> None:
                       help="apply the config's [quick] table: a size that runs in CPU minutes")
   parser.add_argument("--steps", type=int, default=None,
                       help="number of optimisation steps (default: optimizer.steps)")
+  parser.add_argument("--cpu-devices", type=int, default=None,
+                      help="JAX devices the CPU is split into, each running its share of the "
+                           "scenarios (default: one per core; no effect on a GPU)")
   parser.set_defaults(run=run)
 
 
@@ -91,12 +94,13 @@ def plot_loss_curve(history, path, initial_val_loss=None) -> None:
 
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
-  from asmc_jax.cli.main import enable_compilation_cache, set_dtype
+  from asmc_jax.cli.main import enable_compilation_cache, set_cpu_devices, set_dtype
 
   if not os.path.isfile(args.config):
     raise FileNotFoundError(f"no such config file: {args.config}")
   if args.steps is not None and args.steps < 0:
     raise ValueError(f"--steps={args.steps} is not allowed; it must be an integer >= 0")
+  set_cpu_devices(args.cpu_devices)
   set_dtype(_peek_dtype(args.config, args.quick))
   enable_compilation_cache()
   import numpy as np
