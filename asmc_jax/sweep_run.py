@@ -31,11 +31,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
+from asmc_jax.devices import BATCH_AXIS, local_mesh
 from asmc_jax.plants import plant_params
 from asmc_jax.rollout import RolloutConfig, rollout
 from asmc_jax import sweep_store
-
-BATCH_AXIS = "batch"
 
 
 @dataclasses.dataclass
@@ -95,11 +94,6 @@ def initialize_distributed(coordinator: Optional[str] = None,
                      f"num_processes={num_processes}; it must be in [0, {num_processes})")
   jax.distributed.initialize(coordinator, num_processes, process_id)
   return True
-
-
-def local_mesh() -> Mesh:
-  """A 1-D mesh over this process's devices, axis ``"batch"``."""
-  return Mesh(np.array(jax.local_devices()), (BATCH_AXIS,))
 
 
 @functools.lru_cache(maxsize=16)

@@ -51,9 +51,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
 from asmc_jax import controllers
+from asmc_jax.devices import BATCH_AXIS, local_mesh
 from asmc_jax import validation
 from asmc_jax.faults import PAPER_CASES, Fault
 from asmc_jax.metrics import Metrics
@@ -855,11 +856,10 @@ def device_shardings(*batch_sizes: int) -> Optional[tuple[NamedSharding, NamedSh
   partitioner follows the input shardings); the loss is the same up to the
   order of the final reductions.
   """
-  devices = jax.local_devices()
-  if len(devices) < 2 or any(size % len(devices) for size in batch_sizes):
+  mesh = local_mesh()
+  if mesh.size < 2 or any(size % mesh.size for size in batch_sizes):
     return None
-  mesh = Mesh(np.array(devices), ("batch",))
-  return NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+  return NamedSharding(mesh, PartitionSpec(BATCH_AXIS)), NamedSharding(mesh, PartitionSpec())
 
 
 def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
