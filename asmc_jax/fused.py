@@ -15,8 +15,8 @@ and the metrics ``metrics.update``; those are applied joint by joint to
 scalars, and only the dynamics are re-expressed. Limits: the pure-JAX plant
 only, a ``Sinusoid`` reference, metrics only, no reverse-mode gradient (use
 ``rollout`` for ``grad``). Off the GPU the same step runs as ordinary XLA
-code on (B,) arrays (``backend="xla"``), which on a CPU also beats
-``simulate`` once compiled (benchmarks/NOTES.md).
+code on (B,) arrays (``backend="xla"``): on a CPU, 1.2-2x ``simulate`` in
+float32 once compiled, slower in float64 (benchmarks/NOTES.md).
 """
 
 import functools
