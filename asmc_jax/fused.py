@@ -561,12 +561,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
   if validate:
-    validation.check_robot("model", model)
-    validation.check_robot("plant", plant)
-    validation.check_gains(gains, n)
-    validation.check_fault(fault, n)
-    validation.check_state("q0", q0, n)
-    validation.check_state("qd0", qd0, n)
+    validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0)
     inputs = dict(plant=plant, model=model, gains=gains, fault=fault, reference=reference,
                   q0=q0, qd0=qd0)
     unbatched = sorted({name for name, tree in inputs.items() for leaf in jax.tree.leaves(tree)

@@ -292,15 +292,10 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
     batched).
   """
   n = model.num_joints
-  validation.check_robot("model", model)
-  validation.check_robot("plant", plant)
-  validation.check_gains(gains, n)
-  validation.check_fault(fault, n)
   dtype = model.mass.dtype
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)
   qd0 = jnp.zeros(n, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
-  validation.check_state("q0", q0, n)
-  validation.check_state("qd0", qd0, n)
+  validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0)
   robot_ndim = [1, 1, 1, 1, 1, 2, 3, 0]
   args = [("plant", plant, robot_ndim), ("model", model, robot_ndim),
           ("gains", gains, [1] * 4), ("fault", fault, [1, 0]),

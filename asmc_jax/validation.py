@@ -130,3 +130,14 @@ def check_fault(fault, n: int) -> None:
 def check_state(name: str, value, n: int) -> None:
   check_last_axis(name, value, n)
   check_finite(name, value)
+
+
+def check_rollout_inputs(plant, model, gains, fault, q0, qd0) -> None:
+  """The checks of ``simulate`` (and ``simulate_fused``) at the API boundary."""
+  n = np.shape(model.dh_d)[-1]
+  check_robot("model", model)
+  check_robot("plant", plant)
+  check_gains(gains, n)
+  check_fault(fault, n)
+  check_state("q0", q0, n)
+  check_state("qd0", qd0, n)

@@ -31,6 +31,7 @@ import numpy as np
 
 import common
 import asmc_jax as aj
+from asmc_jax import devices
 
 
 def _is_oom(err: Exception) -> bool:
@@ -89,12 +90,12 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
   inputs = common.paper_batch(batch, dtype)
   try:
     fn, args = _runner(impl, config, inputs)
-    devices = jax.local_devices()
-    if len(devices) > 1 and batch % len(devices) == 0 and impl != "mjx":
-      mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-      args = jax.device_put(args, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
-          "batch")))
-    row["devices"] = len(devices) if batch % len(devices) == 0 and impl != "mjx" else 1
+    mesh = devices.local_mesh()
+    sharded = mesh.size > 1 and batch % mesh.size == 0 and impl != "mjx"
+    if sharded:
+      args = jax.device_put(args, jax.sharding.NamedSharding(
+          mesh, jax.sharding.PartitionSpec(devices.BATCH_AXIS)))
+    row["devices"] = mesh.size if sharded else 1
     print(f"# {row['impl']} {dtype} batch {batch}: compiling", flush=True)
     compiled, lower_s, compile_s = common.compile_timed(fn, *args)
     row["compile_s"] = lower_s + compile_s
