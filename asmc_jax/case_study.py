@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import controllers
+from asmc_jax import validation
 from asmc_jax.faults import Fault, PAPER_CASES
 from asmc_jax.robot import INERTIAL_FIELDS, irb120, scale_parameters
 from asmc_jax.rollout import RolloutConfig, RolloutResult, simulate
@@ -21,6 +22,7 @@ from asmc_jax.trajectory import paper_reference
 CASES = ("normal", "case1", "case2")
 CONTROLLERS = ("SMC", "ASMC")
 TRACKING_BAND = 0.005  # rad, the paper's "+-0.005" for ASMC in case 2
+MAX_PLANT_ERROR = 100.0  # a plant 101 x the nominal parameters
 
 
 class CaseStudy(NamedTuple):
@@ -48,6 +50,33 @@ def paper_gains(dtype=None) -> dict[str, controllers.Gains]:
           "ASMC": controllers.asmc_gains(dtype=dtype)}
 
 
+def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers.Gains]],
+                 plant_error) -> None:
+  """The checks of ``run_case_study``, without running anything.
+
+  Raises:
+    ValueError: an empty max|e| window (transient >= horizon), a plant error
+      outside (-1, ``MAX_PLANT_ERROR``], or gains of an unknown controller or
+      out of range.
+  """
+  if not isinstance(config, RolloutConfig):
+    raise ValueError(f"config={config!r} is not allowed; give an asmc_jax.RolloutConfig")
+  validation.check_window(config)
+  if not config.record_every:
+    raise ValueError(f"config.record_every={config.record_every} is not allowed; the case "
+                     "study plots time series, so it must be >= 1")
+  if (isinstance(plant_error, bool) or not isinstance(plant_error, (int, float, np.floating))
+      or not np.isfinite(plant_error) or not -1.0 < plant_error <= MAX_PLANT_ERROR):
+    raise ValueError(f"plant_error={plant_error!r} is not allowed; it must be a finite number "
+                     f"in (-1, {MAX_PLANT_ERROR}]")
+  for name, g in (gains or {}).items():
+    validation.check_choice("gains key", name, CONTROLLERS)
+    validation.check_gains(g, len(PAPER_CASES["normal"]))
+    if name == "SMC" and np.any(np.asarray(g.delta) != 0):
+      raise ValueError(f"gains['SMC'].delta={np.asarray(g.delta).tolist()} is not allowed; "
+                       "SMC has delta = 0")
+
+
 def run_case_study(config: RolloutConfig = RolloutConfig(),
                    gains: Optional[Mapping[str, controllers.Gains]] = None,
                    plant_error: float = 0.1,
@@ -67,8 +96,7 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   Returns:
     the ``CaseStudy``.
   """
-  if not np.isfinite(plant_error) or plant_error <= -1.0:
-    raise ValueError(f"plant_error={plant_error!r} is not allowed; it must be a finite number > -1")
+  check_inputs(config, gains, plant_error)
   model = irb120(dtype)
   dtype = model.mass.dtype
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)

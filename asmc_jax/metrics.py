@@ -19,8 +19,14 @@ underflow in float32 nor leave the gradient undefined at e = 0. It lies
 between about N^(-1/p) max|e| and max|e|; for the paper's smooth error
 histories it is within tens of percent of the max and moves with it.
 
-Once a rollout diverges its accumulators stop changing, so metrics stay finite
-and ``diverged`` tells which rollouts to leave out of aggregates.
+Once a rollout diverges its accumulators stop changing (the sample of the
+step that diverges is left out too: its torque may already be non-finite), so
+``diverged`` tells which rollouts to leave out of aggregates. Every metric is
+finite for every rollout, diverged or not, except ``divergence_time`` (inf
+exactly when the rollout did not diverge): a sum that would overflow the dtype
+(e.g. ``tau_sq_integral`` for a huge psi_hat(0) or k) saturates at the dtype's
+largest finite number, ``jnp.finfo(dtype).max``, instead of becoming inf. Sums
+that stay finite are unchanged to the bit.
 """
 
 from typing import NamedTuple
@@ -92,28 +98,36 @@ def init(num_joints: int, dtype) -> Accumulator:
       log_sum_pow_error=jnp.full(num_joints, jnp.finfo(dtype).min / 4, dtype))
 
 
+def _saturate(x):
+  """``x`` with +inf (an overflowed sum of non-negative terms) replaced by the
+  dtype's largest finite number; finite values unchanged."""
+  return jnp.minimum(x, jnp.finfo(jnp.result_type(x)).max)
+
+
 def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
            diverged_now) -> Accumulator:
-  """Adds the sample at time ``t`` unless the rollout has already diverged."""
+  """Adds the sample at time ``t`` unless the rollout diverges at or before it."""
   live = ~acc.diverged
-  in_window = live & (t >= transient)
+  take = live & ~diverged_now
+  in_window = take & (t >= transient)
   abs_error = jnp.abs(error)
   step_variation = jnp.where(is_first, 0.0, jnp.abs(tau - acc.previous_tau))
   new = Accumulator(
       max_abs_error=jnp.where(in_window, jnp.maximum(acc.max_abs_error, abs_error),
                               acc.max_abs_error),
-      sum_sq_error=jnp.where(in_window, acc.sum_sq_error + error**2, acc.sum_sq_error),
+      sum_sq_error=jnp.where(in_window, _saturate(acc.sum_sq_error + error**2),
+                             acc.sum_sq_error),
       window_count=jnp.where(in_window, acc.window_count + 1, acc.window_count),
-      iae=jnp.where(live, acc.iae + dt * abs_error, acc.iae),
-      max_abs_tau=jnp.where(live, jnp.maximum(acc.max_abs_tau, jnp.abs(tau)),
+      iae=jnp.where(take, _saturate(acc.iae + dt * abs_error), acc.iae),
+      max_abs_tau=jnp.where(take, jnp.maximum(acc.max_abs_tau, jnp.abs(tau)),
                             acc.max_abs_tau),
-      tau_variation=jnp.where(live, acc.tau_variation + step_variation,
+      tau_variation=jnp.where(take, _saturate(acc.tau_variation + step_variation),
                               acc.tau_variation),
-      previous_tau=jnp.where(live, tau, acc.previous_tau),
+      previous_tau=jnp.where(take, tau, acc.previous_tau),
       diverged=acc.diverged | diverged_now,
       divergence_time=jnp.where(live & diverged_now, t, acc.divergence_time),
-      ise=jnp.where(live, acc.ise + dt * error**2, acc.ise),
-      tau_sq_integral=jnp.where(live, acc.tau_sq_integral + dt * tau**2,
+      ise=jnp.where(take, _saturate(acc.ise + dt * error**2), acc.ise),
+      tau_sq_integral=jnp.where(take, _saturate(acc.tau_sq_integral + dt * tau**2),
                                 acc.tau_sq_integral),
       log_sum_pow_error=jnp.where(
           in_window,
@@ -132,12 +146,13 @@ def finalize(acc: Accumulator, psi_hat) -> Metrics:
       iae=acc.iae,
       max_abs_tau=acc.max_abs_tau,
       tau_variation=acc.tau_variation,
-      final_psi_hat=psi_hat,
+      final_psi_hat=_saturate(psi_hat),
       diverged=acc.diverged,
       divergence_time=acc.divergence_time,
       ise=acc.ise,
       tau_sq_integral=acc.tau_sq_integral,
-      soft_max_error=jnp.exp((acc.log_sum_pow_error - jnp.log(count)) / SOFT_MAX_POWER),
+      soft_max_error=_saturate(
+          jnp.exp((acc.log_sum_pow_error - jnp.log(count)) / SOFT_MAX_POWER)),
   )
 
 

@@ -17,6 +17,7 @@ tolerance), so no NaN reaches a summary.
 
 import dataclasses
 import json
+import warnings
 from typing import Optional
 
 import jax
@@ -25,6 +26,7 @@ import xarray as xr
 
 from asmc_jax import sweep_plan
 from asmc_jax import sweep_run
+from asmc_jax import sweep_spec
 from asmc_jax import sweep_store
 from asmc_jax.sweep_spec import SweepSpec, parse
 from asmc_jax.sweep_store import load_results
@@ -35,7 +37,7 @@ __all__ = ("SweepRun", "SweepSpec", "execute", "format_summary", "load_results",
 
 def load_spec(spec_or_path, *, quick: bool = False, size: Optional[int] = None,
               batch_size: Optional[int] = None, gains: Optional[str] = None,
-              engine: Optional[str] = None) -> SweepSpec:
+              engine: Optional[str] = None, allow_large: Optional[bool] = None) -> SweepSpec:
   """A validated ``SweepSpec`` from a TOML path, a dict or a ``SweepSpec``.
 
   Args:
@@ -46,12 +48,14 @@ def load_spec(spec_or_path, *, quick: bool = False, size: Optional[int] = None,
     gains: a gains JSON file (``asmc_jax.gains_io`` format) replacing
       ``controllers.gains_file``.
     engine: ``"xla"`` or ``"fused"`` (replaces ``run.engine``).
+    allow_large: run beyond the size limits (replaces ``run.allow_large``;
+      see ``asmc_jax.sweep_spec``).
 
   Raises:
-    ValueError: naming the bad key or value.
+    ValueError: naming the bad key or value, or the size beyond its limit.
   """
   return parse(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains_file=gains,
-               engine=engine)
+               engine=engine, allow_large=allow_large)
 
 
 @dataclasses.dataclass
@@ -101,7 +105,10 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
 
   Raises:
     FileExistsError: ``out`` holds another sweep or another batch size.
+    ValueError: with ``out=None``, the results would not fit the memory limit
+      (``sweep_spec.check_size``).
   """
+  sweep_spec.check_size(spec.spec, in_memory=out is None)
   if spec.spec["simulation"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
     jax.config.update("jax_enable_x64", True)
   plan = sweep_plan.expand(spec)
@@ -112,6 +119,10 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
     store = sweep_store.MemoryStore(plan, spec.batch_size)
   else:
     store = sweep_store.ZarrStore.open_or_create(out, plan, spec.batch_size)
+    damaged = store.verify(repair=True, process=jax.process_index(),
+                           processes=jax.process_count())
+    for index, problem in sorted(damaged.items()):
+      warnings.warn(f"{out}: committed chunk {index} is damaged ({problem}); redoing it")
   stats = sweep_run.run_chunks(plan, store, progress=progress)
   all_stats = sweep_run.gather_stats(stats)  # also waits for every process's commits
   if out is not None and jax.process_index() == 0:
@@ -122,14 +133,15 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
 
 def run_sweep(spec_or_path, out=None, quick: bool = False, *, size: Optional[int] = None,
               batch_size: Optional[int] = None, gains: Optional[str] = None,
-              engine: Optional[str] = None, progress: bool = False) -> xr.Dataset:
+              engine: Optional[str] = None, allow_large: Optional[bool] = None,
+              progress: bool = False) -> xr.Dataset:
   """Runs a sweep and returns its labelled results.
 
   Args:
     spec_or_path: TOML path, dict or ``SweepSpec``.
     out: zarr folder to write (resumed if it holds the same sweep); None keeps
       the results in memory.
-    quick, size, batch_size, gains, engine: as in ``load_spec``.
+    quick, size, batch_size, gains, engine, allow_large: as in ``load_spec``.
     progress: show a progress bar on stderr.
 
   Returns:
@@ -139,7 +151,7 @@ def run_sweep(spec_or_path, out=None, quick: bool = False, *, size: Optional[int
     a ``float64`` spec turns on ``jax_enable_x64``.
   """
   spec = load_spec(spec_or_path, quick=quick, size=size, batch_size=batch_size, gains=gains,
-                   engine=engine)
+                   engine=engine, allow_large=allow_large)
   return execute(spec, out, progress=progress).dataset
 
 

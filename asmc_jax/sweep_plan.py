@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax import validation
 from asmc_jax.controllers import Gains
 from asmc_jax.faults import Fault
 from asmc_jax.robot import Robot, irb120, random_parameter_error, scale_parameters
@@ -198,6 +199,7 @@ def _plant(error: dict, nominal: Robot, sample_dims: tuple, num_samples: int):
                  for l in levels]
     table = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape(
         (-1,) + xs[0].shape[1:]), *per_level)
+  _check_plants(table, levels, num_draws)
   dims = level_dims + draw_dims
   sizes = {"param_error": len(levels), "draw": num_draws}
   coords = {"param_error": (level_dims, levels if level_dims else levels[0])}
@@ -208,6 +210,18 @@ def _plant(error: dict, nominal: Robot, sample_dims: tuple, num_samples: int):
     value = getattr(table, field)
     coords[f"plant_{field}"] = (dims + _FIELD_DIMS[field], value.reshape(shape + value.shape[1:]))
   return dims, sizes, table, coords
+
+
+def _check_plants(table: Robot, levels: np.ndarray, num_draws: int) -> None:
+  """Every plant of the table is physical in the sweep's dtype (finite, positive masses,
+  valid inertia tensors): a huge level can overflow float32."""
+  for i, level in enumerate(levels):
+    rows = slice(i * num_draws, (i + 1) * num_draws)
+    try:
+      validation.check_robot("plant", jax.tree.map(lambda x, r=rows: x[r], table))
+    except ValueError as err:
+      raise ValueError(f"parameter_error.levels[{i}]={float(level)!r} gives an invalid "
+                       f"plant in {np.asarray(table.mass).dtype}: {err}") from None
 
 
 def _gains(controllers: dict, dtype) -> tuple[Table, dict]:

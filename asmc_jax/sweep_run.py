@@ -1,10 +1,16 @@
 """Running a sweep: chunks of ``jit(vmap(rollout))`` sharded over the local devices.
 
-* A chunk is ``batch_size`` consecutive rollouts (the last may be shorter).
-  It is padded to min(batch_size, rollouts in the sweep), rounded up to a
-  multiple of the local device count (repeating its last rollout), laid out on a 1-D ``Mesh`` over ``jax.local_devices()`` with
-  ``NamedSharding(mesh, P("batch"))``, run, and the padding dropped. Every
-  chunk has the same padded shape, so the sweep compiles once.
+* A chunk is a block of the sweep grid of at most ``batch_size`` rollouts
+  (``sweep_store.ChunkGrid``: consecutive rollouts, the chunk of the store).
+  It is padded to the largest chunk's size, rounded up to a multiple of the
+  local device count (repeating its last rollout), laid out on a 1-D ``Mesh``
+  over ``jax.local_devices()`` with ``NamedSharding(mesh, P("batch"))``, run,
+  and the padding dropped. Every chunk has the same padded shape, so the
+  sweep compiles once.
+* Before it runs, a chunk is claimed in the store (``store.claim``), so
+  concurrent runs into one store split the chunks; a run waits at the end for
+  the chunks that other live runs hold (and takes over those of runs that
+  are gone).
 * Under ``jax.distributed`` with P processes, chunk i belongs to process
   i % P; each process runs and commits its own chunks into the shared store.
   Processes exchange nothing but their run statistics at the end, so the
@@ -151,7 +157,7 @@ def padded_batch(batch_size: int, num_devices: int) -> int:
 
 def chunk_inputs(plan, index: int, batch_size: int, padded: int):
   """(start, stop, (plant, gains, fault)) of chunk ``index``, padded to ``padded`` rows."""
-  start, stop = sweep_store.chunk_range(index, plan.num_rollouts, batch_size)
+  start, stop = sweep_store.chunk_range(index, plan.shape, batch_size)
   rows = np.arange(start, stop)
   rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
   return start, stop, plan.inputs(rows)
@@ -170,14 +176,28 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   mesh = mesh or local_mesh()
   processes, process = jax.process_count(), jax.process_index()
   batch_size = store.batch_size
-  chunks, skipped = my_chunks(sweep_store.num_chunks(plan.num_rollouts, batch_size),
-                              store.completed(), process, processes)
+  grid = sweep_store.ChunkGrid.of(plan.shape, batch_size)
+  chunks, skipped = my_chunks(grid.num_chunks, store.completed(), process, processes)
   stats = RunStats(skipped_chunks=skipped, num_steps=plan.num_steps, devices=mesh.size,
                    processes=processes)
-  if not chunks:
-    return stats
+  todo, others = list(chunks), []
+
+  def next_chunk() -> Optional[int]:
+    """The next chunk this process claims; chunks other writers hold go to ``others``."""
+    while todo:
+      index = todo.pop(0)
+      if store.claim(index):
+        return index
+      others.append(index)
+    return None
+
+  first = next_chunk()
+  if first is None:
+    first = _wait_for_others(store, others, stats, take_over=True)
+    if first is None:
+      return stats
   # A sweep smaller than one chunk runs at its own size, not padded up to batch_size.
-  padded = padded_batch(min(batch_size, plan.num_rollouts), mesh.size)
+  padded = padded_batch(grid.max_rollouts, mesh.size)
   batch = NamedSharding(mesh, P(BATCH_AXIS))
   replicated = NamedSharding(mesh, P())
   model = jax.device_put(plan.model, replicated)
@@ -193,13 +213,12 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   # The first call compiles (or finds the executable in a cache) and returns
   # once its chunk is dispatched; later calls return at once.
   t0 = time.perf_counter()
-  pending = launch(chunks[0])
+  pending = launch(first)
   t_run = time.perf_counter()
   stats.compile_s = t_run - t0
   stats.started = time.time()
 
-  total = sum(b - a for a, b in (sweep_store.chunk_range(i, plan.num_rollouts, batch_size)
-                                 for i in chunks))
+  total = sum(b - a for a, b in (grid.range(i) for i in chunks))
   bar = tqdm(total=total, unit=" rollouts", desc=plan.spec.name, file=sys.stderr,
              disable=not progress, dynamic_ncols=True, smoothing=0.3)
 
@@ -207,6 +226,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
     index, count, result = done
     values = sweep_store.chunk_values(jax.device_get(result), layout)
     store.write_chunk(index, {k: v[:count] for k, v in values.items()})
+    store.release(index)
     stats.rollouts += count
     stats.chunks += 1
     bar.update(count)
@@ -214,16 +234,50 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
     bar.set_postfix_str(f"{steps_per_s:.3g} robot-steps/s")
 
   try:
-    for index in chunks[1:]:
+    while True:
+      index = next_chunk()
+      if index is None:
+        break
       running = launch(index)  # runs on the devices while the previous chunk is committed
       commit(pending)
       pending = running
     commit(pending)
+    pending = None
+    # Chunks other writers hold: wait for their commits, or take them over.
+    while others:
+      index = _wait_for_others(store, others, stats, take_over=True)
+      if index is None:
+        break
+      commit(launch(index))
   finally:
     bar.close()
+    if pending is not None:
+      store.release(pending[0])
   stats.run_s = time.perf_counter() - t_run
   stats.finished = time.time()
   return stats
+
+
+def _wait_for_others(store, others: list, stats: RunStats, take_over: bool = False
+                     ) -> Optional[int]:
+  """Waits until the chunks in ``others`` (held by other writers) are committed.
+
+  Returns:
+    with ``take_over``, a chunk of ``others`` whose writer is gone, now claimed
+    by this process (removed from ``others``); else None once all are committed.
+  """
+  while others:
+    completed = store.completed()
+    for index in [i for i in others if completed[i]]:
+      others.remove(index)
+      stats.skipped_chunks += 1
+    for index in list(others):
+      if take_over and store.claim(index):
+        others.remove(index)
+        return index
+    if others:
+      time.sleep(sweep_store.CLAIM_POLL_S)
+  return None
 
 
 # How long a process waits for the others at the end of a sweep: at most the

@@ -57,6 +57,7 @@ inclusive ``linspace``)::
 
   [run]
   batch_size = 1024               # [1024] rollouts per chunk (not part of the result)
+  allow_large = false             # [false] run beyond the size limits below
   engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": asmc_jax.fused,
                                   # one GPU thread per rollout (on CPU the same step as
                                   # vector code); plant "jax" and no series only; the same
@@ -76,6 +77,15 @@ store, and its TOML text (``SweepSpec.toml()``) reproduces the sweep exactly.
 
 Random draws depend only on (seed, index), so a sweep of N samples is the
 first N samples of any larger one with the same seed.
+
+Sizes are estimated from the spec before anything is allocated (``estimate``)
+and a spec beyond these limits is refused unless ``run.allow_large = true``
+(``asmc sweep --allow-large``): more than ``MAX_ROLLOUTS`` rollouts, more than
+``MAX_CHUNKS`` chunks, or input tables plus one chunk's results (plus the whole
+result when it is kept in memory) above ``memory_limit()``, half the host's
+physical memory. Whatever the override: at most ``MAX_LEVEL_POINTS`` points
+per level range, ``validation.MAX_NUM_STEPS`` samples per rollout, dt >=
+``validation.MIN_DT``, and scale levels in (-1, ``MAX_SCALE_LEVEL``].
 """
 
 import copy
@@ -93,6 +103,7 @@ from typing import Any, Optional
 import numpy as np
 
 from asmc_jax import controllers
+from asmc_jax import validation
 from asmc_jax.faults import PAPER_CASES
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.plants import BACKENDS
@@ -125,9 +136,20 @@ PHI_KEYS = {"random": ("samples", "low", "high", "seed"),
 ERROR_KEYS = {"none": (), "scale": ("levels", "fields"),
               "random": ("levels", "fields", "seed", "draws")}
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
-RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla"}
+RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla", "allow_large": False}
 ENGINES = ("xla", "fused")
 SUMMARY_DEFAULTS = {"tolerance": 0.005}
+
+# Size limits (see the module docstring).
+MAX_ROLLOUTS = 10**9
+MAX_CHUNKS = 10**6
+MAX_LEVEL_POINTS = 10**6
+MAX_SCALE_LEVEL = 100.0  # a plant 101 x the nominal parameters
+# Values per rollout of the plant table (mass 6, com 18, inertia 54, dh_d 6, dh_a 6)
+# and of the metrics (9 per-joint fields, 2 scalars); time series: 8 fields per joint.
+PLANT_VALUES = 90
+METRIC_VALUES = 9 * NUM_JOINTS + 2
+SERIES_VALUES = 8 * NUM_JOINTS
 
 # Keys of a normalised spec that do not change what a sweep computes.
 IDENTITY_EXCLUDED = ("run", "description")
@@ -205,6 +227,8 @@ def _levels(key: str, value, low=-math.inf, high=math.inf, low_open=False) -> li
     start = _number(f"{key}.start", value["start"], low, high, low_open)
     stop = _number(f"{key}.stop", value["stop"], low, high, low_open)
     num = _integer(f"{key}.num", value["num"], 1)
+    if num > MAX_LEVEL_POINTS:
+      _fail(f"{key}.num", num, f"it must be at most {MAX_LEVEL_POINTS} points per range")
     return [float(x) for x in np.linspace(start, stop, num)]
   if not isinstance(value, list) or not value:
     _fail(key, value, "it must be a non-empty list of numbers or {start, stop, num}")
@@ -252,6 +276,13 @@ def _simulation(table: dict) -> dict:
   }
   if out["dt"] > out["horizon"]:
     _fail("simulation.dt", out["dt"], f"it must not exceed simulation.horizon={out['horizon']}")
+  if out["dt"] < validation.MIN_DT:
+    _fail("simulation.dt", out["dt"], f"it must be >= {validation.MIN_DT} s")
+  steps = out["horizon"] / out["dt"]
+  if not math.isfinite(steps) or steps > validation.MAX_NUM_STEPS:
+    _fail("simulation.horizon", out["horizon"],
+          f"with simulation.dt={out['dt']} it gives {steps:.3g} samples per rollout; at most "
+          f"{validation.MAX_NUM_STEPS} are allowed")
   if out["transient"] >= out["horizon"]:
     _fail("simulation.transient", out["transient"],
           f"it must be below simulation.horizon={out['horizon']} (the max|e| window "
@@ -439,8 +470,8 @@ def _parameter_error(table: dict, phi: dict) -> dict:
   if mode == "scale":
     # A factor 1 + level must keep masses positive.
     return {"mode": mode, "fields": fields,
-            "levels": _levels("parameter_error.levels", table["levels"], -1.0, math.inf,
-                              low_open=True)}
+            "levels": _levels("parameter_error.levels", table["levels"], -1.0,
+                              MAX_SCALE_LEVEL, low_open=True)}
   levels = _levels("parameter_error.levels", table["levels"], 0.0, 1.0)
   if any(level >= 1.0 for level in levels):
     _fail("parameter_error.levels", levels, "random errors must be below 1 (100%)")
@@ -467,8 +498,11 @@ def _output(table: dict) -> dict:
 def _run(table: dict) -> dict:
   _check_keys("run", table, RUN_DEFAULTS)
   t = {**RUN_DEFAULTS, **table}
+  if not isinstance(t["allow_large"], bool):
+    _fail("run.allow_large", t["allow_large"], "it must be true or false")
   return {"batch_size": _integer("run.batch_size", t["batch_size"], 1),
-          "engine": _choice("run.engine", t["engine"], ENGINES)}
+          "engine": _choice("run.engine", t["engine"], ENGINES),
+          "allow_large": t["allow_large"]}
 
 
 def _check_engine(run: dict, simulation: dict, output: dict) -> None:
@@ -484,6 +518,99 @@ def _summary(table: dict) -> dict:
   _check_keys("summary", table, SUMMARY_DEFAULTS)
   t = {**SUMMARY_DEFAULTS, **table}
   return {"tolerance": _positive("summary.tolerance", t["tolerance"])}
+
+
+def _phi_count(phi: dict) -> int:
+  mode = phi["mode"]
+  if mode == "random":
+    return phi["samples"]
+  if mode == "pairs":
+    return math.comb(len(phi["joints"]), 2) * len(phi["levels"]) ** 2
+  if mode == "uniform":
+    return len(phi["levels"])
+  if mode == "grid":
+    return math.prod(len(v) for v in phi["values"])
+  return len(phi["labels"])
+
+
+def memory_limit() -> int:
+  """Half the host's physical memory [bytes] (the size limit of a sweep's arrays)."""
+  try:
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+  except (ValueError, OSError, AttributeError):
+    return 8 * 2**30
+
+
+def estimate(spec: dict) -> dict:
+  """Sizes of a normalised spec's sweep, from the spec alone (nothing allocated).
+
+  Returns:
+    ``rollouts``, ``chunks``, ``steps`` (rollouts x samples), ``input_bytes``
+    (the phi and plant tables), ``chunk_bytes`` (one chunk's results),
+    ``result_bytes`` (the whole result, uncompressed).
+  """
+  itemsize = 4 if spec["simulation"]["dtype"] == "float32" else 8
+  phi = _phi_count(spec["phi"])
+  error = spec["parameter_error"]
+  plants = 1
+  if error["mode"] != "none":
+    plants = len(error["levels"])
+    if error["mode"] == "random":
+      plants *= phi if error["draws"] == "sample" else error["draws"]
+  draws = error["draws"] if error["mode"] == "random" and error["draws"] != "sample" else 1
+  levels = len(error["levels"]) if error["mode"] != "none" else 1
+  rollouts = (len(spec["controllers"]["names"]) * len(spec["onset"]["values"]) * levels
+              * draws * phi)
+  sim = spec["simulation"]
+  num_steps = int(round(sim["horizon"] / sim["dt"]))
+  per_rollout = METRIC_VALUES
+  if spec["output"]["series"]:
+    per_rollout += SERIES_VALUES * (num_steps // spec["output"]["series_every"])
+  batch = min(spec["run"]["batch_size"], rollouts)
+  return {"rollouts": rollouts,
+          "chunks": -(-rollouts // spec["run"]["batch_size"]),
+          "steps": rollouts * num_steps,
+          "input_bytes": (phi * NUM_JOINTS + plants * PLANT_VALUES) * itemsize,
+          "chunk_bytes": batch * per_rollout * itemsize,
+          "result_bytes": rollouts * per_rollout * itemsize}
+
+
+def _gib(num_bytes: int) -> str:
+  return f"{num_bytes / 2**30:.3g} GiB"
+
+
+def check_size(spec: dict, in_memory: bool = False) -> dict:
+  """``estimate(spec)``, refusing a sweep beyond the limits unless ``run.allow_large``.
+
+  Args:
+    spec: a normalised spec.
+    in_memory: the results are kept in memory (``run_sweep(out=None)``).
+
+  Raises:
+    ValueError: naming the size, the limit and the override.
+  """
+  sizes = estimate(spec)
+  if spec["run"]["allow_large"]:
+    return sizes
+  override = "set run.allow_large = true (asmc sweep --allow-large) to run it anyway"
+  if sizes["rollouts"] > MAX_ROLLOUTS:
+    raise ValueError(f"the sweep has {sizes['rollouts']:.3g} rollouts; at most "
+                     f"{MAX_ROLLOUTS:.0e} are allowed; shrink phi, onset, parameter_error "
+                     f"or controllers, or {override}")
+  if sizes["chunks"] > MAX_CHUNKS:
+    raise ValueError(f"run.batch_size={spec['run']['batch_size']} gives {sizes['chunks']} "
+                     f"chunks; at most {MAX_CHUNKS} are allowed; raise run.batch_size, or "
+                     f"{override}")
+  memory = sizes["input_bytes"] + sizes["chunk_bytes"]
+  if in_memory:
+    memory += sizes["result_bytes"]
+  if memory > memory_limit():
+    raise ValueError(f"the sweep needs about {_gib(memory)} of host memory (inputs "
+                     f"{_gib(sizes['input_bytes'])}, one chunk {_gib(sizes['chunk_bytes'])}"
+                     f"{', results ' + _gib(sizes['result_bytes']) if in_memory else ''}); "
+                     f"the limit is {_gib(memory_limit())} (half this host's memory); "
+                     f"shrink the sweep or run.batch_size, or {override}")
+  return sizes
 
 
 def _merge(base: dict, override: dict) -> dict:
@@ -502,7 +629,7 @@ def _merge(base: dict, override: dict) -> dict:
 def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] = None,
               quick: bool = False, size: Optional[int] = None,
               gains_file: Optional[str] = None, batch_size: Optional[int] = None,
-              engine: Optional[str] = None) -> dict:
+              engine: Optional[str] = None, allow_large: Optional[bool] = None) -> dict:
   """The validated spec with every default filled in.
 
   Args:
@@ -514,12 +641,14 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
     gains_file: a gains JSON file that replaces ``controllers.gains_file``.
     batch_size: replaces ``run.batch_size``.
     engine: replaces ``run.engine``.
+    allow_large: replaces ``run.allow_large`` (run beyond the size limits).
 
   Returns:
     a dict of plain Python values (see the module docstring).
 
   Raises:
-    ValueError: a key or value is not allowed; the message names it.
+    ValueError: a key or value is not allowed, or the sweep is beyond the size
+      limits (``check_size``); the message names it.
   """
   raw = _check_table("spec", raw)
   _check_keys("", raw, TOP_KEYS)
@@ -547,9 +676,13 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
     run["batch_size"] = _integer("batch_size", batch_size, 1)
   if engine is not None:
     run["engine"] = _choice("engine", engine, ENGINES)
+  if allow_large is not None:
+    if not isinstance(allow_large, bool):
+      _fail("allow_large", allow_large, "it must be True or False")
+    run["allow_large"] = allow_large
   output = _output(raw.get("output", {}))
   _check_engine(run, simulation, output)
-  return {
+  spec = {
       "format": FORMAT,
       "name": spec_name,
       "description": _string("description", raw.get("description", "")),
@@ -562,6 +695,8 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
       "run": run,
       "summary": _summary(raw.get("summary", {})),
   }
+  check_size(spec)
+  return spec
 
 
 # ---------------------------------------------------------------- TOML out
@@ -656,7 +791,7 @@ def parse(source, **overrides) -> SweepSpec:
       like the parsed TOML, or a ``SweepSpec`` (re-normalised with the
       overrides).
     **overrides: ``quick``, ``size``, ``gains_file``, ``batch_size``,
-      ``engine`` as in ``normalise``.
+      ``engine``, ``allow_large`` as in ``normalise``.
 
   Raises:
     ValueError: the spec is invalid; FileNotFoundError: no such file.

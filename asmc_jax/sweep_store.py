@@ -1,36 +1,59 @@
-"""Sweep results on disk: a zarr store committed chunk by chunk, and resumed.
+"""Sweep results on disk: a zarr store that is the labelled cube, committed chunk by chunk.
 
-Layout of a store (zarr v3, one folder, safe to ``tar``):
+A store is one folder (zarr v3, consolidated metadata, safe to ``tar``) that
+``xr.open_zarr(path)`` opens as the sweep's labelled N-D dataset:
 
-* per-rollout arrays, dims ``("rollout", ...)``: the fields of
-  ``asmc_jax.metrics.Metrics`` and, if the spec asks, the time series
-  (``series_<field>``, dims ``("rollout", "time", "joint")``); zarr chunks of
-  ``batch_size`` rollouts, so each sweep chunk owns whole zarr chunks;
-* coordinate arrays with their own dims (``controller``, ``phi``, ...),
-  written once when the store is created;
-* ``completed_chunks``: (num_chunks,) bool, one zarr chunk per sweep chunk;
+* result variables with the sweep's dims (``controller``, ``sample``, ...,
+  see ``asmc_jax.sweep_plan``) and their own trailing dims (``joint``;
+  ``time, joint`` for the time series ``series_<field>``), each with CF-style
+  ``units`` and ``long_name`` attributes;
+* ``completed``: bool over the sweep's dims, False where a chunk has not been
+  committed (its values are NaN);
+* coordinates (the dims' labels, the gains, phi and plant parameters of every
+  point), written once when the store is created;
 * attributes: the normalised spec (TOML text), its source text, its hash,
   ``asmc_jax`` and ``jax`` versions, seeds, the sweep's dims and shape.
 
-Commit protocol: a chunk's arrays are written first (zarr writes each chunk
-file to a temporary name and renames it), then its ``completed_chunks`` entry.
-A process killed mid-chunk leaves that entry False, so a rerun redoes exactly
-that chunk; every process writes only the chunks it owns, so several processes
-share one store without locks. A store is created in a temporary folder and
-renamed into place, so it exists either whole or not at all.
+Chunks: a sweep chunk is a block of the grid (``ChunkGrid``): whole trailing
+dims and a run of the first dim that does not fit, at most ``batch_size``
+rollouts, a contiguous range of flat rollout indices. Every variable's zarr
+chunks are exactly those blocks, so each sweep chunk owns whole zarr chunks
+and writers never share a file.
 
-``load_results`` reads a store back as the labelled N-D ``xarray.Dataset``
-(the sweep's dims; see ``asmc_jax.sweep_plan``).
+Integrity (folder ``.asmc`` inside the store, ignored by zarr and xarray):
+
+* ``commits/<i>.json``: the commit record of chunk i, a sha256 of each
+  variable's values in the chunk. Commit protocol: the chunk's arrays are
+  written (zarr writes each file to a temporary name and renames it), then
+  the record (renamed into place), then its ``completed`` entries. A process
+  killed mid-chunk leaves no record, so a rerun redoes exactly that chunk.
+  ``load_results`` checks every committed chunk against its record and
+  refuses a damaged store (a chunk file deleted, truncated or with flipped
+  bytes) naming the chunk; a resumed run (``verify``) redoes damaged chunks.
+* ``claims/<i>``: a chunk being run, created with ``O_EXCL`` (one winner) and
+  removed after its commit, so concurrent ``asmc sweep`` runs into one store
+  split the chunks between them instead of both running each one. A claim
+  whose process is gone (same host: its pid no longer runs; another host: not
+  refreshed for ``CLAIM_STALE_S``) is taken over.
+
+A store is created in a temporary folder (``.<name>.creating-<host>-<pid>-*``)
+and renamed into place, so it exists either whole or not at all; temporary
+folders of creators that are gone are removed.
 """
 
+import hashlib
 import importlib
 import json
 import math
 import os
 import pathlib
 import shutil
+import socket
+import time
 import uuid
 import warnings
+from typing import NamedTuple, Optional
+
 import numpy as np
 import xarray as xr
 import zarr
@@ -39,9 +62,143 @@ from asmc_jax import sweep_spec
 from asmc_jax.metrics import Metrics
 from asmc_jax.rollout import Series
 
-STORE_FORMAT = "asmc-jax-sweep-store/1"
-COMPLETED = "completed_chunks"
+STORE_FORMAT = "asmc-jax-sweep-store/2"
+COMPLETED = "completed"
 SERIES_FIELDS = tuple(f for f in Series._fields if f != "t")
+INTEGRITY_DIR = ".asmc"
+CLAIM_STALE_S = 3600.0  # a claim of another host not refreshed for this long is stale
+CLAIM_POLL_S = 0.5  # how often a run waiting for another writer's chunks looks again
+_BREAK_STALE_S = 60.0
+
+# CF-style (units, long_name) of every variable; "1" is dimensionless.
+ATTRS = {
+    "max_abs_error": ("rad", "max |e| for t >= transient"),
+    "rms_error": ("rad", "RMS of e for t >= transient"),
+    "iae": ("rad s", "integral of |e| dt over the horizon"),
+    "max_abs_tau": ("N m", "max |tau_c| over the horizon"),
+    "tau_variation": ("N m", "total variation of tau_c (chattering)"),
+    "final_psi_hat": ("rad s-2", "adaptive switching gain psi_hat at the end"),
+    "diverged": ("1", "the rollout left the finite, bounded region"),
+    "divergence_time": ("s", "time of divergence (inf: never)"),
+    "ise": ("rad2 s", "integral of e^2 dt over the horizon"),
+    "tau_sq_integral": ("N2 m2 s", "integral of tau_c^2 dt over the horizon"),
+    "soft_max_error": ("rad", "smooth max |e| for t >= transient (power mean)"),
+    "series_q": ("rad", "joint angle q"),
+    "series_qd": ("rad s-1", "joint rate q'"),
+    "series_q_desired": ("rad", "desired joint angle q_d"),
+    "series_error": ("rad", "tracking error e = q_d - q"),
+    "series_surface": ("rad s-1", "sliding surface s = alpha e + e'"),
+    "series_tau_c": ("N m", "control torque tau_c"),
+    "series_tau_a": ("N m", "actuator torque tau_a = phi tau_c"),
+    "series_psi_hat": ("rad s-2", "adaptive switching gain psi_hat"),
+    COMPLETED: ("1", "the rollout's chunk was committed"),
+    "controller": (None, "controller label"),
+    "controller_kind": (None, "controller kind (smc or asmc)"),
+    "gain_alpha": ("s-1", "sliding surface slope alpha, eq. (6)"),
+    "gain_boundary": ("rad s-1", "boundary layer width a, eq. (27)"),
+    "gain_psi0": ("rad s-2", "switching gain at t = 0 (k or psi_hat(0))"),
+    "gain_delta": ("s-2", "adaptation speed delta, eq. (11)"),
+    "joint": ("1", "joint number"),
+    "onset": ("s", "fault onset time"),
+    "param_error": ("1", "relative plant parameter error"),
+    "draw": ("1", "plant draw index"),
+    "sample": ("1", "random sample index"),
+    "phi": ("1", "torque degradation coefficients phi, eq. (2)"),
+    "pair": (None, "degraded joint pair"),
+    "joint_i": ("1", "first joint of the pair"),
+    "joint_j": ("1", "second joint of the pair"),
+    "phi_i": ("1", "phi of the pair's first joint"),
+    "phi_j": ("1", "phi of the pair's second joint"),
+    "phi_level": ("1", "phi of every joint"),
+    "case": (None, "fault case"),
+    "time": ("s", "time t_k of the stored sample"),
+    "plant_mass": ("kg", "plant link masses"),
+    "plant_com": ("m", "plant link centroids"),
+    "plant_inertia": ("kg m2", "plant link inertia tensors about the centroid"),
+    "plant_dh_d": ("m", "plant DH offsets d"),
+    "plant_dh_a": ("m", "plant DH lengths a"),
+}
+ATTRS.update({f"phi_{j}": ("1", f"phi of joint {j}") for j in range(1, sweep_spec.NUM_JOINTS + 1)})
+
+
+def variable_attrs(name: str) -> dict:
+  """``units`` and ``long_name`` of a store variable (a generic long name if unknown)."""
+  units, long_name = ATTRS.get(name, (None, name.replace("_", " ")))
+  return {"long_name": long_name, **({"units": units} if units is not None else {})}
+
+
+# ---------------------------------------------------------------- chunk grid
+
+
+def chunk_shape(shape: tuple, batch_size: int) -> tuple[int, ...]:
+  """The block of the sweep grid of each chunk: whole trailing dims, then a run of
+  the first dim that does not fit whole, ones before it; at most ``batch_size`` points."""
+  chunks = [1] * len(shape)
+  rest = 1
+  for k in range(len(shape) - 1, -1, -1):
+    if shape[k] * rest <= batch_size:
+      chunks[k] = shape[k]
+      rest *= shape[k]
+    else:
+      chunks[k] = max(1, batch_size // rest)
+      break
+  return tuple(chunks)
+
+
+class ChunkGrid(NamedTuple):
+  """The sweep grid ``shape`` cut into blocks of ``chunks`` (C order of blocks)."""
+
+  shape: tuple
+  chunks: tuple
+
+  @classmethod
+  def of(cls, shape, batch_size: int) -> "ChunkGrid":
+    shape = tuple(int(s) for s in shape)
+    return cls(shape, chunk_shape(shape, batch_size))
+
+  @property
+  def blocks(self) -> tuple[int, ...]:
+    return tuple(-(-s // c) for s, c in zip(self.shape, self.chunks))
+
+  @property
+  def num_chunks(self) -> int:
+    return max(1, math.prod(self.blocks))
+
+  @property
+  def num_rollouts(self) -> int:
+    return math.prod(self.shape)
+
+  @property
+  def max_rollouts(self) -> int:
+    """Rollouts of the largest chunk."""
+    return min(math.prod(self.chunks), self.num_rollouts)
+
+  def slices(self, index: int) -> tuple[slice, ...]:
+    """The N-D block of chunk ``index``."""
+    block = np.unravel_index(index, self.blocks) if self.shape else ()
+    return tuple(slice(b * c, min((b + 1) * c, s))
+                 for b, c, s in zip(block, self.chunks, self.shape))
+
+  def range(self, index: int) -> tuple[int, int]:
+    """[start, stop) of the chunk's flat (C order) rollout indices (a contiguous run)."""
+    slices = self.slices(index)
+    first = [s.start for s in slices]
+    last = [s.stop - 1 for s in slices]
+    if not self.shape:
+      return 0, 1
+    return (int(np.ravel_multi_index(first, self.shape)),
+            int(np.ravel_multi_index(last, self.shape)) + 1)
+
+
+def num_chunks(shape, batch_size: int) -> int:
+  return ChunkGrid.of(shape, batch_size).num_chunks
+
+
+def chunk_range(index: int, shape, batch_size: int) -> tuple[int, int]:
+  return ChunkGrid.of(shape, batch_size).range(index)
+
+
+# ---------------------------------------------------------------- layout
 
 
 def _dims(name: str, shape: tuple) -> tuple[str, ...]:
@@ -83,8 +240,10 @@ def chunk_values(result, layout) -> dict[str, np.ndarray]:
 def metadata(plan, batch_size: int) -> dict:
   """Attributes of a store (the same for every run of the same sweep)."""
   spec = plan.spec
+  grid = ChunkGrid.of(plan.shape, batch_size)
   return {
       "format": STORE_FORMAT,
+      "Conventions": "CF-1.10",
       "name": spec.name,
       "description": spec.spec["description"],
       "spec": spec.toml(),
@@ -96,27 +255,53 @@ def metadata(plan, batch_size: int) -> dict:
       "seeds": json.dumps(spec.seeds(), sort_keys=True),
       "sweep_dims": list(plan.dims),
       "sweep_shape": [int(s) for s in plan.shape],
+      "chunk_shape": list(grid.chunks),
       "num_rollouts": plan.num_rollouts,
       "batch_size": int(batch_size),
-      "num_chunks": num_chunks(plan.num_rollouts, batch_size),
+      "num_chunks": grid.num_chunks,
       "num_steps": plan.num_steps,
       "dt": plan.config.dt,
       "dtype": str(np.dtype(plan.dtype)),
       "tolerance": spec.spec["summary"]["tolerance"],
+      "rollout_variables": list(result_layout(plan)),
+      "coordinate_variables": list(plan.coords),
   }
-
-
-def num_chunks(num_rollouts: int, batch_size: int) -> int:
-  return max(1, math.ceil(num_rollouts / batch_size))
-
-
-def chunk_range(index: int, num_rollouts: int, batch_size: int) -> tuple[int, int]:
-  start = index * batch_size
-  return start, min(start + batch_size, num_rollouts)
 
 
 def _fill(dtype: np.dtype):
   return False if dtype == bool else np.nan
+
+
+def _digest(values) -> str:
+  """sha256 of an array's dtype, shape and values (NaNs made canonical)."""
+  values = np.asarray(values)
+  if values.dtype.kind == "f":
+    values = np.where(np.isnan(values), np.nan, values).astype(values.dtype)
+  h = hashlib.sha256(f"{values.dtype.str}{values.shape}".encode())
+  h.update(np.ascontiguousarray(values).tobytes())
+  return h.hexdigest()
+
+
+def _grid_value(value: np.ndarray, grid: ChunkGrid, index: int) -> np.ndarray:
+  """A chunk's flat (rollouts, ...) values reshaped to its N-D block."""
+  block = tuple(s.stop - s.start for s in grid.slices(index))
+  return np.asarray(value).reshape(block + np.shape(value)[1:])
+
+
+def _dataset(attrs: dict, coords: dict, variables: dict) -> xr.Dataset:
+  """The labelled dataset of in-memory N-D variables (name -> (dims, values))."""
+  data = {name: xr.Variable(dims, value, attrs=variable_attrs(name))
+          for name, (dims, value) in variables.items()}
+  out_coords = {k: xr.Variable(d, _as_str(v), attrs=variable_attrs(k))
+                for k, (d, v) in coords.items()}
+  return xr.Dataset(data, coords=out_coords, attrs=dict(attrs))
+
+
+def _as_str(value: np.ndarray) -> np.ndarray:
+  value = np.asarray(value)
+  if value.dtype.kind in "OUT" or value.dtype.name.startswith("StringDType"):
+    return np.array(value.tolist(), dtype=str)
+  return value
 
 
 class MemoryStore:
@@ -126,10 +311,12 @@ class MemoryStore:
     self.attrs = metadata(plan, batch_size)
     self.coords = {k: (dims, np.asarray(v)) for k, (dims, v) in plan.coords.items()}
     self.layout = result_layout(plan)
-    n = plan.num_rollouts
-    self.arrays = {k: np.full((n,) + shape, _fill(dtype), dtype)
-                   for k, (_, shape, dtype) in self.layout.items()}
-    self._completed = np.zeros(self.attrs["num_chunks"], bool)
+    self.dims = tuple(plan.dims)
+    self.grid = ChunkGrid.of(plan.shape, batch_size)
+    shape = self.grid.shape
+    self.arrays = {k: np.full(shape + trailing, _fill(dtype), dtype)
+                   for k, (_, trailing, dtype) in self.layout.items()}
+    self._completed = np.zeros(self.grid.num_chunks, bool)
 
   @property
   def batch_size(self) -> int:
@@ -138,16 +325,129 @@ class MemoryStore:
   def completed(self) -> np.ndarray:
     return self._completed.copy()
 
+  def claim(self, index: int) -> bool:  # pylint: disable=unused-argument
+    return True
+
+  def release(self, index: int) -> None:
+    pass
+
   def write_chunk(self, index: int, values: dict[str, np.ndarray]) -> None:
-    start, stop = chunk_range(index, self.attrs["num_rollouts"], self.batch_size)
+    slices = self.grid.slices(index)
     for name, value in values.items():
-      self.arrays[name][start:stop] = value
+      self.arrays[name][slices] = _grid_value(value, self.grid, index)
     self._completed[index] = True
 
   def dataset(self) -> xr.Dataset:
-    return _dataset(self.attrs, self.coords,
-                    {k: (self.layout[k][0], v) for k, v in self.arrays.items()},
-                    self._completed)
+    completed = np.zeros(self.grid.shape, bool)
+    for i in np.flatnonzero(self._completed):
+      completed[self.grid.slices(int(i))] = True
+    variables = {k: (self.dims + self.layout[k][0], v) for k, v in self.arrays.items()}
+    variables[COMPLETED] = (self.dims, completed)
+    return _dataset(self.attrs, self.coords, variables)
+
+
+# ---------------------------------------------------------------- claims
+
+
+def _alive(pid: int) -> bool:
+  try:
+    os.kill(pid, 0)
+  except ProcessLookupError:
+    return False
+  except PermissionError:
+    return True
+  return True
+
+
+def _owner_gone(host: str, pid: int, mtime: float, stale_s: float) -> bool:
+  """Whether the process that wrote a claim (or a temporary folder) is gone."""
+  if host == socket.gethostname():
+    return pid != os.getpid() and not _alive(pid)
+  return time.time() - mtime > stale_s
+
+
+# Claims this process holds, by claims folder (shared by every store object).
+_HELD: dict[str, set[int]] = {}
+
+
+class _Claims:
+  """Per-chunk claim files in ``folder`` (see the module docstring)."""
+
+  def __init__(self, folder: pathlib.Path):
+    self.folder = folder
+    self.held = _HELD.setdefault(os.path.realpath(folder), set())
+
+  def _path(self, index: int) -> pathlib.Path:
+    return self.folder / str(index)
+
+  def _create(self, index: int) -> bool:
+    record = json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
+                         "time": time.time()})
+    try:
+      fd = os.open(self._path(index), os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+      return False
+    with os.fdopen(fd, "w") as f:
+      f.write(record)
+    self.held.add(index)
+    return True
+
+  def _stale(self, path: pathlib.Path) -> bool:
+    try:
+      record = json.loads(path.read_text())
+      mtime = path.stat().st_mtime
+    except FileNotFoundError:
+      return True
+    except (ValueError, OSError):  # half-written by a killed process
+      return time.time() - path.stat().st_mtime > _BREAK_STALE_S
+    if record.get("pid") == os.getpid() and record.get("host") == socket.gethostname():
+      return int(path.name) not in self.held  # left by an earlier run of this process
+    return _owner_gone(record.get("host"), int(record.get("pid", -1)), mtime, CLAIM_STALE_S)
+
+  def claim(self, index: int) -> bool:
+    """True if this process now holds chunk ``index``'s claim."""
+    if index in self.held or self._create(index):
+      return True
+    path = self._path(index)
+    if not self._stale(path):
+      return False
+    # One process breaks a stale claim: the holder of the break lock.
+    lock = self.folder / f"{index}.break"
+    try:
+      fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+      try:
+        if time.time() - lock.stat().st_mtime > _BREAK_STALE_S:
+          lock.unlink()
+      except FileNotFoundError:
+        pass
+      return False
+    os.close(fd)
+    try:
+      if self._stale(path):
+        path.unlink(missing_ok=True)
+      return self._create(index)
+    finally:
+      lock.unlink(missing_ok=True)
+
+  def release(self, index: int) -> None:
+    self._path(index).unlink(missing_ok=True)
+    self.held.discard(index)
+
+  def refresh(self) -> None:
+    """Marks the held claims as alive (for writers on other hosts)."""
+    for index in self.held:
+      try:
+        os.utime(self._path(index))
+      except FileNotFoundError:
+        pass
+
+
+# ---------------------------------------------------------------- zarr store
+
+
+class StoreDamagedError(ValueError):
+  """A committed chunk of a store no longer matches its commit record."""
 
 
 class ZarrStore:
@@ -156,8 +456,15 @@ class ZarrStore:
   def __init__(self, path: str):
     self.path = str(path)
     self.attrs = _read_attrs(pathlib.Path(path))
-    self.group = zarr.open_group(self.path, mode="r+")
+    self.group = zarr.open_group(self.path, mode="r+", use_consolidated=False)
     self.rollout_variables = list(self.attrs["rollout_variables"])
+    self.grid = ChunkGrid(tuple(self.attrs["sweep_shape"]), tuple(self.attrs["chunk_shape"]))
+    root = pathlib.Path(self.path) / INTEGRITY_DIR
+    self._commits = root / "commits"
+    self._claims = _Claims(root / "claims")
+    self._commits.mkdir(parents=True, exist_ok=True)
+    self._claims.folder.mkdir(parents=True, exist_ok=True)
+    self._chunk_at = None
 
   @property
   def batch_size(self) -> int:
@@ -197,8 +504,9 @@ class ZarrStore:
           f"{batch_size}; rerun with --batch-size {attrs['batch_size']} to resume, or use "
           "another --out")
     layout = result_layout(plan)
+    shape = tuple(int(s) for s in plan.shape)
     if list(layout) != self.rollout_variables or any(
-        tuple(self.group[k].shape[1:]) != layout[k][1] for k in layout):
+        tuple(self.group[k].shape) != shape + layout[k][1] for k in layout):
       raise FileExistsError(
           f"{self.path} was written by asmc_jax {attrs['asmc_jax_version']} with other "
           f"result fields ({', '.join(self.rollout_variables)}); use another --out")
@@ -209,54 +517,183 @@ class ZarrStore:
         warnings.warn(f"{self.path} was started with {name} {stored}; resuming with "
                       f"{current} may change the last bits of the new chunks' results")
 
+  # -- commits
+
+  def _record_path(self, index: int) -> pathlib.Path:
+    return self._commits / f"{index}.json"
+
   def completed(self) -> np.ndarray:
-    return np.asarray(self.group[COMPLETED][...], bool)
+    """(num_chunks,) bool: the chunks with a commit record."""
+    done = np.zeros(self.grid.num_chunks, bool)
+    for name in os.listdir(self._commits):
+      stem, ext = os.path.splitext(name)
+      if ext == ".json" and stem.isdigit() and int(stem) < len(done):
+        done[int(stem)] = True
+    return done
+
+  def claim(self, index: int) -> bool:
+    """Takes chunk ``index`` for this process (False: another live writer has it)."""
+    return self._claims.claim(index)
+
+  def release(self, index: int) -> None:
+    self._claims.release(index)
 
   def write_chunk(self, index: int, values: dict[str, np.ndarray]) -> None:
-    """Writes chunk ``index`` of every array, then marks it completed."""
-    start, stop = chunk_range(index, self.attrs["num_rollouts"], self.batch_size)
+    """Writes chunk ``index`` of every array, its commit record, then ``completed``."""
+    start, stop = self.grid.range(index)
+    checksums = {}
     for name in self.rollout_variables:
+      value = _grid_value(values[name], self.grid, index)
       self._write(name, start, stop, values[name])
-    self.group[COMPLETED][index] = True
+      checksums[name] = _digest(value)
+    record = {"chunk": index, "rollouts": [start, stop], "checksums": checksums}
+    tmp = self._commits / f".{index}.{uuid.uuid4().hex}.tmp"
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, self._record_path(index))
+    self.group[COMPLETED][self.grid.slices(index)] = True
+    self._claims.refresh()
 
   def _write(self, name: str, start: int, stop: int, value: np.ndarray) -> None:
-    self.group[name][start:stop] = value
+    """Writes the flat rollouts [start, stop) (one chunk) of variable ``name``."""
+    if self._chunk_at is None:
+      self._chunk_at = {self.grid.range(i)[0]: i for i in range(self.grid.num_chunks)}
+    index = self._chunk_at[start]
+    self.group[name][self.grid.slices(index)] = _grid_value(value, self.grid, index)
 
-  def remove_partial_files(self) -> None:
-    """Deletes temporary files left by a killed writer (call when no one writes)."""
+  def check_chunk(self, index: int) -> Optional[str]:
+    """None if chunk ``index`` matches its commit record, else what is wrong."""
+    try:
+      record = json.loads(self._record_path(index).read_text())
+      checksums = record["checksums"]
+    except (OSError, ValueError, KeyError):
+      return "its commit record is missing or unreadable"
+    slices = self.grid.slices(index)
+    for name in self.rollout_variables:
+      try:
+        value = self.group[name][slices]
+      except Exception as err:  # pylint: disable=broad-except
+        return f"{name} cannot be read ({type(err).__name__}: {err})"
+      if _digest(value) != checksums.get(name):
+        return f"{name} does not match its checksum"
+    try:
+      if not np.all(self.group[COMPLETED][slices]):
+        return f"its {COMPLETED!r} entries are not set"
+    except Exception as err:  # pylint: disable=broad-except
+      return f"{COMPLETED} cannot be read ({type(err).__name__})"
+    return None
+
+  def _check_uncommitted(self, index: int) -> Optional[str]:
+    """None unless chunk ``index`` has no commit record but is marked completed."""
+    try:
+      marked = np.any(self.group[COMPLETED][self.grid.slices(index)])
+    except Exception as err:  # pylint: disable=broad-except
+      return f"{COMPLETED} cannot be read ({type(err).__name__})"
+    return (f"it is marked {COMPLETED!r} but has no commit record" if marked else None)
+
+  def verify(self, repair: bool = False, process: int = 0, processes: int = 1
+             ) -> dict[int, str]:
+    """Checks the committed chunks (those i with i % processes == process) against
+    their commit records.
+
+    Args:
+      repair: un-commit the damaged chunks, so that a run redoes them.
+      process, processes: which chunks to check (each process checks its own).
+
+    Returns:
+      chunk index -> what is wrong, for the damaged chunks.
+    """
+    damaged = {}
+    committed = self.completed()
+    for index in [i for i in range(self.grid.num_chunks) if i % processes == process]:
+      if committed[index]:
+        problem = self.check_chunk(index)
+      else:
+        problem = self._check_uncommitted(index)
+      if problem is not None:
+        damaged[index] = problem
+    if repair:
+      for index in damaged:
+        self._record_path(index).unlink(missing_ok=True)
+        try:
+          self.group[COMPLETED][self.grid.slices(index)] = False
+        except Exception:  # pylint: disable=broad-except
+          pass
+    return damaged
+
+  def remove_partial_files(self, min_age_s: float = 60.0) -> None:
+    """Deletes temporary files left by a killed writer: all of them when no chunk is
+    claimed (no one writes), else those older than ``min_age_s`` (a concurrent
+    writer's files in flight are younger)."""
+    if not any(name.isdigit() for name in os.listdir(self._claims.folder)):
+      min_age_s = 0.0
+    now = time.time()
     for root, _, files in os.walk(self.path):
       for name in files:
-        if name.endswith(".partial"):
-          os.unlink(os.path.join(root, name))
+        if name.endswith(".partial") or (name.startswith(".") and name.endswith(".tmp")):
+          path = os.path.join(root, name)
+          try:
+            if now - os.stat(path).st_mtime >= min_age_s:
+              os.unlink(path)
+          except FileNotFoundError:
+            pass
 
   def dataset(self) -> xr.Dataset:
     return load_results(self.path)
 
 
+def _remove_stale_creations(path: pathlib.Path) -> None:
+  """Removes ``.<name>.creating-*`` folders whose creator is gone."""
+  prefix = f".{path.name}.creating-"
+  if not path.parent.is_dir():
+    return
+  for entry in path.parent.iterdir():
+    if not entry.name.startswith(prefix):
+      continue
+    parts = entry.name[len(prefix):].rsplit("-", 2)
+    try:
+      mtime = entry.stat().st_mtime
+      host, pid = (parts[0], int(parts[1])) if len(parts) == 3 else ("", -1)
+    except (OSError, ValueError):
+      continue
+    if _owner_gone(host, pid, mtime, CLAIM_STALE_S):
+      shutil.rmtree(entry, ignore_errors=True)
+
+
 def _create(path: pathlib.Path, plan, batch_size: int) -> None:
   """Builds the store in a temporary folder and renames it to ``path``."""
   path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex}"
+  _remove_stale_creations(path)
+  tmp = path.parent / (f".{path.name}.creating-{socket.gethostname()}-{os.getpid()}-"
+                       f"{uuid.uuid4().hex}")
   attrs = metadata(plan, batch_size)
   layout = result_layout(plan)
+  grid = ChunkGrid.of(plan.shape, batch_size)
+  dims = tuple(plan.dims)
   try:
-    group = zarr.open_group(str(tmp), mode="w-")
-    for name, (dims, value) in plan.coords.items():
+    group = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
+    for name, (coord_dims, value) in plan.coords.items():
       value = np.asarray(value)
       dtype = str if value.dtype.kind in "US" else value.dtype
       array = group.create_array(name, shape=value.shape, dtype=dtype,
-                                 dimension_names=dims, chunks=value.shape,
-                                 fill_value=_coord_fill(value.dtype))
+                                 dimension_names=coord_dims, chunks=value.shape,
+                                 fill_value=_coord_fill(value.dtype),
+                                 attributes=variable_attrs(name))
       array[...] = value
-    n = plan.num_rollouts
-    for name, (dims, shape, dtype) in layout.items():
-      group.create_array(name, shape=(n,) + shape, dtype=dtype,
-                         chunks=(min(batch_size, n),) + shape,
-                         dimension_names=("rollout",) + dims, fill_value=_fill(dtype))
-    group.create_array(COMPLETED, shape=(attrs["num_chunks"],), dtype=bool, chunks=(1,),
-                       dimension_names=("chunk",), fill_value=False)
-    group.attrs.update({**attrs, "rollout_variables": list(layout),
-                        "coordinate_variables": list(plan.coords)})
+    for name, (trailing_dims, trailing, dtype) in layout.items():
+      group.create_array(name, shape=grid.shape + trailing, dtype=dtype,
+                         chunks=grid.chunks + trailing,
+                         dimension_names=dims + trailing_dims, fill_value=_fill(dtype),
+                         attributes=variable_attrs(name))
+    group.create_array(COMPLETED, shape=grid.shape, dtype=bool, chunks=grid.chunks,
+                       dimension_names=dims, fill_value=False,
+                       attributes=variable_attrs(COMPLETED))
+    non_dim = [k for k, (d, _) in plan.coords.items() if tuple(d) != (k,)]
+    group.attrs.update({**attrs, "coordinates": " ".join(non_dim)})
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec"
+      zarr.consolidate_metadata(str(tmp))
+    (tmp / INTEGRITY_DIR / "commits").mkdir(parents=True)
+    (tmp / INTEGRITY_DIR / "claims").mkdir()
     try:
       os.rename(tmp, path)
     except OSError:
@@ -279,6 +716,9 @@ def _read_attrs(path: pathlib.Path) -> dict:
   except Exception:  # pylint: disable=broad-except
     attrs = {}
   if attrs.get("format") != STORE_FORMAT:
+    if str(attrs.get("format", "")).startswith("asmc-jax-sweep-store/"):
+      raise FileExistsError(f"{path} is a sweep store of format {attrs['format']!r}; this "
+                            f"version reads {STORE_FORMAT!r}: rerun the sweep into a new --out")
     raise FileExistsError(f"{path} exists and is not an asmc sweep store; "
                           "choose another --out or remove it")
   return attrs
@@ -292,53 +732,38 @@ def _coord_fill(dtype: np.dtype):
   return 0
 
 
-def _dataset(attrs: dict, coords: dict, variables: dict, completed_chunks: np.ndarray
-             ) -> xr.Dataset:
-  """The labelled N-D dataset from flat per-rollout arrays."""
-  dims = tuple(attrs["sweep_dims"])
-  shape = tuple(attrs["sweep_shape"])
-  n = attrs["num_rollouts"]
-  data = {}
-  for name, (trailing, value) in variables.items():
-    data[name] = (dims + tuple(trailing), value.reshape(shape + value.shape[1:]))
-  completed = np.repeat(completed_chunks, attrs["batch_size"])[:n].reshape(shape)
-  data["completed"] = (dims, completed)
-  keep = ("format", "name", "description", "spec", "spec_source", "spec_hash",
-          "asmc_jax_version", "jax_version", "seeds", "num_rollouts", "batch_size",
-          "num_steps", "dt", "dtype", "tolerance")
-  out_coords = {k: (d, _as_str(v)) for k, (d, v) in coords.items()}
-  return xr.Dataset(data, coords=out_coords, attrs={k: attrs[k] for k in keep})
+def load_results(path, verify: bool = True) -> xr.Dataset:
+  """A sweep's results as a labelled ``xarray.Dataset``, read into memory.
 
+  The same as ``xr.open_zarr(path).load()`` (dims are the sweep's axes,
+  e.g. ``controller``, ``sample``, ``joint``; variables are the ``Metrics``
+  fields, ``series_*`` if stored, and ``completed``, False where a chunk has
+  not finished and its values are NaN), after checking every committed chunk
+  against its checksum.
 
-def _as_str(value: np.ndarray) -> np.ndarray:
-  value = np.asarray(value)
-  if value.dtype.kind in "OUT" or value.dtype.name.startswith("StringDType"):
-    return np.array(value.tolist(), dtype=str)
-  return value
-
-
-def load_results(path) -> xr.Dataset:
-  """A sweep's results as a labelled ``xarray.Dataset``.
-
-  Dims are the sweep's axes (e.g. ``controller``, ``sample``, ``joint``);
-  variables are the ``Metrics`` fields, ``series_*`` if stored, and
-  ``completed`` (False where a chunk has not finished; its values are NaN).
+  Args:
+    path: the store.
+    verify: check the committed chunks' checksums (reads the store twice).
 
   Raises:
-    FileNotFoundError: no such path; FileExistsError: not a sweep store.
+    FileNotFoundError: no such path; FileExistsError: not a sweep store;
+    StoreDamagedError (a ValueError): a committed chunk is damaged.
   """
   path = pathlib.Path(path)
   if not path.exists():
     raise FileNotFoundError(f"sweep results {str(path)!r} do not exist")
-  attrs = _read_attrs(path)
-  group = zarr.open_group(str(path), mode="r")
-  coords = {}
-  for name in attrs["coordinate_variables"]:
-    array = group[name]
-    coords[name] = (tuple(array.metadata.dimension_names or ()), np.asarray(array[...]))
-  variables = {}
-  for name in attrs["rollout_variables"]:
-    array = group[name]
-    variables[name] = (tuple(array.metadata.dimension_names[1:]), np.asarray(array[...]))
-  return _dataset(attrs, coords, variables, np.asarray(group[COMPLETED][...], bool))
-
+  _read_attrs(path)
+  if verify:
+    store = ZarrStore(str(path))
+    damaged = store.verify()
+    if damaged:
+      index, problem = next(iter(sorted(damaged.items())))
+      start, stop = store.grid.range(index)
+      raise StoreDamagedError(
+          f"{path} is damaged: {len(damaged)} committed chunk(s) fail their checksum, first "
+          f"chunk {index} (rollouts {start}..{stop - 1}): {problem}. Rerun the same "
+          "`asmc sweep` command (same spec and --out) to redo the damaged chunks")
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)
+    ds = xr.open_zarr(str(path), consolidated=True)
+    return ds.load()

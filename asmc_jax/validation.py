@@ -2,16 +2,38 @@
 
 These run on concrete values before anything is traced; under a JAX trace
 (where values are unknown) only shapes are checked.
+
+Limits on finite but absurd numbers (each names the bad value when exceeded):
+
+* ``MIN_DT``: the smallest control sample time [s];
+* ``MAX_NUM_STEPS``: the most control samples per rollout (round(horizon / dt));
+* robots must be physical: finite floating parameters, masses > 0 and inertia
+  tensors that are symmetric, positive definite and satisfy the triangle
+  inequality of principal moments (I_1 + I_2 >= I_3), to within
+  ``INERTIA_RTOL`` (times the dtype's epsilon) of the largest moment.
 """
 
 import numbers
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+MIN_DT = 1e-9  # [s]
+MAX_NUM_STEPS = 10**8
+INERTIA_RTOL = 64.0  # in units of the dtype's machine epsilon
+# Unbatched ndim of each leaf of the rollout inputs (a leaf may add one batch axis).
+ROBOT_NDIM = {"dh_d": 1, "dh_a": 1, "dh_alpha": 1, "theta_offset": 1, "mass": 1,
+              "com": 2, "inertia": 3, "gravity": 0}
+_UNCHECKED = object()
 
 
 def _is_traced(x) -> bool:
   return isinstance(x, jax.core.Tracer)
+
+
+def _dtype(x) -> np.dtype:
+  return np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x)
 
 
 def _concrete_leaves(tree):
@@ -95,9 +117,65 @@ def check_nonnegative(name: str, value) -> None:
     raise ValueError(f"{name}{list(index)}={v} is not allowed; it must be >= 0")
 
 
+def check_floating(name: str, tree) -> None:
+  """Every leaf of ``tree`` is a floating-point array (Python floats allowed)."""
+  leaves, _ = jax.tree.flatten_with_path(tree)
+  for path, leaf in leaves:
+    if isinstance(leaf, float):
+      continue
+    dtype = _dtype(leaf)
+    if not jnp.issubdtype(dtype, jnp.floating):
+      label = name + jax.tree_util.keystr(path)
+      raise ValueError(f"{label} has dtype {dtype}; parameters must be floating-point "
+                       "arrays (float32 or float64), e.g. jnp.asarray(x, jnp.float32)")
+
+
+def check_batch_axes(name: str, tree, unbatched_ndim) -> None:
+  """Each leaf has its unbatched ndim or one leading batch axis more."""
+  leaves, _ = jax.tree.flatten_with_path(tree)
+  for (path, leaf), base in zip(leaves, unbatched_ndim):
+    extra = np.ndim(leaf) - base
+    if extra not in (0, 1):
+      label = name + jax.tree_util.keystr(path)
+      raise ValueError(f"{label} has shape {np.shape(leaf)}: {extra} batch axes; allowed: "
+                       f"{base} axes unbatched, or one leading batch axis ({base + 1} axes)")
+
+
+def check_inertia(name: str, inertia) -> None:
+  """Symmetric, positive definite and triangle-inequality inertia tensors (..., 3, 3)."""
+  if _is_traced(inertia):
+    return
+  dtype = _dtype(inertia)
+  values = np.asarray(inertia, np.float64)
+  eps = np.finfo(dtype).eps if np.issubdtype(dtype, np.floating) else np.finfo(float).eps
+  tol = INERTIA_RTOL * eps * np.abs(values).max(axis=(-2, -1))
+  asym = np.abs(values - np.swapaxes(values, -2, -1)).max(axis=(-2, -1))
+  moments = np.linalg.eigvalsh(0.5 * (values + np.swapaxes(values, -2, -1)))
+  checks = [
+      (asym > tol, "is not symmetric; an inertia tensor must equal its transpose"),
+      (~(moments[..., 0] > tol), "is not positive definite; every principal moment must "
+                                 "be > 0"),
+      (moments[..., 0] + moments[..., 1] < moments[..., 2] - tol,
+       "violates the triangle inequality of principal moments, I_1 + I_2 >= I_3"),
+  ]
+  for bad, what in checks:
+    if bad.any():
+      index = tuple(int(i) for i in np.argwhere(bad)[0])
+      raise ValueError(f"{name}{list(index)}={values[index].tolist()} {what} (principal "
+                       f"moments {moments[index].tolist()})")
+
+
 def check_robot(name: str, robot) -> None:
-  """Finite parameters, positive masses and per-joint shapes."""
-  n = np.shape(robot.dh_d)[-1]
+  """Floating, finite parameters, per-joint shapes and a physical robot.
+
+  Masses > 0, gravity >= 0, and inertia tensors that are symmetric, positive
+  definite and satisfy the triangle inequality (``check_inertia``).
+  """
+  if not all(hasattr(robot, f) for f in ROBOT_NDIM):
+    raise ValueError(f"{name}={type(robot).__name__} is not allowed; give an "
+                     "asmc_jax.Robot (e.g. asmc_jax.irb120())")
+  check_floating(name, robot)
+  n = np.shape(robot.dh_d)[-1] if np.ndim(robot.dh_d) else 0
   for field in ("dh_d", "dh_a", "dh_alpha", "theta_offset", "mass"):
     check_last_axis(f"{name}.{field}", getattr(robot, field), n)
   if np.shape(robot.com)[-2:] != (n, 3):
@@ -105,14 +183,22 @@ def check_robot(name: str, robot) -> None:
   if np.shape(robot.inertia)[-3:] != (n, 3, 3):
     raise ValueError(
         f"{name}.inertia has shape {np.shape(robot.inertia)}; expected (..., {n}, 3, 3)")
+  check_batch_axes(name, robot, [ROBOT_NDIM[f] for f in robot._fields])
   check_finite(name, robot)
   check_positive(f"{name}.mass", robot.mass)
+  check_nonnegative(f"{name}.gravity", robot.gravity)
+  check_inertia(f"{name}.inertia", robot.inertia)
 
 
 def check_gains(gains, n: int) -> None:
   """alpha, a > 0; psi0, delta >= 0; finite; last axis n."""
+  if not all(hasattr(gains, f) for f in ("alpha", "boundary", "psi0", "delta")):
+    raise ValueError(f"gains={type(gains).__name__} is not allowed; give an "
+                     "asmc_jax.Gains (e.g. asmc_jax.asmc_gains())")
+  check_floating("gains", gains)
   for field in gains._fields:
     check_last_axis(f"gains.{field}", getattr(gains, field), n)
+  check_batch_axes("gains", gains, [1] * len(gains._fields))
   check_finite("gains", gains)
   check_positive("gains.alpha", gains.alpha)
   check_positive("gains.boundary", gains.boundary)
@@ -122,22 +208,116 @@ def check_gains(gains, n: int) -> None:
 
 def check_fault(fault, n: int) -> None:
   """phi in [0, 1] with last axis n; finite onset."""
+  if not all(hasattr(fault, f) for f in ("phi", "onset")):
+    raise ValueError(f"fault={type(fault).__name__} is not allowed; give an "
+                     "asmc_jax.Fault (e.g. asmc_jax.pdt(phi))")
+  check_floating("fault", fault)
   check_last_axis("fault.phi", fault.phi, n)
+  check_batch_axes("fault", fault, [1, 0])
   check_in_range("fault.phi", fault.phi, 0.0, 1.0)
   check_finite("fault.onset", fault.onset)
 
 
 def check_state(name: str, value, n: int) -> None:
+  check_floating(name, value)
   check_last_axis(name, value, n)
+  check_batch_axes(name, value, [1])
   check_finite(name, value)
 
 
-def check_rollout_inputs(plant, model, gains, fault, q0, qd0) -> None:
-  """The checks of ``simulate`` (and ``simulate_fused``) at the API boundary."""
-  n = np.shape(model.dh_d)[-1]
+def check_reference(reference, n: int, dtype) -> None:
+  """A trajectory with ``at(t) -> (q_d, qd_d, qdd_d)``, each (..., n), finite leaves."""
+  if reference is None or not callable(getattr(reference, "at", None)):
+    raise ValueError(f"reference={reference!r} is not allowed; give a trajectory with a "
+                     "method at(t) -> (q_d, qd_d, qdd_d), e.g. asmc_jax.paper_reference()")
+  check_floating("reference", reference)
+  check_finite("reference", reference)
+  try:
+    out = jax.eval_shape(reference.at, jax.ShapeDtypeStruct((), dtype))
+  except Exception as err:  # pylint: disable=broad-except
+    raise ValueError(f"reference.at(t) fails for a scalar t of dtype {np.dtype(dtype)}: "
+                     f"{type(err).__name__}: {err}") from None
+  if not isinstance(out, (tuple, list)) or len(out) != 3:
+    raise ValueError(f"reference.at(t) must return (q_d, qd_d, qdd_d), got {out!r}")
+  for label, value in zip(("q_d", "qd_d", "qdd_d"), out):
+    if not np.shape(value) or np.shape(value)[-1] != n:
+      raise ValueError(f"reference.at(t) gives {label} of shape {np.shape(value)}; the "
+                       f"model has {n} joints, so expected (..., {n})")
+
+
+def check_dtypes(dtype, **trees) -> None:
+  """Every floating leaf has ``dtype`` (the model's); weakly typed scalars are allowed."""
+  bad = []
+  for name, tree in trees.items():
+    leaves, _ = jax.tree.flatten_with_path(tree)
+    for path, leaf in leaves:
+      if isinstance(leaf, float) or getattr(leaf, "weak_type", False):
+        continue
+      leaf_dtype = _dtype(leaf)
+      if jnp.issubdtype(leaf_dtype, jnp.floating) and leaf_dtype != dtype:
+        bad.append(f"{name}{jax.tree_util.keystr(path)} ({leaf_dtype})")
+  if bad:
+    raise ValueError(f"mixed precision: the model is {np.dtype(dtype)} but "
+                     f"{', '.join(bad[:6])}{' ...' if len(bad) > 6 else ''} are not; cast "
+                     f"every input to one dtype (asmc_jax.robot.astype, jnp.asarray(x, dtype))")
+
+
+def check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference=_UNCHECKED) -> None:
+  """The checks of ``simulate`` (and ``simulate_fused``) at the API boundary.
+
+  Shapes, dtypes (floating, one precision for all), finite values, physical
+  robots (``check_robot``), gains and fault ranges, and the reference when
+  given.
+  """
   check_robot("model", model)
+  n = np.shape(model.dh_d)[-1]
   check_robot("plant", plant)
   check_gains(gains, n)
   check_fault(fault, n)
   check_state("q0", q0, n)
   check_state("qd0", qd0, n)
+  dtype = _dtype(model.mass)
+  inputs = dict(plant=plant, gains=gains, fault=fault, q0=q0, qd0=qd0)
+  if reference is not _UNCHECKED:
+    check_reference(reference, n, dtype)
+    inputs["reference"] = reference
+  check_dtypes(dtype, model=model, **inputs)
+
+
+def check_rollout_config(config) -> None:
+  """Finite-but-absurd options of a ``RolloutConfig``: dt >= ``MIN_DT``, and at most
+  ``MAX_NUM_STEPS`` samples (checked before round(horizon / dt) is formed)."""
+  if config.dt < MIN_DT:
+    raise ValueError(f"dt={config.dt!r} is not allowed; it must be >= {MIN_DT} s")
+  steps = config.horizon / config.dt
+  if not np.isfinite(steps) or steps > MAX_NUM_STEPS:
+    raise ValueError(f"horizon={config.horizon!r} with dt={config.dt!r} gives {steps:.3g} "
+                     f"samples per rollout; at most {MAX_NUM_STEPS} are allowed")
+
+
+def check_window(config, where: str = "") -> None:
+  """``transient < horizon``: the max|e| and RMS window holds samples."""
+  if not config.transient < config.horizon:
+    raise ValueError(f"{where}transient={config.transient!r} is not allowed; it must be "
+                     f"below {where}horizon={config.horizon!r} (the max|e| and RMS window "
+                     "starts at the transient, so it would be empty)")
+
+
+def check_writable_file(name: str, path) -> None:
+  """``path`` can be written as a file: not a folder, and its nearest existing
+  ancestor is a writable folder (checked before any work, so nothing is lost)."""
+  import os  # pylint: disable=import-outside-toplevel
+  path = os.path.abspath(os.fspath(path))
+  if os.path.isdir(path):
+    raise ValueError(f"{name}={path!r} is a folder; give a file path")
+  if os.path.exists(path):
+    if not os.access(path, os.W_OK):
+      raise ValueError(f"{name}={path!r} is not writable")
+    return
+  parent = os.path.dirname(path)
+  while not os.path.exists(parent):
+    parent = os.path.dirname(parent)
+  if not os.path.isdir(parent):
+    raise ValueError(f"{name}={path!r} cannot be created: {parent!r} is not a folder")
+  if not os.access(parent, os.W_OK | os.X_OK):
+    raise ValueError(f"{name}={path!r} cannot be created: {parent!r} is not writable")

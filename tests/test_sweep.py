@@ -51,7 +51,8 @@ batch_size = 6
 [quick]
 phi = { samples = 4 }
 """
-TINY = tomllib.loads(TINY_TOML)  # 2 controllers x 8 samples = 16 rollouts, 3 chunks
+TINY = tomllib.loads(TINY_TOML)  # 2 controllers x 8 samples = 16 rollouts; chunks of
+# (1 controller, 6 samples): 4 chunks of 6, 2, 6, 2 rollouts
 SUBPROCESS_TIMEOUT = 600
 BATCH_SHAPE_RTOL = 1e-12
 
@@ -196,7 +197,7 @@ def test_pairs_grid_degrades_two_joints_only():
 
 def test_chunked_run_equals_one_big_vmap():
   spec = sweep.load_spec(TINY)
-  ds = sweep.run_sweep(spec)  # 3 chunks of 6, 6, 4 rollouts
+  ds = sweep.run_sweep(spec)  # 4 chunks of 6, 2, 6, 2 rollouts
   plan = sweep_plan.expand(spec)
   plant, gains, fault = plan.inputs(np.arange(plan.num_rollouts))
   one_vmap = jax.jit(jax.vmap(functools.partial(aj.rollout, config=plan.config),
@@ -327,7 +328,7 @@ def reference(workdir):
 def test_cli_run_summary_and_store(reference, workdir):
   doc = json.loads((workdir / "reference.json").read_text())
   assert doc["dims"] == {"controller": 2, "sample": 8}
-  assert doc["throughput"]["rollouts_run"] == 16 and doc["throughput"]["chunks_run"] == 3
+  assert doc["throughput"]["rollouts_run"] == 16 and doc["throughput"]["chunks_run"] == 4
   assert set(doc["summary"]["controllers"]) == {"smc", "asmc"}
   assert reference["completed"].all()
   attrs = reference.attrs
@@ -371,14 +372,14 @@ sys.exit(main(["sweep", "tiny.toml", "--out", {str(out)!r}, "--no-progress"]))
     if proc.poll() is None:
       proc.kill()
   store = sweep_store.ZarrStore(str(out))
-  np.testing.assert_array_equal(store.completed(), [True, False, False])
+  np.testing.assert_array_equal(store.completed(), [True, False, False, False])
   partial = sweep.load_results(out)
   assert int(partial["completed"].sum()) == 6
   doc_path = workdir / "resumed.json"
   resumed = _asmc(workdir, "tiny.toml", "--out", str(out), "--summary-json", str(doc_path))
   assert resumed.returncode == 0, resumed.stderr
   throughput = json.loads(doc_path.read_text())["throughput"]
-  assert (throughput["chunks_skipped"], throughput["chunks_run"]) == (1, 2)
+  assert (throughput["chunks_skipped"], throughput["chunks_run"]) == (1, 3)
   assert throughput["rollouts_run"] == 10
   xr.testing.assert_identical(sweep.load_results(out), reference)
   assert not list(pathlib.Path(out).rglob("*.partial"))
@@ -408,7 +409,7 @@ def test_two_processes_under_jax_distributed_equal_one(reference, workdir):
     assert p.returncode == 0, err
   assert "robot-steps/s" in outputs[0][0] and "robot-steps/s" not in outputs[1][0]
   throughput = json.loads(doc_path.read_text())["throughput"]
-  assert throughput["processes"] == 2 and throughput["chunks_run"] == 3
+  assert throughput["processes"] == 2 and throughput["chunks_run"] == 4
   xr.testing.assert_identical(sweep.load_results(out), reference)
 
 
@@ -427,5 +428,6 @@ def test_cli_refuses_another_spec_into_the_same_store(reference, workdir):
   proc = _asmc(workdir, "tiny.toml", "--out", str(workdir / "reference.zarr"), "--quick")
   assert proc.returncode == 2
   assert "holds a different sweep" in proc.stderr and "phi.samples" in proc.stderr
-  assert len(proc.stderr.strip().splitlines()) == 1
+  errors = [l for l in proc.stderr.strip().splitlines() if "error" in l]
+  assert len(errors) == 1 and proc.stderr.strip().splitlines()[-1] == errors[0]
   xr.testing.assert_identical(sweep.load_results(workdir / "reference.zarr"), reference)
