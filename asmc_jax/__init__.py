@@ -1,51 +1,64 @@
 """asmc-jax: a differentiable, batched simulator of sliding mode control of serial robots under actuator faults."""
 
-from asmc_jax.controllers import ControllerState
-from asmc_jax.controllers import ControlOutput
-from asmc_jax.controllers import Gains
-from asmc_jax.controllers import asmc_gains
-from asmc_jax.controllers import smc_gains
-from asmc_jax.dynamics import bias_forces
-from asmc_jax.dynamics import coriolis_matrix
-from asmc_jax.dynamics import forward_dynamics
-from asmc_jax.dynamics import gravity_vector
-from asmc_jax.dynamics import inverse_dynamics
-from asmc_jax.dynamics import kinetic_energy
-from asmc_jax.dynamics import link_frames
-from asmc_jax.dynamics import mass_matrix
-from asmc_jax.dynamics import potential_energy
-from asmc_jax.dynamics import tool_position
-from asmc_jax.faults import Fault
-from asmc_jax.faults import PAPER_CASES
-from asmc_jax.faults import healthy
-from asmc_jax.faults import pdt
-from asmc_jax.gains_io import load_gains
-from asmc_jax.gains_io import save_gains
-from asmc_jax.metrics import Metrics
-from asmc_jax.metrics import masked_mean
-from asmc_jax.mjcf import save_mjcf
-from asmc_jax.mjcf import to_mjcf
-from asmc_jax.robot import Robot
-from asmc_jax.robot import irb120
-from asmc_jax.robot import random_parameter_error
-from asmc_jax.robot import random_parameter_errors
-from asmc_jax.robot import scale_parameters
-from asmc_jax.rollout import RolloutConfig
-from asmc_jax.rollout import RolloutResult
-from asmc_jax.rollout import Series
-from asmc_jax.rollout import rollout
-from asmc_jax.rollout import simulate
-from asmc_jax.sweep import SweepSpec
-from asmc_jax.sweep import load_results
-from asmc_jax.sweep import load_spec as load_sweep_spec
-from asmc_jax.sweep import run_sweep
-from asmc_jax.sweep import summarize as summarize_sweep
-from asmc_jax.trajectory import Sinusoid
-from asmc_jax.trajectory import paper_reference
+# The public names, imported on first use (PEP 562): ``import asmc_jax`` and
+# ``asmc --help`` stay fast because JAX loads only when a name that needs it is
+# used. Each entry is the module a name comes from, ``module:attribute`` where
+# it is renamed. Add a public name here and to ``__all__``.
+import importlib
+import sys
+import types
+
+_EXPORTS = {
+    "configure": "asmc_jax.runtime",
+    "Configuration": "asmc_jax.runtime",
+    "ControllerState": "asmc_jax.controllers",
+    "ControlOutput": "asmc_jax.controllers",
+    "Gains": "asmc_jax.controllers",
+    "asmc_gains": "asmc_jax.controllers",
+    "smc_gains": "asmc_jax.controllers",
+    "bias_forces": "asmc_jax.dynamics",
+    "coriolis_matrix": "asmc_jax.dynamics",
+    "forward_dynamics": "asmc_jax.dynamics",
+    "gravity_vector": "asmc_jax.dynamics",
+    "inverse_dynamics": "asmc_jax.dynamics",
+    "kinetic_energy": "asmc_jax.dynamics",
+    "link_frames": "asmc_jax.dynamics",
+    "mass_matrix": "asmc_jax.dynamics",
+    "potential_energy": "asmc_jax.dynamics",
+    "tool_position": "asmc_jax.dynamics",
+    "Fault": "asmc_jax.faults",
+    "PAPER_CASES": "asmc_jax.faults",
+    "healthy": "asmc_jax.faults",
+    "pdt": "asmc_jax.faults",
+    "load_gains": "asmc_jax.gains_io",
+    "save_gains": "asmc_jax.gains_io",
+    "Metrics": "asmc_jax.metrics",
+    "masked_mean": "asmc_jax.metrics",
+    "save_mjcf": "asmc_jax.mjcf",
+    "to_mjcf": "asmc_jax.mjcf",
+    "Robot": "asmc_jax.robot",
+    "irb120": "asmc_jax.robot",
+    "random_parameter_error": "asmc_jax.robot",
+    "random_parameter_errors": "asmc_jax.robot",
+    "scale_parameters": "asmc_jax.robot",
+    "RolloutConfig": "asmc_jax.rollout",
+    "RolloutResult": "asmc_jax.rollout",
+    "Series": "asmc_jax.rollout",
+    "rollout": "asmc_jax.rollout",
+    "simulate": "asmc_jax.rollout",
+    "SweepSpec": "asmc_jax.sweep",
+    "load_results": "asmc_jax.sweep",
+    "load_sweep_spec": "asmc_jax.sweep:load_spec",
+    "run_sweep": "asmc_jax.sweep",
+    "summarize_sweep": "asmc_jax.sweep:summarize",
+    "Sinusoid": "asmc_jax.trajectory",
+    "paper_reference": "asmc_jax.trajectory",
+}
 
 __version__ = "0.1.0"
 
 __all__ = (
+    "Configuration",
     "ControlOutput",
     "ControllerState",
     "Fault",
@@ -60,6 +73,7 @@ __all__ = (
     "SweepSpec",
     "asmc_gains",
     "bias_forces",
+    "configure",
     "coriolis_matrix",
     "forward_dynamics",
     "gravity_vector",
@@ -80,8 +94,8 @@ __all__ = (
     "random_parameter_errors",
     "rollout",
     "run_sweep",
-    "save_mjcf",
     "save_gains",
+    "save_mjcf",
     "scale_parameters",
     "simulate",
     "smc_gains",
@@ -89,3 +103,29 @@ __all__ = (
     "to_mjcf",
     "tool_position",
 )
+
+
+def __getattr__(name: str):
+  if name not in _EXPORTS:
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+  module, _, attribute = _EXPORTS[name].partition(":")
+  value = getattr(importlib.import_module(module), attribute or name)
+  globals()[name] = value
+  return value
+
+
+def __dir__():
+  return sorted(set(globals()) | set(_EXPORTS))
+
+
+class _Package(types.ModuleType):
+  """Keeps an exported name (the function ``rollout``) when the submodule of the
+  same name is imported: the import system would bind the module over it."""
+
+  def __setattr__(self, name, value):
+    if name in _EXPORTS and isinstance(value, types.ModuleType):
+      return
+    super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -24,12 +24,20 @@ def _check(name: str) -> None:
     raise ValueError(f"unknown plant backend {name!r}; allowed: {BACKENDS}")
 
 
+def _mjx_plant():
+  try:
+    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  except ImportError as err:
+    raise ValueError(f"plant='mjx' needs MuJoCo and MJX ({err}); install them with "
+                     "pip install 'asmc-jax[mujoco]'") from None
+  return mjx_plant
+
+
 def plant_dynamics(name: str) -> Callable:
   """The forward-dynamics function of backend ``name``."""
   _check(name)
   if name == "mjx":
-    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
-    return mjx_plant.forward_dynamics
+    return _mjx_plant().forward_dynamics
   return dynamics.forward_dynamics
 
 
@@ -37,6 +45,5 @@ def plant_params(name: str, robot: Robot):
   """The params pytree of backend ``name`` for the (unbatched) ``robot``."""
   _check(name)
   if name == "mjx":
-    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
-    return mjx_plant.put_robot(robot)
+    return _mjx_plant().put_robot(robot)
   return robot

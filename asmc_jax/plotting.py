@@ -8,6 +8,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
@@ -26,6 +27,30 @@ def _grid(num_joints: int, title: str, figsize=(11, 7.5)):
   for ax in axes[-2:]:
     ax.set_xlabel("time [s]")
   return fig, axes
+
+
+def warm_up() -> None:
+  """Loads the fonts, the mathtext parser and the Agg renderer (once per process).
+
+  About half a second that the first figure would otherwise pay; ``asmc paper``
+  spends it in a thread while JAX compiles the simulation.
+  """
+  fig = Figure(figsize=(2, 2))
+  ax = fig.subplots()
+  ax.plot([0.0, 1.0], [0.0, 1.0], label=r"$q$ SMC")
+  ax.set_ylabel(r"$\hat\psi$ [rad/s$^2$] $e_1$ $\tau_1$ $\varphi$")
+  ax.set_yscale("log")
+  ax.legend()
+  FigureCanvasAgg(fig).draw()
+
+
+def save_png(fig: Figure, path, dpi: int = 100) -> None:
+  """Writes ``fig`` as PNG (the Agg renderer) with fast (level 1) compression.
+
+  Level 1 writes the paper's figures in about two thirds of the time of
+  level 6 (Pillow's default), for files about 6% larger.
+  """
+  fig.savefig(path, dpi=dpi, format="png", pil_kwargs={"compress_level": 1})
 
 
 def _style(name: str, index: int) -> dict:
@@ -95,7 +120,8 @@ def torques_figure(series, title: str) -> Figure:
 def adaptive_gains_figure(series, title: str) -> Figure:
   """Adaptive switching gains psi_hat per joint, eq. (11)."""
   n = np.shape(series.q)[-1]
-  fig = Figure(figsize=(7, 4), layout="constrained")
+  fig = Figure(figsize=(7, 4))
+  fig.subplots_adjust(left=0.1, right=0.98, bottom=0.12, top=0.92)  # see _grid
   ax = fig.subplots()
   t = np.asarray(series.t)
   for j in range(n):
@@ -117,7 +143,8 @@ def max_error_bars_figure(table: Sequence[Mapping], title: str) -> Figure:
   """
   cases = list(dict.fromkeys(row["case"] for row in table))
   controllers = list(dict.fromkeys(row["controller"] for row in table))
-  fig = Figure(figsize=(11, 3.6), layout="constrained")
+  fig = Figure(figsize=(11, 3.6))
+  fig.subplots_adjust(left=0.09, right=0.99, bottom=0.15, top=0.84, wspace=0.27)  # see _grid
   axes = fig.subplots(1, len(cases), squeeze=False)[0]
   for ax, case in zip(axes, cases):
     rows = [r for r in table if r["case"] == case]

@@ -105,10 +105,17 @@ _RENDER_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.skipif(ctypes.util.find_library("EGL") is None,
-                    reason="no libEGL (Debian: apt-get install libegl1 libgl1-mesa-dri)")
+# CI (.ci/run) sets ASMC_REQUIRE_EGL=1: there a missing libEGL fails instead of skipping.
+REQUIRE_EGL = os.environ.get("ASMC_REQUIRE_EGL") == "1"
+NO_EGL = "no libEGL (Debian: apt-get install libegl1 libgl1-mesa-dri)"
+
+
 def test_mujoco_renders_offscreen_with_egl(tmp_path):
   """MuJoCo's renderer draws the MJCF (EGL from Mesa works without a GPU)."""
+  if ctypes.util.find_library("EGL") is None:
+    if REQUIRE_EGL:
+      pytest.fail(f"{NO_EGL}, and ASMC_REQUIRE_EGL=1 asks for the rendering test")
+    pytest.skip(NO_EGL)
   path = tmp_path / "m.gif"
   env = dict(os.environ, MUJOCO_GL="egl")
   run = subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, str(path)], env=env,

@@ -1,9 +1,10 @@
-"""The ``asmc`` command line: the case study end to end, and bad input at the boundary."""
+"""The ``asmc`` command line and the examples: end to end, help, progress, bad input."""
 
 import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -54,3 +55,227 @@ def test_paper_bad_input_exits_2_with_one_line(tmp_path, cache_dir, args, fragme
   assert len(lines) == 1, proc.stderr
   assert "Traceback" not in proc.stderr
   assert fragment in lines[0]
+
+
+def _python(code, *args, env=None, timeout=600):
+  return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                        env=dict(os.environ, **(env or {})), timeout=timeout)
+
+
+def test_help_imports_no_jax_and_shows_every_default():
+  code = """
+import sys
+from asmc_jax.cli import main
+parser = main.build_parser()
+texts = [parser.format_help()]
+sub = next(a for a in parser._actions if a.dest == "command")
+for name, p in sub.choices.items():
+  texts.append(p.format_help())
+  shown = p._get_formatter()._get_help_string
+  for a in p._actions:
+    if a.option_strings and a.default not in (None, False, "==SUPPRESS=="):
+      assert "default" in shown(a), (name, a.dest)
+print("jax" in sys.modules, "matplotlib" in sys.modules, len(texts))
+"""
+  proc = _python(code)
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout.split() == ["False", "False", "4"]
+
+
+def test_help_lists_defaults_and_choices():
+  proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli.main", "paper", "--help"],
+                        capture_output=True, text=True, timeout=60)
+  assert proc.returncode == 0, proc.stderr
+  text = " ".join(proc.stdout.split())
+  assert "--switching {sign,sat,tanh}" in text and "(default: sat)" in text
+  assert "--dt DT control and plant step [s] (default: 0.001)" in text
+  assert "--integrator {rk4,semi_implicit_euler}" in text and "{jax,mjx}" in text
+
+
+def test_version_is_the_package_metadata():
+  from importlib import metadata  # pylint: disable=import-outside-toplevel
+
+  proc = subprocess.run([sys.executable, "-m", "asmc_jax.cli.main", "--version"],
+                        capture_output=True, text=True, timeout=60)
+  assert proc.returncode == 0
+  assert proc.stdout.split()[:2] == ["asmc", metadata.version("asmc-jax")]
+
+
+def test_cli_choices_are_the_library_choices():
+  from asmc_jax import controllers, integrators, plants  # pylint: disable=import-outside-toplevel
+  from asmc_jax.cli import main  # pylint: disable=import-outside-toplevel
+
+  assert set(main.SWITCHINGS) == set(controllers.SWITCHING)
+  assert set(main.INTEGRATORS) == set(integrators.INTEGRATORS)
+  assert set(main.PLANTS) == set(plants.BACKENDS)
+
+
+def test_package_import_is_lazy_and_exports_resolve():
+  code = """
+import sys
+import asmc_jax as aj
+lazy = "jax" not in sys.modules
+missing = [n for n in aj.__all__ if getattr(aj, n, None) is None]
+from asmc_jax import tuning  # imports the submodule asmc_jax.rollout
+print(lazy, missing, aj.rollout.__module__, callable(aj.rollout))
+"""
+  proc = _python(code)
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout.split() == ["True", "[]", "asmc_jax.rollout", "True"]
+
+
+def test_configure_splits_the_cpu_and_caches_compilations(tmp_path):
+  """A second process with the same cache loads the executable instead of compiling it."""
+  code = """
+import sys
+import asmc_jax as aj
+config = aj.configure(cache_dir=sys.argv[1], cpu_devices=3, x64=True)
+import jax
+import jax.numpy as jnp
+hits = []
+jax.monitoring.register_event_listener(
+    lambda event, **kw: hits.append(event) if event.endswith("cache_hits") else None)
+x = jax.jit(lambda v: jnp.sin(v) * 2.0 + 1.0)(jnp.arange(6.0))
+print(config.cpu_devices, jax.device_count(), x.dtype, len(hits))
+"""
+  first = _python(code, str(tmp_path / "cache"))
+  assert first.returncode == 0, first.stderr
+  assert first.stdout.split() == ["3", "3", "float64", "0"]
+  assert any((tmp_path / "cache").iterdir())
+  second = _python(code, str(tmp_path / "cache"))
+  assert second.returncode == 0, second.stderr
+  assert second.stdout.split()[-1] != "0", second.stdout
+
+
+def test_configure_rejects_bad_device_counts():
+  from asmc_jax import runtime  # pylint: disable=import-outside-toplevel
+
+  for bad in (0, -2, 1.5, True, "all"):
+    with pytest.raises(ValueError, match="cpu_devices"):
+      runtime.resolve_cpu_devices(bad)
+  assert runtime.resolve_cpu_devices(None) is None
+  assert runtime.resolve_cpu_devices(4) == 4
+
+
+def test_ticker_reports_elapsed_time_and_stops_when_told():
+  import io  # pylint: disable=import-outside-toplevel
+  from asmc_jax.cli import progress  # pylint: disable=import-outside-toplevel
+
+  stream, flag = io.StringIO(), []
+  with progress.Ticker("compiling", stream=stream, until=lambda: bool(flag), poll_s=0.01,
+                       delay_s=0.0):
+    time.sleep(0.05)
+    flag.append(1)
+    time.sleep(0.1)
+  lines = stream.getvalue().splitlines()
+  assert lines[0] == "compiling ..." and len(lines) == 2, lines
+  assert lines[1].startswith("compiling: ") and lines[1].endswith(" s")
+  for kwargs in (dict(enabled=False), dict(delay_s=10.0)):  # off; done before the delay
+    quiet = io.StringIO()
+    with progress.Ticker("x", stream=quiet, poll_s=0.01, **kwargs):
+      time.sleep(0.05)
+    assert quiet.getvalue() == "", kwargs
+  failed = io.StringIO()
+  with pytest.raises(ValueError):
+    with progress.Ticker("x", stream=failed, poll_s=0.01, delay_s=0.0):
+      time.sleep(0.05)
+      raise ValueError("bad input")
+  assert failed.getvalue() == "x ...\n"  # no final line: the error message follows
+
+
+TINY_TUNE = """
+controller = "asmc"
+dtype = "float32"
+[rollout]
+horizon = 0.2
+transient = 0.1
+checkpoint_every = 0
+[batch]
+train = 2
+validation = 2
+[optimizer]
+steps = 3
+patience = 0
+[evaluation]
+paper_horizon = 1.1
+"""
+
+
+def test_tune_logs_every_step_and_reports_the_wall_time(tmp_path, cache_dir):
+  (tmp_path / "tiny.toml").write_text(TINY_TUNE)
+  out = tmp_path / "run"
+  started = time.perf_counter()
+  proc = _asmc("tune", str(tmp_path / "tiny.toml"), "--out", str(out), cache_dir=cache_dir)
+  elapsed = time.perf_counter() - started  # the process, start-up and exit included
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "compiling the loss" in proc.stderr.splitlines()[0]
+  assert "tuning:" in proc.stderr  # the bar
+  lines = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+  assert [line["step"] for line in lines] == [1, 2, 3]
+  assert {"loss", "val_loss", "grad_norm", "step_s", "wall_s", "accepted"} <= set(lines[0])
+  walls = [line["wall_s"] for line in lines]
+  assert walls == sorted(walls) and walls[0] > lines[0]["step_s"]
+  report = json.loads((out / "report.json").read_text())
+  assert report["wall_seconds"] >= report["tuning_seconds"] >= walls[-1] - walls[0]
+  assert report["wall_seconds"] >= walls[-1]
+  assert elapsed - 10 <= report["wall_seconds"] <= elapsed  # honest: the whole run
+  last = proc.stdout.splitlines()[-1].split()
+  assert last[:2] == ["wall", "time"]  # printed after report.json is written
+  assert report["wall_seconds"] - 0.1 <= float(last[2]) <= report["wall_seconds"] + 30
+  assert [r["step"] for r in report["history"]] == [1, 2, 3]
+
+
+# examples/custom_sweep.py's spec at --levels 2 --horizon 1.1: compiled here (cold, so the
+# ticker shows), then found in the module's compilation cache by test_examples_run.
+SWEEP_TOML = """
+name = "uniform_phi_cli"
+[simulation]
+horizon = 1.1
+transient = 1.0
+dtype = "float32"
+[controllers]
+names = ["smc", "asmc"]
+[phi]
+mode = "uniform"
+levels = { start = 0.3, stop = 1.0, num = 2 }
+[parameter_error]
+mode = "scale"
+levels = [0.1]
+[run]
+batch_size = 4
+"""
+
+
+def test_sweep_shows_compiling_then_the_bar(tmp_path, cache_dir):
+  (tmp_path / "s.toml").write_text(SWEEP_TOML)
+  proc = _asmc("sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "s.zarr"),
+               cache_dir=cache_dir)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  err = proc.stderr
+  first = err.splitlines()[0]
+  assert first == "sweep uniform_phi_cli: compiling the first chunk ...", err[:500]
+  done = err.index("sweep uniform_phi_cli: compiling the first chunk: ")
+  assert done < err.index("uniform_phi_cli: 100%")  # then the bar, to the end
+  quiet = _asmc("sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "q.zarr"),
+                "--no-progress", cache_dir=cache_dir)
+  assert quiet.returncode == 0 and "compiling" not in quiet.stderr, quiet.stderr[-2000:]
+
+
+EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples")
+
+
+def test_examples_run(tmp_path, cache_dir):
+  env = dict(os.environ, ASMC_CACHE_DIR=str(cache_dir), MPLBACKEND="Agg")
+  run = lambda name, *args: subprocess.run(
+      [sys.executable, os.path.join(EXAMPLES, name), *args], capture_output=True, text=True,
+      env=env, timeout=600, cwd=tmp_path)
+  simulated = run("simulate.py", "--horizon", "1.2")
+  assert simulated.returncode == 0, simulated.stderr[-3000:]
+  assert "ASMC" in simulated.stdout and "SMC" in simulated.stdout
+  store = tmp_path / "uniform.zarr"
+  swept = run("custom_sweep.py", "--out", str(store), "--levels", "2", "--horizon", "1.1")
+  assert swept.returncode == 0, swept.stderr[-3000:]
+  assert "within 0.005" in swept.stdout
+  plotted = run("plot_results.py", str(store), "--png", str(tmp_path / "u.png"))
+  assert plotted.returncode == 0, plotted.stderr[-3000:]
+  assert (tmp_path / "u.png").stat().st_size > 10_000

@@ -111,3 +111,16 @@ def test_error_scatter_marks_diverged_samples_at_the_top():
   drawn, diverged = ax.collections
   assert len(drawn.get_offsets()) == 2 and len(diverged.get_offsets()) == 1
   assert diverged.get_offsets()[0][1] > 1e-2
+
+
+def test_save_png_draws_the_same_pixels_as_savefig(tmp_path):
+  from PIL import Image  # pylint: disable=import-outside-toplevel
+
+  plotting.warm_up()
+  fig = plotting.errors_figure({"SMC": _series(), "ASMC": _series()}, "errors")
+  plotting.save_png(fig, tmp_path / "fast.png", dpi=60)
+  fig.savefig(tmp_path / "default.png", dpi=60)
+  fast, default = (np.asarray(Image.open(tmp_path / f"{n}.png").convert("RGB"))
+                   for n in ("fast", "default"))
+  assert fast.shape == (450, 660, 3)
+  np.testing.assert_array_equal(fast, default)

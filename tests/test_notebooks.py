@@ -53,6 +53,15 @@ def test_uses_the_public_api_and_the_python3_kernel(path):
     assert not PRIVATE.search(source), f"{path.name}: private name in\n{source}"
 
 
+@pytest.mark.parametrize("path", _paths(), ids=lambda p: p.name)
+def test_sets_up_jax_with_configure(path):
+  """``aj.configure`` in the second code cell, no copied cache or x64 boilerplate."""
+  nb = nbformat.read(path, as_version=4)
+  assert "aj.configure(" in _code(nb)[1]
+  for source in _code(nb):
+    assert "jax.config.update" not in source, f"{path.name}: use aj.configure in\n{source}"
+
+
 def strip_outputs(path) -> None:
   """Removes the outputs and execution counts of every code cell of ``path``."""
   nb = nbformat.read(path, as_version=4)

@@ -1,68 +1,95 @@
 """``asmc``: the command-line entry point.
 
 Each subcommand lives in its own module of this package with two functions,
-``add_parser(subparsers)`` and ``run(args) -> int``. Errors in the user's
-input (``ValueError``, missing files) print one line and exit with status 2.
+``add_parser(subparsers)`` and ``run(args) -> int``. Building the parser
+imports no JAX (``asmc --help`` answers at once); a subcommand imports what it
+needs inside ``run``, after ``configure_runtime``. Errors in the user's input
+(``ValueError``, missing files) print one line and exit with status 2.
 """
 
 import argparse
 import importlib
-import os
 import sys
+import textwrap
+import time
+
+from asmc_jax.cli import progress
 
 SUBCOMMANDS = ("paper", "sweep", "tune")
 
+# The library's choices, spelled here so that --help needs no JAX
+# (tests/test_cli.py checks them against the library).
+PLANTS = ("jax", "mjx")
+DTYPES = ("float32", "float64")
+SWITCHINGS = ("sign", "sat", "tanh")
+INTEGRATORS = ("rk4", "semi_implicit_euler")
 
-def enable_compilation_cache() -> None:
-  """Persistent XLA compilation cache, so a second run skips compilation.
 
-  The folder is ``$ASMC_CACHE_DIR`` or ``~/.cache/asmc_jax``.
+def choices_metavar(choices) -> str:
+  """``{a,b,c}``, argparse's notation, for an option the library validates itself."""
+  return "{" + ",".join(choices) + "}"
+
+
+class HelpFormatter(argparse.HelpFormatter):
+  """Keeps the description's line breaks (wrapping long lines) and shows defaults.
+
+  A default is not shown where it is None or False (an optional input, a
+  flag) or where the help text already names it.
   """
-  import jax  # pylint: disable=import-outside-toplevel
 
-  cache = os.environ.get("ASMC_CACHE_DIR",
-                         os.path.join(os.path.expanduser("~"), ".cache", "asmc_jax"))
-  jax.config.update("jax_compilation_cache_dir", cache)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  def _fill_text(self, text, width, indent):
+    return "\n".join(textwrap.fill(line, width, initial_indent=indent,
+                                    subsequent_indent=indent) if line.strip() else ""
+                     for line in text.splitlines())
+
+  def _get_help_string(self, action):
+    text = action.help or ""
+    default = action.default
+    if ("default" in text or default is None or default is False
+        or default is argparse.SUPPRESS or not action.option_strings):
+      return text
+    return text + " (default: %(default)s)"
 
 
-def set_cpu_devices(count) -> None:
-  """Splits the host CPU into ``count`` JAX devices, so sharded sweeps use every core.
+def version() -> str:
+  from asmc_jax import __version__  # pylint: disable=import-outside-toplevel
 
-  ``count`` None: one device per core this process may run on, unless
-  ``XLA_FLAGS`` already sets ``--xla_force_host_platform_device_count``. Only
-  the CPU backend is affected; in a process whose JAX backend is already up
-  (an in-process call of ``main``) the devices stay as they are.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-
-  if count is None:
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-      return
-    count = len(os.sched_getaffinity(0))
-  if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-    raise ValueError(f"cpu_devices={count!r} is not allowed; it must be an integer >= 1")
-  try:
-    jax.config.update("jax_num_cpu_devices", count)
-  except RuntimeError:
-    pass
+  return f"asmc {__version__} (asmc-jax)"
 
 
 def set_dtype(dtype: str) -> None:
   """Enables 64-bit JAX for ``dtype == "float64"``; call before any array is made."""
-  import jax  # pylint: disable=import-outside-toplevel
-
-  if dtype not in ("float32", "float64"):
+  if dtype not in DTYPES:
     raise ValueError(f"dtype={dtype!r} is not allowed; choose float32 or float64")
-  jax.config.update("jax_enable_x64", dtype == "float64")
+  configure_runtime("keep", dtype=dtype, cache=False)
+
+
+def configure_runtime(cpu_devices="auto", dtype=None, cache=True) -> None:
+  """``asmc_jax.configure`` as every subcommand uses it.
+
+  Args:
+    cpu_devices: the ``--cpu-devices`` value; None or "auto": one device per
+      core (no effect on a GPU); "keep": leave the CPU as it is.
+    dtype: "float32", "float64" or None (leave 64-bit mode as it is).
+    cache: turn on the persistent compilation cache (``$ASMC_CACHE_DIR`` or
+      ``~/.cache/asmc_jax``).
+  """
+  from asmc_jax import runtime  # pylint: disable=import-outside-toplevel
+
+  if cpu_devices == "keep":
+    cpu_devices = None
+  elif cpu_devices is None:
+    cpu_devices = "auto"
+  runtime.configure(cache_dir="auto" if cache else None, cpu_devices=cpu_devices,
+                    x64=None if dtype is None else dtype == "float64")
 
 
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
-      prog="asmc",
+      prog="asmc", formatter_class=HelpFormatter,
       description="Sliding mode control of the IRB 120 under actuator faults.")
-  subparsers = parser.add_subparsers(dest="command", required=True)
+  parser.add_argument("--version", action="version", version=version())
+  subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
   for name in SUBCOMMANDS:
     try:
       module = importlib.import_module(f"asmc_jax.cli.{name}")
@@ -71,19 +98,25 @@ def build_parser() -> argparse.ArgumentParser:
         raise
       continue
     module.add_parser(subparsers)
+  for sub in subparsers.choices.values():  # defaults in every subcommand's --help
+    sub.formatter_class = HelpFormatter
   return parser
 
 
 def main(argv=None) -> int:
+  started = time.perf_counter()
   parser = build_parser()
   args = parser.parse_args(argv)
+  args.started = started  # for wall times that include imports and compilation
   try:
     return int(args.run(args) or 0)
   except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
           PermissionError) as err:
+    progress.stop_all()
     print(f"asmc {args.command}: error: {err}", file=sys.stderr)
     return 2
   except KeyboardInterrupt:
+    progress.stop_all()
     print(f"asmc {args.command}: interrupted; finished results are kept", file=sys.stderr)
     return 130
 

@@ -4,9 +4,11 @@ import argparse
 import json
 import os
 import sys
+import threading
 import time
 
-from asmc_jax.cli.main import enable_compilation_cache, set_dtype
+from asmc_jax.cli.main import (DTYPES, INTEGRATORS, PLANTS, SWITCHINGS, choices_metavar,
+                               configure_runtime, set_dtype)
 
 def add_parser(subparsers) -> None:
   parser = subparsers.add_parser(
@@ -14,14 +16,18 @@ def add_parser(subparsers) -> None:
       description="Runs normal / case 1 / case 2 x SMC / ASMC in one batched call "
                   "and writes Figs. 2-11 and a summary table into --out.")
   parser.add_argument("--out", required=True, help="output folder (created if missing)")
-  parser.add_argument("--plant", default="jax", help="plant backend: jax or mjx")
-  parser.add_argument("--dtype", default="float32", help="float32 or float64")
+  parser.add_argument("--plant", default="jax", metavar=choices_metavar(PLANTS),
+                      help="plant backend")
+  parser.add_argument("--dtype", default="float32", metavar=choices_metavar(DTYPES),
+                      help="floating-point precision of the simulation")
   parser.add_argument("--gains", default=None,
                       help="JSON gains file (from `asmc tune`) replacing the paper's gains")
   parser.add_argument("--plant-error", type=float, default=0.1,
                       help="relative error of the plant's masses, centroids and inertias")
-  parser.add_argument("--switching", default="sat", help="sign, sat or tanh")
-  parser.add_argument("--integrator", default="rk4", help="rk4 or semi_implicit_euler")
+  parser.add_argument("--switching", default="sat", metavar=choices_metavar(SWITCHINGS),
+                      help="switching function of the sliding mode controllers")
+  parser.add_argument("--integrator", default="rk4", metavar=choices_metavar(INTEGRATORS),
+                      help="plant integrator")
   parser.add_argument("--dt", type=float, default=1e-3, help="control and plant step [s]")
   parser.add_argument("--horizon", type=float, default=4.0, help="simulated time [s]")
   parser.add_argument("--transient", type=float, default=1.0,
@@ -53,6 +59,12 @@ def _load_gains(path, dtype):
   return renamed
 
 
+def _warm_up_figures() -> None:
+  from asmc_jax import plotting  # pylint: disable=import-outside-toplevel
+
+  plotting.warm_up()
+
+
 def write_figures(study, out: str) -> list[str]:
   """Writes the paper's Figs. 2-11 (and two extra summaries) as PNG into ``out``."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -67,7 +79,7 @@ def write_figures(study, out: str) -> list[str]:
   written = []
   for stem, fig in figures.items():
     path = os.path.join(out, f"{stem}.png")
-    fig.savefig(path, dpi=100)
+    plotting.save_png(fig, path, dpi=100)
     written.append(path)
   return written
 
@@ -75,16 +87,21 @@ def write_figures(study, out: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
   start = time.perf_counter()
   set_dtype(args.dtype)
-  enable_compilation_cache()
+  configure_runtime("keep")  # the compilation cache; one batched call needs one device
   config = _config(args)
   out = args.out
   if os.path.exists(out) and not os.path.isdir(out):
     raise NotADirectoryError(f"--out {out} exists and is not a folder")
   gains = _load_gains(args.gains, args.dtype)
-  os.makedirs(out, exist_ok=True)
-
   from asmc_jax import case_study  # pylint: disable=import-outside-toplevel
 
+  case_study.check_inputs(config, gains, args.plant_error)  # before anything is written
+  os.makedirs(out, exist_ok=True)
+
+  # Matplotlib, its fonts and renderer load in a thread while XLA compiles (GIL released).
+  warm = threading.Thread(target=_warm_up_figures, daemon=True)
+  if not args.no_figures:
+    warm.start()
   study = case_study.run_case_study(config=config, gains=gains, plant_error=args.plant_error,
                                     dtype=args.dtype)
   simulated = time.perf_counter()
@@ -105,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
   for c in claims:
     print(f"[{'holds' if c['holds'] else 'FAILS'}] {c['claim']}: {c['detail']}")
   if not args.no_figures:
+    warm.join()
     figures = write_figures(study, out)
     print(f"\nwrote {len(figures)} figures, summary.json and summary.md to {out}")
   total = time.perf_counter() - start

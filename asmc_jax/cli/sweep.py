@@ -41,6 +41,9 @@ def add_parser(subparsers) -> None:
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
   parser.add_argument("--dry-run", action="store_true",
                       help="validate and print the sweep's size, run nothing")
+  parser.add_argument("--allow-large", action="store_true", default=None,
+                      help="run a sweep beyond the size limits (rollouts, chunks, memory; "
+                           "see asmc_jax.sweep_spec)")
   parser.add_argument("--coordinator", default=None,
                       help="jax.distributed coordinator HOST:PORT (process 0's address)")
   parser.add_argument("--num-processes", type=int, default=None,
@@ -53,9 +56,10 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
   from asmc_jax import sweep_run
-  from asmc_jax.cli.main import enable_compilation_cache, set_cpu_devices, set_dtype
+  from asmc_jax.cli.main import configure_runtime, set_dtype
+  from asmc_jax.cli.progress import Ticker, tqdm_bar_open
 
-  set_cpu_devices(args.cpu_devices)
+  configure_runtime(args.cpu_devices, cache=False)
   sweep_run.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
   import jax
   from asmc_jax import sweep
@@ -66,8 +70,12 @@ def run(args) -> int:
       raise ValueError(f"batch_per_device={args.batch_per_device} is not allowed; "
                        "it must be an integer >= 1")
     batch_size = args.batch_per_device * jax.local_device_count()
+  if args.summary_json:
+    from asmc_jax.validation import check_writable_file
+    check_writable_file("--summary-json", args.summary_json)
   spec = sweep.load_spec(args.spec, quick=args.quick, size=args.size,
-                         batch_size=batch_size, gains=args.gains, engine=args.engine)
+                         batch_size=batch_size, gains=args.gains, engine=args.engine,
+                         allow_large=args.allow_large)
   set_dtype(spec.spec["simulation"]["dtype"])
   main_process = jax.process_index() == 0
   if args.dry_run:
@@ -76,9 +84,18 @@ def run(args) -> int:
     sizes = " x ".join(f"{s} {d}" for d, s in zip(plan.dims, plan.shape))
     print(f"sweep {spec.name}: {plan.num_rollouts} rollouts ({sizes}), {plan.num_steps} "
           f"steps each, batch size {spec.batch_size}, spec hash {spec.hash[:12]}")
+    from asmc_jax.sweep_spec import estimate
+    est = estimate(spec.spec)
+    print(f"estimate: {est['chunks']} chunks, {est['steps']:.3g} robot-steps, inputs "
+          f"{est['input_bytes'] / 2**20:.3g} MiB, one chunk's results "
+          f"{est['chunk_bytes'] / 2**20:.3g} MiB, results {est['result_bytes'] / 2**20:.3g} "
+          "MiB (uncompressed)")
     return 0
-  enable_compilation_cache()
-  result = sweep.execute(spec, args.out, progress=not args.no_progress)
+  configure_runtime("keep")  # the persistent compilation cache
+  # Until the bar opens: preparing the store, then compiling (or loading) the chunk's code.
+  with Ticker(f"sweep {spec.name}: compiling the first chunk", until=tqdm_bar_open,
+              enabled=main_process and not args.no_progress):
+    result = sweep.execute(spec, args.out, progress=not args.no_progress)
   if main_process:
     summary = sweep.summarize(result.dataset)
     print(sweep.format_summary(result.dataset, summary, result.throughput()))

@@ -1,7 +1,8 @@
 """``asmc tune CONFIG --out DIR``: tune SMC / ASMC gains by gradient descent.
 
 Writes ``DIR/gains.json`` (format asmc-jax-gains/1, for ``--gains FILE``),
-``DIR/loss_curve.png`` and ``DIR/report.json``, and prints a before/after
+``DIR/loss_curve.png``, ``DIR/report.json`` and ``DIR/log.jsonl`` (one JSON
+line per optimisation step, written as it runs), and prints a before/after
 table (the paper's gains vs the tuned ones) on the held-out validation batch
 and on the paper's three cases. See ``tuning/*.toml`` for configs.
 """
@@ -28,6 +29,8 @@ def add_parser(subparsers) -> None:
   parser.add_argument("--cpu-devices", type=int, default=None,
                       help="JAX devices the CPU is split into, each running its share of the "
                            "scenarios (default: one per core; no effect on a GPU)")
+  parser.add_argument("--no-progress", action="store_true",
+                      help="no progress bar (the per-step lines are still printed)")
   parser.set_defaults(run=run)
 
 
@@ -92,18 +95,27 @@ def plot_loss_curve(history, path, initial_val_loss=None) -> None:
   plt.close(fig)
 
 
+def step_log_line(record, wall_s: float) -> dict:
+  """One line of ``log.jsonl``: a ``tuning.StepRecord`` and the wall time since start [s]."""
+  line = dict(record._asdict())
+  line["step_s"], line["val_s"] = line.pop("step_time"), line.pop("val_time")
+  line["wall_s"] = wall_s
+  return line
+
+
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
-  from asmc_jax.cli.main import enable_compilation_cache, set_cpu_devices, set_dtype
+  from asmc_jax.cli.main import configure_runtime, set_dtype
+  from asmc_jax.cli.progress import Ticker
 
   if not os.path.isfile(args.config):
     raise FileNotFoundError(f"no such config file: {args.config}")
   if args.steps is not None and args.steps < 0:
     raise ValueError(f"--steps={args.steps} is not allowed; it must be an integer >= 0")
-  set_cpu_devices(args.cpu_devices)
   set_dtype(_peek_dtype(args.config, args.quick))
-  enable_compilation_cache()
+  configure_runtime(args.cpu_devices)
   import numpy as np
+  from tqdm import tqdm
   from asmc_jax import gains_io, tuning
 
   spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps)
@@ -115,19 +127,42 @@ def run(args) -> int:
         f"horizon {spec.rollout.horizon} s, dt {spec.rollout.dt} s, "
         f"{spec.optimizer.steps} steps, {spec.loss.risk} risk, {spec.dtype}", flush=True)
   started = time.perf_counter()
+  run_started = getattr(args, "started", started)  # set by main: the command's start
+  log = open(out / "log.jsonl", "w", encoding="utf-8")  # pylint: disable=consider-using-with
+  compiling = Ticker("compiling the loss, its gradient and the validation rollout "
+                     "(with the first step)", enabled=not args.no_progress).begin()
+  bars = []
 
   def progress(r):
+    if not bars:
+      compiling.stop()
+      bars.append(tqdm(total=spec.optimizer.steps, initial=r.step - 1, unit=" step",
+                       desc="tuning", file=sys.stderr, disable=args.no_progress,
+                       dynamic_ncols=True))
+    log.write(json.dumps(step_log_line(r, time.perf_counter() - run_started)) + "\n")
+    log.flush()
     val = f"{r.val_loss:.5g}" if r.val_loss is not None else "-"
     status = "" if r.accepted else "  rejected (non-finite loss or gradient)"
     if r.dropped:
       status += f"  ({r.dropped} rollouts steered by the penalty alone)"
-    print(f"step {r.step:4d}/{spec.optimizer.steps}  loss {r.loss:.5g}  val {val}  "
-          f"(penalty {r.stability_penalty:.3g}, dt psi/a {r.max_stability_ratio:.3g})  "
-          f"|grad| {r.grad_norm:.3g}  step {r.step_time:.2f} s + val {r.val_time:.2f} s"
-          f"{status}", flush=True)
+    bars[0].write(f"step {r.step:4d}/{spec.optimizer.steps}  loss {r.loss:.5g}  val {val}  "
+                  f"(penalty {r.stability_penalty:.3g}, dt psi/a {r.max_stability_ratio:.3g})"
+                  f"  |grad| {r.grad_norm:.3g}  step {r.step_time:.2f} s + val "
+                  f"{r.val_time:.2f} s{status}", file=sys.stdout)
+    sys.stdout.flush()
+    bars[0].update(1)
+    bars[0].set_postfix_str(f"loss {r.loss:.4g}, val {val}", refresh=False)
 
-  result = tuning.tune(spec, on_step=progress)
+  try:
+    result = tuning.tune(spec, on_step=progress)
+  finally:
+    for bar in bars:
+      bar.close()
+    log.close()
+  compiling.stop()  # stopped at the first step, unless there were none
   tuning_s = time.perf_counter() - started
+  checking = Ticker("evaluating the gains: validation batch, dt/2, the paper's cases",
+                    enabled=not args.no_progress).begin()
   model, reference, _, _, _ = tuning.setup(spec)
   paper = tuning.paper_gains(spec.controller, model.mass.dtype)
   candidates = {"paper": paper}
@@ -147,9 +182,11 @@ def run(args) -> int:
                                          result.normalizers, spec)
     cases[name] = tuning.evaluate_paper_cases(gains, model, reference, spec)
 
+  checking.stop()
   names = list(candidates)
   print(f"\nstopped: {result.stop_reason}; best validation loss at step {result.best_step}; "
-        f"{tuning_s:.1f} s")
+        f"tuning {tuning_s:.1f} s (compilation included), "
+        f"{time.perf_counter() - run_started:.1f} s wall so far")
   print(f"\nvalidation batch ({spec.validation_size} held-out scenarios):")
   keys = ["loss", "performance", "ise", "soft_max", "effort", "chattering", "max_abs_error",
           "worst_max_abs_error", "max_abs_tau", "diverged", "max_stability_ratio"]
@@ -203,6 +240,7 @@ def run(args) -> int:
       spec=tuning.spec_to_dict(spec),
       stop_reason=result.stop_reason,
       tuning_seconds=tuning_s,
+      wall_seconds=time.perf_counter() - run_started,
       median_step_seconds=float(np.median(step_times[1:] or step_times or [float("nan")])),
       first_step_seconds=step_times[0] if step_times else None,
       median_validation_seconds=float(np.median([r.val_time for r in result.history]))
@@ -213,5 +251,8 @@ def run(args) -> int:
       validation=validation_rows, half_dt=half_dt, discrete_time=discrete,
       paper_cases=cases, warnings=warnings)
   (out / "report.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
-  print(f"wrote {out / 'gains.json'}, {out / 'loss_curve.png'}, {out / 'report.json'}")
+  print(f"wrote {out / 'gains.json'}, {out / 'loss_curve.png'}, {out / 'report.json'}, "
+        f"{out / 'log.jsonl'}")
+  print(f"wall time {time.perf_counter() - run_started:.1f} s (start-up, compilation, tuning "
+        f"and checks), of which tuning {tuning_s:.1f} s")
   return 0
