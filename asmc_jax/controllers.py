@@ -145,12 +145,42 @@ def step(gains: Gains, state: ControllerState, model: Robot, q: jax.Array,
     the control output at this sample and the state at the next one.
   """
   with jax.named_scope("sliding_mode_control"):
-    q_des, qd_des, qdd_des = desired
-    error = q_des - q
-    error_rate = qd_des - qd
-    surface = gains.alpha * error + error_rate  # eq. (6)
-    switch = SWITCHING[switching](surface, gains.boundary)
-    accel = qdd_des + gains.alpha * error_rate + state.psi_hat * switch
-    tau = inverse_dynamics(model, q, qd, accel)  # eqs. (8) / (25)
-    psi_hat = state.psi_hat + dt * gains.delta * jnp.abs(surface)  # eq. (11)
-    return ControlOutput(tau, error, error_rate, surface), ControllerState(psi_hat)
+    law = sliding_mode_law(gains, state.psi_hat, q, qd, desired, dt, switching)
+    tau = inverse_dynamics(model, q, qd, law.accel)  # eqs. (8) / (25)
+    return (ControlOutput(tau, law.error, law.error_rate, law.surface),
+            ControllerState(law.psi_hat_next))
+
+
+class SlidingModeLaw(NamedTuple):
+  """The elementwise part of one control sample; leaves shaped like ``q``.
+
+  Attributes:
+    error, error_rate: e = q_d - q and e' = q'_d - q'.
+    surface: s = A e + e', eq. (6).
+    accel: the commanded acceleration q''_d + A e' + psi_hat sw(s), which
+      the controller's inverse dynamics turn into tau_c, eqs. (8) / (25).
+    psi_hat_next: psi_hat at the next sample, eq. (11) by forward Euler.
+  """
+
+  error: jax.Array
+  error_rate: jax.Array
+  surface: jax.Array
+  accel: jax.Array
+  psi_hat_next: jax.Array
+
+
+def sliding_mode_law(gains: Gains, psi_hat, q, qd, desired, dt,
+                     switching: str = "sat") -> SlidingModeLaw:
+  """Eqs. (6), (8), (11), (25) without the inverse dynamics, elementwise.
+
+  Shared by ``step`` ((n,) arrays) and the fused engine (one joint's scalars
+  at a time), so the control law is written once.
+  """
+  q_des, qd_des, qdd_des = desired
+  error = q_des - q
+  error_rate = qd_des - qd
+  surface = gains.alpha * error + error_rate  # eq. (6)
+  switch = SWITCHING[switching](surface, gains.boundary)
+  accel = qdd_des + gains.alpha * error_rate + psi_hat * switch
+  psi_hat_next = psi_hat + dt * gains.delta * jnp.abs(surface)  # eq. (11)
+  return SlidingModeLaw(error, error_rate, surface, accel, psi_hat_next)

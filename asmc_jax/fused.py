@@ -1,25 +1,42 @@
-"""Whole rollouts as one GPU kernel: the closed loop of ``rollout`` fused with Pallas.
+"""The fused engine: whole rollouts as one GPU kernel, with a discrete adjoint.
 
 Under ``jit(vmap(rollout))`` each control sample is a chain of 30-40 small
 dependent GPU kernels (the 3 x 3 and 6 x 6 algebra of the recursions), so a
 GPU waits on latency rather than computing. Here the whole scan runs inside
 one Pallas (Triton) kernel: each GPU thread carries one closed loop through
-all samples, with the dynamics written as straight-line scalar code
-(recursive Newton-Euler, composite rigid body algorithm and an unrolled
-Cholesky solve, as in ``asmc_jax.dynamics``).
+all samples, running ``fused_step.step_fn``'s step (the same maths as
+``rollout``, written as straight-line code on per-joint scalars). Off the GPU
+the same step runs as XLA vector code on (B,) arrays (``backend="xla"``).
 
-Same maths and the same ``Metrics`` as ``rollout`` with ``record_every=0``:
-the controller is ``controllers.step`` (eqs. (6), (8), (11), (25)), the fault
-``faults.actuator_torque`` (eq. (2)), the plant ``integrators.INTEGRATORS``
-and the metrics ``metrics.update``; those are applied joint by joint to
-scalars, and only the dynamics are re-expressed. Limits: the pure-JAX plant
-only, a ``Sinusoid`` reference, metrics only, no reverse-mode gradient (use
-``rollout`` for ``grad``). Off the GPU the same step runs as ordinary XLA
-code on (B,) arrays (``backend="xla"``): on a CPU, 1.2-2x ``simulate`` in
-float32 once compiled, slower in float64 (benchmarks/NOTES.md).
+Reverse mode (``jax.grad`` / ``vjp`` of any function of the metrics, with
+respect to gains, faults, references, initial states and the plant's and the
+model's parameters) is a discrete adjoint behind a ``custom_vjp``:
+
+* forward: the step as above, the state (a flat tuple of S rows) stored
+  every K samples: C = ceil(T / K) checkpoints, (C, S, B) in device memory;
+* backward: segments from last to first; each re-runs its K samples from
+  its checkpoint into a (K, S, B) buffer, then applies the VJP of the step
+  (derived by JAX from the same straight-line code) from its last sample to
+  its first, summing the inputs' cotangents. On a GPU the whole backward is
+  one kernel (one thread per rollout), as the forward is.
+
+Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
+(``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
+identity steps. The cotangents computed are only those of the inputs being
+differentiated (``custom_vjp`` with symbolic zeros), so a gradient with
+respect to the gains alone carries 4n accumulators per thread. Non-smooth
+metrics get JAX's subgradients: ``max_abs_error`` and ``max_abs_tau`` that of
+``maximum`` at the sample attaining the max, ``iae`` sign(e); ``diverged``
+and ``divergence_time`` have zero derivative. A diverged rollout's frozen
+state passes no cotangent past its divergence.
+
+Limits: the pure-JAX plant, a ``Sinusoid`` reference, metrics only; the GPU
+backward needs ``plant_substeps == 1`` (JAX's transpose of the sub-step loop
+stacks residuals, which the Triton lowering rejects; ``"xla"`` takes any).
 """
 
 import functools
+import math
 from typing import NamedTuple, Optional
 
 import jax
@@ -28,478 +45,339 @@ import numpy as np
 
 from asmc_jax import controllers
 from asmc_jax import faults as faults_lib
+from asmc_jax import fused_step
 from asmc_jax import metrics as metrics_lib
-from asmc_jax.dynamics import body_inertias
-from asmc_jax import integrators
-from asmc_jax import linalg
 from asmc_jax import validation
-from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
 
-# --- Per-joint vectors ---------------------------------------------------------
-
-
-@jax.tree_util.register_pytree_node_class
-class JointVector(tuple):
-  """A tuple of n per-joint scalars with elementwise +, -, * and /.
-
-  Lets the array-generic integrators of ``asmc_jax.integrators`` run on
-  per-joint scalars unchanged.
-  """
-
-  def _map(self, other, op):
-    if isinstance(other, JointVector):
-      return JointVector(op(a, b) for a, b in zip(self, other))
-    return JointVector(op(a, other) for a in self)
-
-  def __add__(self, other):
-    return self._map(other, lambda a, b: a + b)
-
-  __radd__ = __add__
-
-  def __sub__(self, other):
-    return self._map(other, lambda a, b: a - b)
-
-  def __rsub__(self, other):
-    return self._map(other, lambda a, b: b - a)
-
-  def __mul__(self, other):
-    return self._map(other, lambda a, b: a * b)
-
-  __rmul__ = __mul__
-
-  def __truediv__(self, other):
-    return self._map(other, lambda a, b: a / b)
-
-  def __neg__(self):
-    return JointVector(-a for a in self)
-
-  def tree_flatten(self):
-    return tuple(self), None
-
-  @classmethod
-  def tree_unflatten(cls, _, children):
-    return cls(children)
-
-
-# --- Scalar 3-vector algebra -----------------------------------------------------
-
-
-def _add(u, v):
-  return (u[0] + v[0], u[1] + v[1], u[2] + v[2])
-
-
-def _scale(s, v):
-  return (s * v[0], s * v[1], s * v[2])
-
-
-def _cross(u, v):
-  return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-
-
-def _mat_vec(m, v):
-  return tuple(m[k][0] * v[0] + m[k][1] * v[1] + m[k][2] * v[2] for k in range(3))
-
-
-class _Joint(NamedTuple):
-  """B_i in B_{i-1}: rotation Rx(alpha_{i-1}) Rz(theta_i), origin (a_{i-1}, 0, d_{i-1}).
-
-  Twist and offset are None for the first joint (no parent link).
-  """
-
-  cos: jax.Array
-  sin: jax.Array
-  cos_twist: Optional[jax.Array]
-  sin_twist: Optional[jax.Array]
-  a: Optional[jax.Array]
-  d: Optional[jax.Array]
-
-
-class _Body(NamedTuple):
-  """Link inertia in its joint frame B_i: mass, centroid (3-tuple), 3 x 3 inertia about it."""
-
-  mass: jax.Array
-  com: tuple
-  inertia: tuple
-
-
-class _Arm(NamedTuple):
-  """Per-link constants of one robot as scalars (see ``_TABLE``)."""
-
-  theta_offset: tuple
-  cos_twist: tuple
-  sin_twist: tuple
-  a: tuple
-  d: tuple
-  bodies: tuple
-  gravity: jax.Array
-
-
-def _joints(arm: _Arm, q) -> list[_Joint]:
-  joints = []
-  for i, qi in enumerate(q):
-    theta = qi + arm.theta_offset[i]
-    cos, sin = jnp.cos(theta), jnp.sin(theta)
-    if i == 0:
-      joints.append(_Joint(cos, sin, None, None, None, None))
-    else:
-      joints.append(_Joint(cos, sin, arm.cos_twist[i], arm.sin_twist[i], arm.a[i], arm.d[i]))
-  return joints
-
-
-def _to_child(j: _Joint, v):
-  """R^T v."""
-  x, y, z = v
-  if j.cos_twist is not None:
-    y, z = j.cos_twist * y + j.sin_twist * z, j.cos_twist * z - j.sin_twist * y
-  return (j.cos * x + j.sin * y, j.cos * y - j.sin * x, z)
-
-
-def _to_parent(j: _Joint, v):
-  """R v."""
-  x, y, z = v
-  x, y = j.cos * x - j.sin * y, j.sin * x + j.cos * y
-  if j.cos_twist is not None:
-    y, z = j.cos_twist * y - j.sin_twist * z, j.sin_twist * y + j.cos_twist * z
-  return (x, y, z)
-
-
-def _cross_offset(v, j: _Joint):
-  """v x p for p = (a, 0, d)."""
-  return (v[1] * j.d, v[2] * j.a - v[0] * j.d, -v[1] * j.a)
-
-
-def _offset_cross(j: _Joint, v):
-  """p x v for p = (a, 0, d)."""
-  return (-j.d * v[1], j.d * v[0] - j.a * v[2], j.a * v[1])
-
-
-def _rnea(arm: _Arm, joints, qd, qdd) -> list:
-  """tau of eq. (1) by recursive Newton-Euler, as n scalars; ``qdd`` None is q'' = 0."""
-  n = len(joints)
-  zero = jnp.zeros_like(joints[0].cos)
-  accel = (zero, zero, arm.gravity + zero)
-  omega = (zero, zero, qd[0])
-  omega_dot = (zero, zero, zero if qdd is None else qdd[0])
-  forces, moments = [], []
-  for i in range(n):
-    j = joints[i]
-    if i:
-      accel = _to_child(j, _add(_add(accel, _cross_offset(omega_dot, j)),
-                                _cross(omega, _cross_offset(omega, j))))
-      omega_in = _to_child(j, omega)
-      omega = (omega_in[0], omega_in[1], omega_in[2] + qd[i])
-      turned = _to_child(j, omega_dot)
-      omega_dot = (turned[0] + omega_in[1] * qd[i], turned[1] - omega_in[0] * qd[i],
-                   turned[2] if qdd is None else turned[2] + qdd[i])
-    body = arm.bodies[i]
-    accel_com = _add(_add(accel, _cross(omega_dot, body.com)),
-                     _cross(omega, _cross(omega, body.com)))
-    force = _scale(body.mass, accel_com)
-    moment = _add(_add(_mat_vec(body.inertia, omega_dot),
-                       _cross(omega, _mat_vec(body.inertia, omega))),
-                  _cross(body.com, force))
-    forces.append(force)
-    moments.append(moment)
-  tau = [None] * n
-  force, moment = forces[-1], moments[-1]
-  tau[-1] = moment[2]
-  for i in reversed(range(n - 1)):
-    j = joints[i + 1]
-    child_force = _to_parent(j, force)
-    moment = _add(_add(moments[i], _to_parent(j, moment)), _offset_cross(j, child_force))
-    force = _add(forces[i], child_force)
-    tau[i] = moment[2]
-  return tau
-
-
-# Symmetric 3 x 3 matrices are 6-tuples (xx, yy, zz, xy, xz, yz).
-
-
-def _sym_turn(c, s, a_, b_, aa, bb, ab):
-  """A plane rotation (c, s) of a symmetric matrix: in-plane aa, bb, ab; couplings a_, b_."""
-  cc, ss, cs = c * c, s * s, c * s
-  return (cc * aa - 2.0 * cs * ab + ss * bb, ss * aa + 2.0 * cs * ab + cc * bb,
-          cs * (aa - bb) + (cc - ss) * ab, c * a_ - s * b_, s * a_ + c * b_)
-
-
-def _sym_to_parent(j: _Joint, m):
-  """R S R^T for R = Rx(alpha) Rz(theta)."""
-  xx, yy, zz, xy, xz, yz = m
-  xx, yy, xy, xz, yz = _sym_turn(j.cos, j.sin, xz, yz, xx, yy, xy)
-  if j.cos_twist is not None:
-    yy, zz, yz, xy, xz = _sym_turn(j.cos_twist, j.sin_twist, xy, xz, yy, zz, yz)
-  return (xx, yy, zz, xy, xz, yz)
-
-
-def _crba(arm: _Arm, joints) -> list:
-  """M(q) of eq. (20) by the composite rigid body algorithm: n x n nested list."""
-  n = len(joints)
-  comp_m, comp_h, comp_i = [None] * n, [None] * n, [None] * n
-  first, about_origin = [], []
-  for body in arm.bodies:
-    first.append(_scale(body.mass, body.com))
-    x, y, z = body.com
-    sq = x * x + y * y + z * z
-    skew_sq = (sq - x * x, sq - y * y, sq - z * z, -x * y, -x * z, -y * z)
-    inertia = body.inertia
-    central = (inertia[0][0], inertia[1][1], inertia[2][2], inertia[0][1], inertia[0][2],
-               inertia[1][2])
-    about_origin.append(tuple(c + body.mass * s for c, s in zip(central, skew_sq)))
-  comp_m[-1], comp_h[-1], comp_i[-1] = arm.bodies[-1].mass, first[-1], about_origin[-1]
-  for i in reversed(range(n - 1)):
-    j = joints[i + 1]
-    m_c = comp_m[i + 1]
-    h = _to_parent(j, comp_h[i + 1])
-    dot = j.a * h[0] + j.d * h[2]
-    # m_c [p]^T[p] + 2 (p.h) I - h p^T - p h^T for p = (a, 0, d).
-    shift = (m_c * (j.d * j.d) + 2.0 * j.d * h[2], m_c * (j.a * j.a + j.d * j.d) + 2.0 * dot,
-             m_c * (j.a * j.a) + 2.0 * j.a * h[0], -j.a * h[1],
-             -m_c * (j.a * j.d) - (h[0] * j.d + j.a * h[2]), -h[1] * j.d)
-    comp_m[i] = arm.bodies[i].mass + m_c
-    comp_h[i] = _add(_add(first[i], h), (m_c * j.a, jnp.zeros_like(m_c), m_c * j.d))
-    turned = _sym_to_parent(j, comp_i[i + 1])
-    comp_i[i] = tuple(a + b + c for a, b, c in zip(about_origin[i], turned, shift))
-  entries = [[None] * n for _ in range(n)]
-  for i in range(n):
-    _, _, zz, _, xz, yz = comp_i[i]
-    moment = (xz, yz, zz)
-    force = (-comp_h[i][1], comp_h[i][0], jnp.zeros_like(zz))
-    entries[i][i] = zz
-    for k in reversed(range(i)):
-      j = joints[k + 1]
-      force = _to_parent(j, force)
-      moment = _add(_to_parent(j, moment), _offset_cross(j, force))
-      entries[i][k] = entries[k][i] = moment[2]
-  return entries
-
-
-def _forward_dynamics(arm: _Arm, q, qd, tau) -> JointVector:
-  """q'' = M^{-1}(tau - C q' - g), eq. (3)."""
-  joints = _joints(arm, q)
-  bias = _rnea(arm, joints, qd, None)
-  rhs = [t - b for t, b in zip(tau, bias)]
-  return JointVector(linalg.cholesky_solve_entries(_crba(arm, joints), rhs))
-
-
-# --- Parameter table: one column per rollout ---------------------------------
-
-
-def _arm_rows(robot: Robot) -> dict:
-  """The per-link constants of ``_Arm`` for one unbatched robot, by name."""
-  mass, com, inertia = body_inertias(robot)
-  n = robot.num_joints
-  rows = {"gravity": robot.gravity}
-  for i in range(n):
-    parent = max(i - 1, 0)
-    rows[f"theta_offset{i}"] = robot.theta_offset[i]
-    rows[f"cos_twist{i}"] = jnp.cos(robot.dh_alpha[parent])
-    rows[f"sin_twist{i}"] = jnp.sin(robot.dh_alpha[parent])
-    rows[f"a{i}"] = robot.dh_a[parent]
-    rows[f"d{i}"] = robot.dh_d[parent]
-    rows[f"mass{i}"] = mass[i]
-    for k in range(3):
-      rows[f"com{i}_{k}"] = com[i, k]
-      for l in range(3):
-        rows[f"inertia{i}_{k}{l}"] = inertia[i, k, l]
-  return rows
-
-
-def _arm(get, prefix: str, n: int) -> _Arm:
-  row = lambda name: get(f"{prefix}.{name}")
-  bodies = tuple(
-      _Body(row(f"mass{i}"), tuple(row(f"com{i}_{k}") for k in range(3)),
-            tuple(tuple(row(f"inertia{i}_{k}{l}") for l in range(3)) for k in range(3)))
-      for i in range(n))
-  per_link = lambda name: tuple(row(f"{name}{i}") for i in range(n))
-  return _Arm(per_link("theta_offset"), per_link("cos_twist"), per_link("sin_twist"),
-              per_link("a"), per_link("d"), bodies, row("gravity"))
-
-
-_PER_JOINT = {
-    "gains": controllers.Gains._fields,
-    "reference": Sinusoid._fields,
-    "state": ("q0", "qd0"),
-}
-
-
-def _columns(plant, model, gains, fault, reference, q0, qd0) -> dict:
-  """All per-rollout inputs as named scalars (unbatched)."""
-  out = {}
-  for prefix, robot in (("plant", plant), ("model", model)):
-    out.update({f"{prefix}.{k}": v for k, v in _arm_rows(robot).items()})
-  for name, value in list(gains._asdict().items()) + list(reference._asdict().items()):
-    for i in range(value.shape[-1]):
-      out[f"{name}{i}"] = value[i]
-  for i in range(fault.phi.shape[-1]):
-    out[f"phi{i}"] = fault.phi[i]
-    out[f"q0{i}"] = q0[i]
-    out[f"qd0{i}"] = qd0[i]
-  out["onset"] = fault.onset
-  return out
-
-
-# --- The kernel --------------------------------------------------------------
-
-
-STAGE_FORMS = {"loop": integrators.looped_rk4, "unrolled": integrators.unrolled_rk4}
-
-
-def _metric_layout(n: int, dtype):
-  """(name, per_joint, initial value) of every ``Accumulator`` field."""
-  with jax.ensure_compile_time_eval():
-    acc = metrics_lib.init(n, dtype)
-  return [(name, np.ndim(value) == 1, np.asarray(value).reshape(-1)[0])
-          for name, value in acc._asdict().items()]
-
-
-def _step_fn(config: RolloutConfig, n: int, dtype, get, stage_form: str):
-  """The scan body of ``rollout`` on per-joint scalars; ``get(name)`` reads an input row."""
-  dt = jnp.asarray(config.dt, dtype)
-  layout = _metric_layout(n, dtype)
-  integrate = dict(INTEGRATORS, rk4=STAGE_FORMS[stage_form])[config.integrator]
-  h = config.dt / config.plant_substeps
-
-  def plant_step(plant, q, qd, tau_a):
-    substep = lambda _, s: integrate(_forward_dynamics, plant, s[0], s[1], tau_a, h)
-    if config.plant_substeps == 1:
-      return substep(0, (q, qd))
-    return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
-
-  def step(k, carry):
-    q, qd, psi_hat, acc = carry
-    plant, model = _arm(get, "plant", n), _arm(get, "model", n)
-    t = k.astype(dtype) * dt
-    outs, psi_next, tau_a = [], [], []
-    for i in range(n):
-      gains = controllers.Gains(*(get(f"{f}{i}") for f in controllers.Gains._fields))
-      desired = Sinusoid(*(get(f"{f}{i}") for f in Sinusoid._fields)).at(t)
-      error = desired[0] - q[i]
-      error_rate = desired[1] - qd[i]
-      surface = gains.alpha * error + error_rate  # eq. (6)
-      switch = controllers.SWITCHING[config.switching](surface, gains.boundary)
-      outs.append((error, surface, desired[2] + gains.alpha * error_rate
-                   + psi_hat[i] * switch))
-      psi_next.append(psi_hat[i] + dt * gains.delta * jnp.abs(surface))  # eq. (11)
-    tau = _rnea(model, _joints(model, q), qd, [o[2] for o in outs])  # eqs. (8) / (25)
-    fault = lambda i: faults_lib.Fault(get(f"phi{i}"), get("onset"))
-    tau_a = JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
-    q_next, qd_next = plant_step(plant, JointVector(q), JointVector(qd), tau_a)
-    ok = None
-    for i in range(n):
-      ok_i = (jnp.isfinite(q_next[i]) & jnp.isfinite(qd_next[i]) & jnp.isfinite(tau[i])
-              & (jnp.abs(q_next[i]) <= config.position_limit)
-              & (jnp.abs(qd_next[i]) <= config.velocity_limit))
-      ok = ok_i if ok is None else ok & ok_i
-    shared = {name: acc[name] for name, per_joint, _ in layout if not per_joint}
-    diverged = shared["diverged"] | ~ok
-    new_acc = {}
-    for i in range(n):
-      joint_acc = metrics_lib.Accumulator(**{
-          name: acc[name][i] if per_joint else acc[name] for name, per_joint, _ in layout})
-      updated = metrics_lib.update(joint_acc, t, outs[i][0], tau[i], dt, config.transient,
-                                   k == 0, ~ok)
-      for name, per_joint, _ in layout:
-        if per_joint:
-          new_acc.setdefault(name, []).append(getattr(updated, name))
-        elif i == 0:
-          new_acc[name] = getattr(updated, name)
-    new_acc = {name: tuple(v) if isinstance(v, list) else v for name, v in new_acc.items()}
-    keep = lambda old, new: tuple(jnp.where(diverged, o, v) for o, v in zip(old, new))
-    return (keep(q, q_next), keep(qd, qd_next), keep(psi_hat, psi_next), new_acc)
-
-  def init(like):
-    acc = {}
-    for name, per_joint, value in layout:
-      full = jnp.full(like.shape, value, jnp.asarray(value).dtype)
-      acc[name] = tuple(full for _ in range(n)) if per_joint else full
-    q0 = tuple(get(f"q0{i}") for i in range(n))
-    qd0 = tuple(get(f"qd0{i}") for i in range(n))
-    return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
-
-  return step, init
-
-
-def _metric_fields(n: int, dtype) -> list:
-  """(name, per_joint) of every ``Metrics`` field."""
-  metrics = jax.eval_shape(
-      lambda: metrics_lib.finalize(metrics_lib.init(n, dtype), jnp.zeros(n, dtype)))
-  return [(name, np.ndim(value) == 1) for name, value in metrics._asdict().items()]
-
-
-def _outputs(carry, n: int, dtype) -> list:
-  """Rows written by the kernel: every ``Metrics`` field, per joint or shared."""
-  _, _, psi_hat, acc = carry
-  per_joint = [metrics_lib.finalize(
-      metrics_lib.Accumulator(**{k: (v[i] if isinstance(v, tuple) else v)
-                                 for k, v in acc.items()}), psi_hat[i]) for i in range(n)]
-  rows = []
-  for name, joint_field in _metric_fields(n, dtype):
-    values = [getattr(m, name) for m in per_joint]
-    rows.extend(values if joint_field else values[:1])
-  return [jnp.asarray(r).astype(dtype) for r in rows]
+BACKENDS = ("triton", "interpret", "xla")
+STAGE_FORMS = fused_step.STAGE_FORMS
+
+
+class _Settings(NamedTuple):
+  """Static options of one fused batch (hashable)."""
+
+  config: RolloutConfig
+  n: int
+  dtype: np.dtype
+  block: int
+  num_warps: int
+  stage_form: str
+  backend: str
+  checkpoint_every: int
+
+  @property
+  def num_segments(self) -> int:
+    return -(-self.config.num_steps // self.checkpoint_every)
 
 
 def _next_pow2(x: int) -> int:
   return 1 << max(0, (x - 1).bit_length())
 
 
-BACKENDS = ("triton", "interpret", "xla")
+def default_checkpoint_every(config: RolloutConfig) -> int:
+  """K of the adjoint: ``config.checkpoint_every``, else ceil(sqrt(num_steps))."""
+  return config.checkpoint_every or math.isqrt(config.num_steps - 1) + 1
+
+
+# --- The step, as the engine runs it ---------------------------------------------
+
+
+def _step_and_init(s: _Settings, differentiable: bool = False):
+  return fused_step.step_fn(s.config, s.n, s.dtype, s.stage_form, differentiable)
+
+
+def _masked_row_step(s: _Settings, differentiable: bool):
+  """``step`` on rows; samples k >= T (the last segment's tail) leave the rows as they are."""
+  step, _ = _step_and_init(s, differentiable)
+  num_steps = s.config.num_steps
+
+  def row_step(k, rows, get):
+    new = fused_step.carry_to_rows(
+        step(k, fused_step.carry_from_rows(rows, s.n, s.dtype), get), s.dtype)
+    return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
+
+  return row_step
+
+
+def _output_rows(s: _Settings, rows) -> list:
+  return fused_step.outputs(fused_step.carry_from_rows(rows, s.n, s.dtype), s.n, s.dtype)
+
+
+def _init_rows(s: _Settings, get) -> tuple:
+  _, init = _step_and_init(s)
+  return fused_step.carry_to_rows(init(get), s.dtype)
+
+
+def _step_vjp(s: _Settings, k, rows, ct_rows, get, names):
+  """Cotangents (rows, {name: column}) of one masked step at ``rows``."""
+  row_step = _masked_row_step(s, differentiable=True)
+  values = {name: get(name) for name in names}
+
+  def f(rows, values):
+    return row_step(k, rows, lambda name: values[name] if name in values else get(name))
+
+  _, vjp = jax.vjp(f, tuple(rows), values)
+  return vjp(tuple(ct_rows))
+
+
+# --- Forward: the metrics, and optionally the checkpoints -----------------------
+
+
+def _xla_forward(s: _Settings, columns):
+  get = columns.__getitem__
+  step, init = _step_and_init(s)
+  carry = jax.lax.fori_loop(0, s.config.num_steps, lambda k, c: step(k, c, get), init(get))
+  return jnp.stack(fused_step.outputs(carry, s.n, s.dtype))
+
+
+def _xla_forward_checkpointed(s: _Settings, columns):
+  get = columns.__getitem__
+  row_step = _masked_row_step(s, differentiable=False)
+  K = s.checkpoint_every
+
+  def segment(rows, c):
+    new = jax.lax.fori_loop(0, K, lambda j, r: row_step(c * K + j, r, get), rows)
+    return new, jnp.stack(rows)
+
+  final, checkpoints = jax.lax.scan(segment, _init_rows(s, get), jnp.arange(s.num_segments))
+  return jnp.stack(_output_rows(s, final)), jnp.stack(final), checkpoints
+
+
+def _xla_backward(s: _Settings, columns, checkpoints, ct_final, names):
+  get = columns.__getitem__
+  row_step = _masked_row_step(s, differentiable=False)
+  K = s.checkpoint_every
+
+  def segment(carry, c):
+    ct_rows, ct_values = carry
+
+    def replay(rows, j):
+      return row_step(c * K + j, rows, get), jnp.stack(rows)
+
+    _, states = jax.lax.scan(replay, tuple(checkpoints[c]), jnp.arange(K))
+
+    def reverse(carry, j):
+      ct_rows, ct_values = carry
+      d_rows, d_values = _step_vjp(s, c * K + j, tuple(states[j]), ct_rows, get, names)
+      return (d_rows, jax.tree.map(jnp.add, ct_values, d_values)), None
+
+    return jax.lax.scan(reverse, (ct_rows, ct_values), jnp.arange(K), reverse=True)[0], None
+
+  zeros = {name: jnp.zeros_like(columns[name]) for name in names}
+  (ct_rows, ct_values), _ = jax.lax.scan(segment, (tuple(ct_final), zeros),
+                                         jnp.arange(s.num_segments), reverse=True)
+  return ct_rows, ct_values
+
+
+# --- Pallas plumbing -------------------------------------------------------------
+
+
+def _table(columns, dtype, block: int):
+  """The columns as one (rows, padded B) table; padding columns repeat rollout 0."""
+  names = sorted(columns)
+  batch = columns[names[0]].shape[0]
+  padded = -(-batch // block) * block
+  table = jnp.stack([jnp.asarray(columns[name], dtype) for name in names])
+  table = jnp.pad(table, ((0, _next_pow2(len(names)) - len(names)), (0, 0)))
+  table = jnp.concatenate([table, jnp.repeat(table[:, :1], padded - batch, axis=1)], axis=1)
+  return table, {name: r for r, name in enumerate(names)}, batch, padded
+
+
+def _pad_rows(x, rows: int):
+  return jnp.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
+
+
+def _pallas_call(s: _Settings, kernel, inputs, outputs):
+  """``pallas_call`` over (rows..., padded) arrays, blocks of ``s.block`` rollouts.
+
+  ``inputs`` are arrays, ``outputs`` their (shape, dtype) pairs; every array's
+  last axis is the rollouts, its leading axes taken whole.
+  """
+  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
+
+  def spec(shape):
+    lead = tuple(shape[:-1])
+    return pl.BlockSpec(lead + (s.block,), lambda i: (0,) * len(lead) + (i,))
+
+  padded = inputs[0].shape[-1]
+  extra = {}
+  if s.backend == "triton":
+    from jax.experimental.pallas import triton as plgpu  # pylint: disable=import-outside-toplevel
+    extra["compiler_params"] = plgpu.CompilerParams(num_warps=s.num_warps, num_stages=1)
+  return pl.pallas_call(
+      kernel,
+      out_shape=tuple(jax.ShapeDtypeStruct(shape, s.dtype) for shape in outputs),
+      grid=(padded // s.block,),
+      in_specs=[spec(x.shape) for x in inputs],
+      out_specs=tuple(spec(shape) for shape in outputs),
+      interpret=s.backend == "interpret", **extra)(*inputs)
+
+
+def _num_outputs(s: _Settings) -> int:
+  return sum(s.n if joint_field else 1 for _, joint_field in fused_step.metric_fields(s.n, s.dtype))
+
+
+def _pallas_forward(s: _Settings, columns):
+  table, index, batch, padded = _table(columns, s.dtype, s.block)
+
+  def kernel(table_ref, out_ref):
+    get = lambda name: table_ref[index[name], :]
+    step, init = _step_and_init(s)  # inside the kernel: its constants are the kernel's
+    carry = jax.lax.fori_loop(0, s.config.num_steps, lambda k, c: step(k, c, get), init(get))
+    for r, value in enumerate(fused_step.outputs(carry, s.n, s.dtype)):
+      out_ref[r, :] = value
+
+  (out,) = _pallas_call(s, kernel, [table], [(_next_pow2(_num_outputs(s)), padded)])
+  return out[:_num_outputs(s), :batch]
+
+
+def _pallas_forward_checkpointed(s: _Settings, columns):
+  table, index, batch, padded = _table(columns, s.dtype, s.block)
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  K = s.checkpoint_every
+
+  def kernel(table_ref, out_ref, final_ref, checkpoint_ref):
+    get = lambda name: table_ref[index[name], :]
+    row_step = _masked_row_step(s, differentiable=False)
+
+    def segment(c, rows):
+      for r, value in enumerate(rows):
+        checkpoint_ref[c, r, :] = value
+      return jax.lax.fori_loop(0, K, lambda j, rows: row_step(c * K + j, rows, get), rows)
+
+    final = jax.lax.fori_loop(0, s.num_segments, segment, _init_rows(s, get))
+    for r, value in enumerate(_output_rows(s, final)):
+      out_ref[r, :] = value
+    for r, value in enumerate(final):
+      final_ref[r, :] = value
+
+  state_rows = _next_pow2(num_rows)
+  out, final, checkpoints = _pallas_call(
+      s, kernel, [table], [(_next_pow2(_num_outputs(s)), padded), (state_rows, padded),
+                           (_next_pow2(s.num_segments), state_rows, padded)])
+  return (out[:_num_outputs(s), :batch], final[:num_rows, :batch],
+          checkpoints[:s.num_segments, :num_rows, :batch])
+
+
+def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
+  table, index, batch, padded = _table(columns, s.dtype, s.block)
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  state_rows = _next_pow2(num_rows)
+  K = s.checkpoint_every
+  pad_batch = lambda x: jnp.concatenate(
+      [x, jnp.repeat(x[..., :1], padded - batch, axis=-1)], axis=-1)
+  checkpoints = pad_batch(_pad_rows(jnp.moveaxis(
+      _pad_rows(jnp.moveaxis(checkpoints, 1, 0), state_rows), 0, 1),
+      _next_pow2(s.num_segments)))
+  ct_final = pad_batch(_pad_rows(ct_final, state_rows))
+
+  def kernel(table_ref, checkpoint_ref, ct_final_ref, ct_rows_ref, ct_values_ref,
+             replay_ref):
+    get = lambda name: table_ref[index[name], :]
+    row_step = _masked_row_step(s, differentiable=False)
+
+    def segment(i, carry):
+      c = s.num_segments - 1 - i
+
+      def replay(j, rows):
+        for r, value in enumerate(rows):
+          replay_ref[j, r, :] = value
+        return row_step(c * K + j, rows, get)
+
+      jax.lax.fori_loop(0, K, replay, tuple(checkpoint_ref[c, r, :] for r in range(num_rows)))
+
+      def reverse(i, carry):
+        j = K - 1 - i
+        ct_rows, ct_values = carry
+        rows = tuple(replay_ref[j, r, :] for r in range(num_rows))
+        d_rows, d_values = _step_vjp(s, c * K + j, rows, ct_rows, get, names)
+        return d_rows, {name: ct_values[name] + d_values[name] for name in names}
+
+      return jax.lax.fori_loop(0, K, reverse, carry)
+
+    ct_rows = tuple(ct_final_ref[r, :] for r in range(num_rows))
+    zeros = {name: jnp.zeros_like(ct_rows[0]) for name in names}
+    ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, (ct_rows, zeros))
+    for r, value in enumerate(ct_rows):
+      ct_rows_ref[r, :] = value
+    for r, name in enumerate(names):
+      ct_values_ref[r, :] = ct_values[name]
+
+  ct_rows, ct_values, _ = _pallas_call(
+      s, kernel, [table, checkpoints, ct_final],
+      [(state_rows, padded), (_next_pow2(max(len(names), 1)), padded),
+       (_next_pow2(K), state_rows, padded)])
+  return (tuple(ct_rows[:num_rows, :batch]),
+          {name: ct_values[r, :batch] for r, name in enumerate(names)})
+
+
+# --- The custom VJP --------------------------------------------------------------
+
+
+def _forward(s: _Settings, columns):
+  """(num_outputs, B) metric rows of a batch of rollouts."""
+  if s.backend == "xla":
+    return _xla_forward(s, columns)
+  return _pallas_forward(s, columns)
+
+
+_run = jax.custom_vjp(_forward, nondiff_argnums=(0,))
+
+
+def _run_fwd(s: _Settings, columns):
+  values = {name: primal.value for name, primal in columns.items()}
+  names = tuple(sorted(name for name, primal in columns.items() if primal.perturbed))
+  checkpointed = (_xla_forward_checkpointed if s.backend == "xla"
+                  else _pallas_forward_checkpointed)
+  out, final, checkpoints = checkpointed(s, values)
+  # The differentiated columns' names ride in the residual's tree structure.
+  return out, (values, final, checkpoints, {name: None for name in names})
+
+
+def _run_bwd(s: _Settings, residuals, ct_out):
+  values, final, checkpoints, differentiated = residuals
+  names = tuple(differentiated)
+  zeros = {name: jnp.zeros_like(v) for name, v in values.items()}
+  if isinstance(ct_out, jax.custom_derivatives.SymbolicZero) or not names:
+    return (zeros,)
+  _, output_vjp = jax.vjp(lambda rows: jnp.stack(_output_rows(s, rows)), tuple(final))
+  (ct_final,) = output_vjp(ct_out)
+  backward = _xla_backward if s.backend == "xla" else _pallas_backward
+  ct_rows, ct_values = backward(s, values, checkpoints, jnp.stack(ct_final), names)
+  get = values.__getitem__
+
+  def init_rows(chosen):
+    return _init_rows(s, lambda name: chosen[name] if name in chosen else get(name))
+
+  _, init_vjp = jax.vjp(init_rows, {name: values[name] for name in names})
+  (ct_init,) = init_vjp(tuple(ct_rows))
+  for name in names:
+    zeros[name] = ct_values[name] + ct_init[name]
+  return (zeros,)
+
+
+_run.defvjp(_run_fwd, _run_bwd, symbolic_zeros=True)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
-                                             "backend"))
+                                             "backend", "checkpoint_every"))
 def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
-                 stage_form, backend):
+                 stage_form, backend, checkpoint_every=0):
   n = model.dh_d.shape[-1]
-  dtype = model.mass.dtype
-  columns = jax.vmap(_columns)(plant, model, gains, fault, reference, q0, qd0)
-
-  def body(get):
-    step, init = _step_fn(config, n, dtype, get, stage_form)
-    carry = jax.lax.fori_loop(0, config.num_steps, step, init(get("onset")))
-    return _outputs(carry, n, dtype)
-
-  if backend == "xla":  # every per-joint scalar a (B,) array: batch-wide vector code
-    out = jnp.stack(body(lambda name: jnp.asarray(columns[name], dtype)))
-    return _unpack_metrics(out, n, dtype)
-
-  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
-  names = sorted(columns)
-  index = {name: r for r, name in enumerate(names)}
-  batch = q0.shape[0]
-  padded = -(-batch // block) * block
-  table = jnp.stack([jnp.asarray(columns[name], dtype) for name in names])
-  rows = _next_pow2(len(names))
-  # Padding columns repeat rollout 0, so they stay finite.
-  table = jnp.pad(table, ((0, rows - len(names)), (0, 0)))
-  table = jnp.concatenate([table, jnp.repeat(table[:, :1], padded - batch, axis=1)], axis=1)
-  num_out = sum(n if joint_field else 1 for _, joint_field in _metric_fields(n, dtype))
-  out_rows = _next_pow2(num_out)
-
-  def kernel(table_ref, out_ref):
-    for r, value in enumerate(body(lambda name: table_ref[index[name], :])):
-      out_ref[r, :] = value
-
-  extra = {}
-  if backend == "triton":
-    from jax.experimental.pallas import triton as plgpu  # pylint: disable=import-outside-toplevel
-    extra["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-  out = pl.pallas_call(
-      kernel,
-      out_shape=jax.ShapeDtypeStruct((out_rows, padded), dtype),
-      grid=(padded // block,),
-      in_specs=[pl.BlockSpec((rows, block), lambda i: (0, i))],
-      out_specs=pl.BlockSpec((out_rows, block), lambda i: (0, i)),
-      interpret=backend == "interpret", **extra)(table)[:, :batch]
-  return _unpack_metrics(out, n, dtype)
+  dtype = np.dtype(model.mass.dtype)
+  columns = jax.vmap(fused_step.columns)(plant, model, gains, fault, reference, q0, qd0)
+  columns = {name: jnp.asarray(value, dtype) for name, value in columns.items()}
+  settings = _Settings(config, n, dtype, block, num_warps, stage_form, backend,
+                       checkpoint_every or default_checkpoint_every(config))
+  return _unpack_metrics(_run(settings, columns), n, dtype)
 
 
 def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
   fields, r = {}, 0
-  for name, joint_field in _metric_fields(n, dtype):
+  for name, joint_field in fused_step.metric_fields(n, dtype):
     fields[name] = out[r:r + n].T if joint_field else out[r]
     r += n if joint_field else 1
   fields["diverged"] = fields["diverged"] > 0.5
@@ -516,8 +394,12 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    config: RolloutConfig = RolloutConfig(record_every=0), q0=None, qd0=None,
                    block: int = 32, num_warps: int = 1,
                    stage_form: str = "loop",
-                   backend: Optional[str] = None, validate: bool = True) -> RolloutResult:
+                   backend: Optional[str] = None, validate: bool = True,
+                   checkpoint_every: int = 0) -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
+
+  Differentiable: ``jax.grad`` of any function of the metrics runs the
+  discrete adjoint of the module docstring (on the same backend).
 
   Args:
     plant, model, gains, fault, reference: as for ``simulate``, every leaf with a
@@ -538,6 +420,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     validate: check the inputs as ``simulate`` does (phi in [0, 1], positive
       alpha and a, finite parameters, shapes); False for traced inputs that
       were checked upstream (``asmc_jax.sweep_run``).
+    checkpoint_every: K, the samples between the adjoint's checkpoints
+      (reverse mode only); 0: ``config.checkpoint_every``, or ceil(sqrt(T))
+      if that is 0.
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -555,13 +440,14 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS)}")
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
+  validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
   batch = gains.alpha.shape[0]
   n = model.dh_d.shape[-1]
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
   if validate:
-    validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0)
+    validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
     inputs = dict(plant=plant, model=model, gains=gains, fault=fault, reference=reference,
                   q0=q0, qd0=qd0)
     unbatched = sorted({name for name, tree in inputs.items() for leaf in jax.tree.leaves(tree)
@@ -571,5 +457,5 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                        f"B={batch} (that of gains.alpha); {', '.join(unbatched)} are not")
   metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
                          block=block, num_warps=num_warps, stage_form=stage_form,
-                         backend=backend)
+                         backend=backend, checkpoint_every=checkpoint_every)
   return RolloutResult(metrics=metrics, series=None)

@@ -5,6 +5,7 @@ output). Each integrator has the signature
 ``(dynamics, params, q, qd, tau, dt) -> (q_next, qd_next)``.
 """
 
+import functools
 from typing import Callable
 
 import jax
@@ -60,6 +61,16 @@ def rk4(dynamics: Dynamics, params, q, qd, tau, dt):
     return q_next, qd_next
 
 
+def _stage_coefficients(s, half):
+  """Offset c_s = (0, h/2, h/2, h) and weight w_s = (1, 2, 2, 1) of RK4 stage ``s``.
+
+  Integer min/max rather than selects or a table: Pallas' Triton lowering
+  takes these on a loop index.
+  """
+  early, late = jnp.minimum(s, 1), jnp.maximum(s - 2, 0)  # (0, 1, 1, 1), (0, 0, 0, 1)
+  return half * (early + late), 1.0 + (early - late)
+
+
 def looped_rk4(dynamics: Dynamics, params, q, qd, tau, dt):
   """Classical fourth-order Runge-Kutta with the stages as a ``fori_loop``.
 
@@ -74,9 +85,7 @@ def looped_rk4(dynamics: Dynamics, params, q, qd, tau, dt):
 
     def stage(s, carry):
       v_prev, a_prev, v_sum, a_sum = carry
-      early, late = jnp.minimum(s, 1), jnp.maximum(s - 2, 0)  # (0, 1, 1, 1), (0, 0, 0, 1)
-      offset = half * (early + late)
-      weight = 1.0 + (early - late)
+      offset, weight = _stage_coefficients(s, half)
       v = qd + offset * a_prev
       a = dynamics(params, q + offset * v_prev, v, tau)
       return v, a, v_sum + weight * v, a_sum + weight * a
@@ -84,6 +93,84 @@ def looped_rk4(dynamics: Dynamics, params, q, qd, tau, dt):
     zero = 0.0 * qd
     _, _, v_sum, a_sum = jax.lax.fori_loop(0, 4, stage, (qd, zero, zero, zero))
     return q + dt / 6.0 * v_sum, qd + dt / 6.0 * a_sum
+
+
+def _select(pred, a, b):
+  return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def _pick(slots, s):
+  """slots[s] for a traced stage index, as a chain of selects."""
+  out = slots[0]
+  for j in range(1, len(slots)):
+    out = _select(s == j, slots[j], out)
+  return out
+
+
+def _tree_add(a, b):
+  return jax.tree.map(lambda x, y: x + y, a, b)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 5))
+def looped_rk4_adjoint(dynamics: Dynamics, params, q, qd, tau, dt):
+  """``looped_rk4`` whose reverse mode is a loop over the stages in reverse.
+
+  JAX's own transpose of the stage loop stacks each stage's residuals (a scan
+  with outputs), which Pallas' Triton lowering rejects. Here the forward pass
+  keeps the four stage inputs (x_s, v_s) in the loop carry, and the backward
+  pass runs the stages from 3 to 0, each one VJP of ``dynamics`` at
+  (x_s, v_s): the dynamics' VJP is traced once, as the forward is. The
+  primal is ``looped_rk4`` itself, so values are bitwise those of
+  ``looped_rk4``. ``dt`` must be a Python number.
+  """
+  return looped_rk4(dynamics, params, q, qd, tau, dt)
+
+
+def _looped_rk4_adjoint_fwd(dynamics, params, q, qd, tau, dt):
+  half = 0.5 * dt
+
+  def stage(s, carry):
+    v_prev, a_prev, v_sum, a_sum, xs, vs = carry
+    offset, weight = _stage_coefficients(s, half)
+    v = qd + offset * a_prev
+    x = q + offset * v_prev
+    a = dynamics(params, x, v, tau)
+    xs = tuple(_select(s == j, x, xs[j]) for j in range(4))
+    vs = tuple(_select(s == j, v, vs[j]) for j in range(4))
+    return v, a, v_sum + weight * v, a_sum + weight * a, xs, vs
+
+  zero = 0.0 * qd
+  _, _, v_sum, a_sum, xs, vs = jax.lax.fori_loop(
+      0, 4, stage, (qd, zero, zero, zero, (q,) * 4, (qd,) * 4))
+  out = (q + dt / 6.0 * v_sum, qd + dt / 6.0 * a_sum)
+  return out, (params, tau, xs, vs)
+
+
+def _looped_rk4_adjoint_bwd(dynamics, dt, residuals, cotangent):
+  params, tau, xs, vs = residuals
+  ct_q_next, ct_qd_next = cotangent
+  half, sixth = 0.5 * dt, dt / 6.0
+
+  def stage(r, carry):
+    # Stage s = 3 - r; carry_a, carry_v: cotangents of a_s and v_s from stage s + 1.
+    carry_a, carry_v, ct_q, ct_qd, ct_tau, ct_params = carry
+    s = 3 - r
+    offset, weight = _stage_coefficients(s, half)
+    _, dynamics_vjp = jax.vjp(dynamics, params, _pick(xs, s), _pick(vs, s), tau)
+    d_params, d_x, d_v, d_tau = dynamics_vjp(weight * sixth * ct_qd_next + carry_a)
+    ct_v = weight * sixth * ct_q_next + carry_v + d_v
+    # x_s = q + c_s v_{s-1} and v_s = qd + c_s a_{s-1}.
+    return (offset * ct_v, offset * d_x, ct_q + d_x, ct_qd + ct_v, ct_tau + d_tau,
+            _tree_add(ct_params, d_params))
+
+  zero = 0.0 * ct_q_next
+  zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
+  _, _, ct_q, ct_qd, ct_tau, ct_params = jax.lax.fori_loop(
+      0, 4, stage, (zero, zero, ct_q_next, ct_qd_next, zeros(tau), zeros(params)))
+  return ct_params, ct_q, ct_qd, ct_tau
+
+
+looped_rk4_adjoint.defvjp(_looped_rk4_adjoint_fwd, _looped_rk4_adjoint_bwd)
 
 
 def semi_implicit_euler(dynamics: Dynamics, params, q, qd, tau, dt):

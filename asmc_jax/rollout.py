@@ -76,6 +76,7 @@ class RolloutConfig:
     validation.check_positive_scalar("position_limit", self.position_limit)
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
     validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)
+    validation.check_rollout_config(self)
 
   @property
   def num_steps(self) -> int:
@@ -267,16 +268,46 @@ def _simulate_batch(plant, model, gains, fault, reference, config, q0, qd0):
       plant, model, gains, fault, reference, config, q0, qd0)
 
 
+ENGINES = ("xla", "fused", "auto")
+AUTO_FUSED_MIN_BATCH = 1024
+
+
+def choose_engine(engine: str, config: RolloutConfig, reference, batch: int) -> str:
+  """``"xla"`` or ``"fused"`` for ``simulate(engine=...)``.
+
+  ``"auto"`` takes the fused engine where it applies (pure-JAX plant, metrics
+  only, a ``Sinusoid`` reference) and pays for its compile: on a GPU, for
+  batches of at least ``AUTO_FUSED_MIN_BATCH`` (there it is 30x the XLA
+  engine, after a compile of 100-175 s). On a CPU the XLA engine compiles in
+  a third of the time and is as fast in float64, so ``"auto"`` keeps it.
+  """
+  validation.check_choice("engine", engine, ENGINES)
+  from asmc_jax.trajectory import Sinusoid  # pylint: disable=import-outside-toplevel
+  applies = (config.plant == "jax" and config.record_every == 0
+             and isinstance(reference, Sinusoid))
+  if engine == "fused" and not applies:
+    raise ValueError(
+        f"engine='fused' needs plant='jax', record_every=0 and a Sinusoid reference; got "
+        f"plant={config.plant!r}, record_every={config.record_every}, reference of type "
+        f"{type(reference).__name__}")
+  if engine == "auto":
+    worth_it = jax.default_backend() == "gpu" and batch >= AUTO_FUSED_MIN_BATCH
+    return "fused" if applies and worth_it else "xla"
+  return engine
+
+
 def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
              fault: faults_lib.Fault, reference, config: RolloutConfig = RolloutConfig(),
-             q0=None, qd0=None) -> RolloutResult:
-  """Validated, batched, jit-compiled rollouts.
+             q0=None, qd0=None, engine: str = "xla") -> RolloutResult:
+  """Validated, batched, jit-compiled rollouts on either engine; differentiable.
 
   Every argument may carry one leading batch axis on any of its leaves (e.g.
   a (B, 6) ``fault.phi`` and a (B,) ``plant.mass`` scaled per sample); the
   others are broadcast. Inputs are checked at this boundary (phi in [0, 1],
   positive gains, finite parameters, shapes) and a ``ValueError`` names the
-  bad value.
+  bad value. ``jax.grad`` of a function of the result works on both engines
+  (the XLA engine by JAX's reverse mode through the scan, the fused engine by
+  its discrete adjoint).
 
   Args:
     plant: plant parameters, a ``Robot`` (converted for ``config.plant``;
@@ -286,16 +317,20 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
     gains, fault, reference: as in ``rollout``.
     config: static options.
     q0, qd0: (n,) or (B, n) initial state; zero by default.
+    engine: ``"xla"``: ``jit(vmap(rollout))``; ``"fused"``: ``asmc_jax.fused``
+      (one GPU thread per rollout; metrics only, pure-JAX plant, ``Sinusoid``
+      reference); ``"auto"``: see ``choose_engine``.
 
   Returns:
     ``RolloutResult`` with a leading batch axis of size B (1 if nothing was
     batched).
   """
+  validation.check_choice("engine", engine, ENGINES)
   n = model.num_joints
   dtype = model.mass.dtype
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)
   qd0 = jnp.zeros(n, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
-  validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0)
+  validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
   robot_ndim = [1, 1, 1, 1, 1, 2, 3, 0]
   args = [("plant", plant, robot_ndim), ("model", model, robot_ndim),
           ("gains", gains, [1] * 4), ("fault", fault, [1, 0]),
@@ -304,6 +339,10 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
   batch = max(_batch_size(args), 1)
   plant, model, gains, fault, reference, q0, qd0 = (
       _broadcast(tree, ndims, batch, dtype) for _, tree, ndims in args)
+  if choose_engine(engine, config, reference, batch) == "fused":
+    from asmc_jax import fused  # pylint: disable=import-outside-toplevel (fused imports this module)
+    return fused.simulate_fused(plant, model, gains, fault, reference, config, q0, qd0,
+                                validate=False)
   if config.plant != "jax":
     from asmc_jax.plants import plant_params  # pylint: disable=import-outside-toplevel
     plant = jax.vmap(lambda r: plant_params(config.plant, r))(plant)

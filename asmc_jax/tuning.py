@@ -60,9 +60,11 @@ from asmc_jax.faults import PAPER_CASES, Fault
 from asmc_jax.metrics import Metrics
 from asmc_jax.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS, Robot
 from asmc_jax.robot import irb120, random_parameter_errors, scale_parameters
-from asmc_jax.rollout import RolloutConfig, rollout
+from asmc_jax.plants import plant_params
+from asmc_jax.rollout import RolloutConfig, rollout, simulate
 from asmc_jax.trajectory import paper_reference
 
+ENGINES = ("xla", "fused")
 CONTROLLERS = ("asmc", "smc")
 TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0"),
            "smc": ("alpha", "boundary", "psi0")}
@@ -71,6 +73,9 @@ RISKS = ("mean", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd")
 PHI_DISTRIBUTIONS = ("uniform", "list")
 PAPER_PLANT_SCALE = 1.1
+# Scenarios per batch above which a spec is refused unless ``allow_large``
+# (``batch.allow_large = true``): each is a rollout per step, its reverse pass kept.
+MAX_SCENARIOS = 10**6
 
 
 # --- Specification -------------------------------------------------------------
@@ -196,6 +201,10 @@ class TuneSpec:
     dtype: ``"float32"`` or ``"float64"``.
     paper_horizon: horizon of the paper-case evaluation [s].
     half_dt_tolerance: allowed relative change of the validation loss with dt halved.
+    allow_large: allow batches above ``MAX_SCENARIOS``.
+    engine: ``"xla"`` (reverse mode through ``rollout``; any plant) or
+      ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
+      pure-JAX plant).
   """
 
   controller: str = "asmc"
@@ -211,6 +220,8 @@ class TuneSpec:
   dtype: str = "float32"
   paper_horizon: float = 4.0
   half_dt_tolerance: float = 0.05
+  allow_large: bool = False
+  engine: str = "xla"
 
 
 def paper_gains(controller: str, dtype=None) -> controllers.Gains:
@@ -226,8 +237,75 @@ def paper_gains(controller: str, dtype=None) -> controllers.Gains:
   return jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
 
 
+def _type_name(default) -> str:
+  if isinstance(default, bool):
+    return "true or false"
+  if isinstance(default, int):
+    return "an integer"
+  if isinstance(default, float):
+    return "a number"
+  if isinstance(default, str):
+    return "a string"
+  return "a list"
+
+
+def _has_type(value, default) -> bool:
+  """``value`` has the type of the dataclass default ``default`` (ints count as numbers)."""
+  if isinstance(default, bool):
+    return isinstance(value, bool)
+  if isinstance(value, bool):
+    return False
+  if isinstance(default, int):
+    return isinstance(value, (int, np.integer))
+  if isinstance(default, float):
+    return isinstance(value, (int, float, np.integer, np.floating))
+  if isinstance(default, str):
+    return isinstance(value, str)
+  if isinstance(default, tuple):
+    return isinstance(value, (tuple, list))
+  return True
+
+
+def _check_types(section: str, obj) -> None:
+  """Each field of the dataclass ``obj`` has the type of its default."""
+  for field in dataclasses.fields(obj):
+    default = field.default
+    if default is dataclasses.MISSING or default is None or dataclasses.is_dataclass(default):
+      continue
+    value = getattr(obj, field.name)
+    if not _has_type(value, default):
+      label = f"{section}.{field.name}" if section else field.name
+      raise ValueError(f"{label}={value!r} is not allowed; it must be {_type_name(default)}")
+
+
+def _check_strings(label: str, values) -> None:
+  if not all(isinstance(v, str) for v in values):
+    raise ValueError(f"{label}={list(values)!r} is not allowed; it must be a list of names")
+
+
 def check_spec(spec: TuneSpec) -> None:
   """Raises ``ValueError`` naming the first inconsistent option of ``spec``."""
+  _check_types("", spec)
+  for section in ("params", "scenarios", "loss", "optimizer"):
+    _check_types(section, getattr(spec, section))
+  _check_strings("params.tune", spec.params.tune)
+  _check_strings("params.shared", spec.params.shared)
+  _check_strings("scenarios.fields", spec.scenarios.fields)
+  for i, phi in enumerate(spec.scenarios.phi_list):
+    if (not isinstance(phi, (tuple, list))
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in phi)):
+      raise ValueError(f"scenarios.phi_list[{i}]={phi!r} is not allowed; it must be a list "
+                       "of 6 numbers")
+  if not isinstance(spec.rollout, RolloutConfig):
+    raise ValueError(f"rollout={spec.rollout!r} is not allowed; give a RolloutConfig")
+  validation.check_window(spec.rollout, "rollout.")
+  for name in ("train_size", "validation_size"):
+    size = getattr(spec, name)
+    if isinstance(size, int) and size > MAX_SCENARIOS and not spec.allow_large:
+      raise ValueError(f"{name} (batch.{name.split('_')[0]})={size} is not allowed; at most "
+                       f"{MAX_SCENARIOS} scenarios per "
+                       "batch (each is a rollout per step); set batch.allow_large = true "
+                       "to run it anyway")
   validation.check_choice("controller", spec.controller, CONTROLLERS)
   p = spec.params
   for name in p.tune:
@@ -293,6 +371,9 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_int("train_size", spec.train_size, minimum=1)
   validation.check_int("validation_size", spec.validation_size, minimum=1)
   validation.check_int("seed", spec.seed, minimum=0)
+  validation.check_choice("engine", spec.engine, ENGINES)
+  if spec.engine == "fused" and spec.rollout.plant != "jax":
+    raise ValueError(f"engine='fused' needs rollout.plant='jax', got {spec.rollout.plant!r}")
   validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
   validation.check_positive_scalar("paper_horizon", spec.paper_horizon)
   if spec.paper_horizon <= 1.0:
@@ -312,7 +393,7 @@ def check_spec(spec: TuneSpec) -> None:
 
 _SECTIONS = ("rollout", "init", "params", "scenarios", "loss", "optimizer",
              "batch", "evaluation", "quick")
-_TOP = ("controller", "dtype", "seed")
+_TOP = ("controller", "dtype", "seed", "engine")
 _ROLLOUT_KEYS = ("dt", "horizon", "integrator", "plant_substeps", "switching",
                  "plant", "transient", "position_limit", "velocity_limit",
                  "checkpoint_every")
@@ -342,6 +423,10 @@ def _fields_of(cls) -> tuple[str, ...]:
 
 
 def _gain_values(name: str, value, dtype) -> jax.Array:
+  is_number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)
+  if not (is_number(value) or (isinstance(value, list) and all(map(is_number, value)))):
+    raise ValueError(f"init.{name}={value!r} is not allowed; it must be a number or a list "
+                     "of 6 numbers")
   values = np.asarray(value, dtype=float)
   if values.ndim == 0:
     values = np.full(6, float(values))
@@ -384,19 +469,30 @@ def spec_from_dict(config: Mapping, quick: bool = False,
       f: _gain_values(f, init_kw[f], None) if f in init_kw else getattr(base, f)
       for f in controllers.Gains._fields})
   params_kw = _take(config.get("params", {}), "params", _fields_of(ParamSpec))
+  for key in ("tune", "shared"):
+    if key in params_kw and not isinstance(params_kw[key], list):
+      raise ValueError(f"params.{key}={params_kw[key]!r} is not allowed; it must be a list of "
+                       "gain names")
   params_kw = {k: tuple(v) if k != "transform" else v for k, v in params_kw.items()}
   if "tune" not in params_kw and controller == "smc":
     params_kw["tune"] = ("alpha", "boundary", "psi0")
   scen_kw = _take(config.get("scenarios", {}), "scenarios", _fields_of(ScenarioSpec))
   if "phi_list" in scen_kw:
-    scen_kw["phi_list"] = tuple(tuple(float(x) for x in phi) for phi in scen_kw["phi_list"])
+    phi_list = scen_kw["phi_list"]
+    if not isinstance(phi_list, list) or not all(isinstance(p, list) for p in phi_list):
+      raise ValueError(f"scenarios.phi_list={phi_list!r} is not allowed; it must be a list of "
+                       "lists of 6 numbers")
+    scen_kw["phi_list"] = tuple(tuple(phi) for phi in phi_list)
   if "fields" in scen_kw:
+    if not isinstance(scen_kw["fields"], list):
+      raise ValueError(f"scenarios.fields={scen_kw['fields']!r} is not allowed; it must be a "
+                       "list of field names")
     scen_kw["fields"] = tuple(scen_kw["fields"])
   loss_kw = _take(config.get("loss", {}), "loss", _fields_of(LossSpec))
   opt_kw = _take(config.get("optimizer", {}), "optimizer", _fields_of(OptimizerSpec))
   if steps is not None:
     opt_kw["steps"] = steps
-  batch_kw = _take(config.get("batch", {}), "batch", ("train", "validation"))
+  batch_kw = _take(config.get("batch", {}), "batch", ("train", "validation", "allow_large"))
   eval_kw = _take(config.get("evaluation", {}), "evaluation",
                   ("paper_horizon", "half_dt_tolerance"))
   try:
@@ -406,7 +502,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
         loss=LossSpec(**loss_kw), optimizer=OptimizerSpec(**opt_kw),
         train_size=batch_kw.get("train", 16),
         validation_size=batch_kw.get("validation", 16),
-        seed=config.get("seed", 0), dtype=dtype, **eval_kw)
+        seed=config.get("seed", 0), dtype=dtype, engine=config.get("engine", "xla"),
+        allow_large=batch_kw.get("allow_large", False), **eval_kw)
   except TypeError as err:
     raise ValueError(str(err)) from None
   check_spec(spec)
@@ -582,7 +679,14 @@ def rollout_cost(gains: controllers.Gains, plant, fault: Fault, model: Robot, re
   A diverged rollout adds ``divergence_penalty`` x (1 + the share of the
   horizon lost), with no gradient. Returns (cost, its parts).
   """
-  metrics = rollout(plant, model, gains, fault, reference, config).metrics
+  metrics = rollout(plant_params(config.plant, plant), model, gains, fault, reference,
+                    config).metrics
+  return metrics_cost(gains, metrics, normalizers, config, loss)
+
+
+def metrics_cost(gains: controllers.Gains, metrics: Metrics, normalizers: jax.Array,
+                 config: RolloutConfig, loss: LossSpec) -> tuple[jax.Array, RolloutCost]:
+  """``rollout_cost`` from one rollout's metrics (whichever engine ran it)."""
   terms = cost_terms(metrics)
   weights = (loss.ise_weight, loss.soft_max_weight, loss.effort_weight,
              loss.chattering_weight)
@@ -607,7 +711,7 @@ def _loss_from_parts(parts: RolloutCost, loss: LossSpec, dropped=None) -> tuple[
 
 def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
                reference, normalizers: jax.Array, config: RolloutConfig,
-               loss: LossSpec) -> tuple[jax.Array, LossAux]:
+               loss: LossSpec, engine: str = "xla") -> tuple[jax.Array, LossAux]:
   """The risk of the per-rollout costs for ``gains`` (see the module docstring).
 
   Args:
@@ -618,13 +722,52 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
     normalizers: (4,) I_0, S_0, E_0, V_0 (ones for raw terms).
     config: static rollout options.
     loss: static loss options.
+    engine: ``"xla"`` or ``"fused"`` (static; see ``rollout.simulate``).
 
   Returns:
     () loss and diagnostics.
   """
+  if engine == "fused":
+    tiled = _tile(gains, scenarios.fault.onset.shape[0])
+    metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
+                       engine="fused").metrics
+    parts = jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss)[1])(
+        tiled, metrics)
+    return _loss_from_parts(parts, loss)
   one = lambda plant, fault: rollout_cost(gains, plant, fault, model, reference, normalizers,
                                           config, loss)[1]
   return _loss_from_parts(jax.vmap(one)(scenarios.plant, scenarios.fault), loss)
+
+
+def _tile(gains: controllers.Gains, batch: int) -> controllers.Gains:
+  return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), gains)
+
+
+def _per_rollout_value_and_grad(gains, scenarios, model, reference, normalizers, config,
+                                loss, engine):
+  """((costs, parts), d cost_b / d gains per rollout b): (B,) and (B, n) leaves.
+
+  ``"xla"``: ``vmap`` of ``value_and_grad`` through ``rollout``. ``"fused"``:
+  one reverse pass of the fused engine's adjoint, with every rollout given its
+  own copy of the gains, so d (sum_b cost_b) / d gains_b is rollout b's
+  gradient.
+  """
+  if engine == "xla":
+    def one(g, plant, fault):
+      return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss)
+    return jax.vmap(jax.value_and_grad(one, has_aux=True), in_axes=(None, 0, 0))(
+        gains, scenarios.plant, scenarios.fault)
+
+  def total(tiled):
+    metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
+                       engine="fused").metrics
+    costs, parts = jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(
+        tiled, metrics)
+    return jnp.sum(costs), (costs, parts)
+
+  (_, (costs, parts)), per_rollout = jax.value_and_grad(total, has_aux=True)(
+      _tile(gains, scenarios.fault.onset.shape[0]))
+  return (costs, parts), per_rollout
 
 
 def _all_finite_per_row(tree) -> jax.Array:
@@ -634,7 +777,7 @@ def _all_finite_per_row(tree) -> jax.Array:
 
 def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
                          reference, normalizers: jax.Array, config: RolloutConfig,
-                         loss: LossSpec):
+                         loss: LossSpec, engine: str = "xla"):
   """``batch_loss`` and its gradient, assembled from per-rollout gradients.
 
   d loss / d gains = sum_b (d risk / d c_b) (d c_b / d gains). A rollout past
@@ -644,12 +787,8 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model: 
   still pushes its gains back from the limit. With nothing dropped this is
   ``grad(batch_loss)``.
   """
-  def one(g, plant, fault):
-    return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss)
-
-  (costs, parts), per_rollout = jax.vmap(jax.value_and_grad(one, has_aux=True),
-                                         in_axes=(None, 0, 0))(
-      gains, scenarios.plant, scenarios.fault)
+  (costs, parts), per_rollout = _per_rollout_value_and_grad(
+      gains, scenarios, model, reference, normalizers, config, loss, engine)
   weights = jax.grad(lambda c: risk_measure(c, loss.risk, loss.cvar_fraction))(costs)
   untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
   dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(per_rollout))
@@ -663,13 +802,13 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model: 
   return _loss_from_parts(parts, loss, dropped), grad
 
 
-evaluate = jax.jit(batch_loss, static_argnames=("config", "loss"))
+evaluate = jax.jit(batch_loss, static_argnames=("config", "loss", "engine"))
 evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only).
 
 Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 ``jnp.asarray(x, dtype)``): weakly typed leaves compile a second program."""
 
-loss_and_grad = jax.jit(_batch_loss_and_grad, static_argnames=("config", "loss"))
+loss_and_grad = jax.jit(_batch_loss_and_grad, static_argnames=("config", "loss", "engine"))
 loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
                          "jit-compiled; gradients for every ``Gains`` field. Rollouts "
                          "past ``loss.trust_ratio`` or with a non-finite gradient count "
@@ -889,7 +1028,7 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
     place_shared = lambda tree: jax.device_put(tree, shardings[1])
   train, val = place_rows(train), place_rows(val)
   model, reference, init = place_shared((model, reference, init))
-  config, loss_spec, opt_spec = spec.rollout, spec.loss, spec.optimizer
+  config, loss_spec, opt_spec, engine = spec.rollout, spec.loss, spec.optimizer, spec.engine
   dtype = model.mass.dtype
 
   params = init_params(init, spec.params)
@@ -898,11 +1037,13 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
   update = make_step(optimizer, init, spec.params)
 
   ones = place_shared(jnp.ones(len(Terms._fields), dtype))
-  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec)
+  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
+                                engine)
   normalizers = place_shared(normalizers_for(aux0))
 
   def validate(gains):
-    return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec)[0])
+    return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec,
+                          engine)[0])
 
   initial_val = validate(init)
   best = dict(val=initial_val, params=params, step=0)
@@ -914,7 +1055,7 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
       train = place_rows(sample_scenarios(sub, model, spec.scenarios, spec.train_size))
     gains = gains_from_params(params, init, spec.params)
     (loss, aux), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
-                                      loss_spec)
+                                      loss_spec, engine)
     params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
     ok = bool(ok)
     step_time = time.perf_counter() - start
@@ -973,9 +1114,9 @@ def half_dt_check(gains: controllers.Gains, scenarios: Scenarios, model: Robot, 
     "loss", "loss_half_dt"}``.
   """
   loss, aux = evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
-                       spec.loss)
+                       spec.loss, spec.engine)
   loss_half, aux_half = evaluate(gains, scenarios, model, reference, normalizers,
-                                 half_dt_config(spec.rollout), spec.loss)
+                                 half_dt_config(spec.rollout), spec.loss, spec.engine)
   base, half = float(aux.performance), float(aux_half.performance)
   change = abs(half - base) / max(abs(base), 1e-30)
   return dict(performance=base, performance_half_dt=half, relative_change=change,
@@ -1033,7 +1174,7 @@ def evaluate_paper_cases(gains: controllers.Gains, model: Robot, reference,
                                checkpoint_every=0)
   scenarios = paper_scenarios(model)
   ones = jnp.ones(len(Terms._fields), model.mass.dtype)
-  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss)
+  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss, spec.engine)
   out = {}
   for i, case in enumerate(("normal", "case1", "case2")):
     out[case] = np.asarray(aux.metrics.max_abs_error[i]).tolist()

@@ -5,7 +5,10 @@
 #     in one process (float32, the paper's 4 s scenario; MJX over 50 steps), then the
 #     full-size Monte-Carlo sweep with --engine fused (float64);
 #   PART=side: only the first step of PART=fused, MJX first;
-#   PART=tuning: value-and-grad vs forward cost and memory (tuning_step.py).
+#   PART=tuning: value-and-grad vs forward cost and memory (tuning_step.py);
+#   PART=gradient: the fused engine's value-and-grad, its agreement with the XLA path and
+#     its forward (fused_gradient.py), then the same value-and-grad in a second process
+#     with the same compilation cache (warm start).
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
 # few files). Wheels for packages the GPU image lacks are expected in .whl/.
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
@@ -53,5 +56,13 @@ case "${PART:-fused}" in
   tuning)
     step 200 tuning_step python3 benchmarks/tuning_step.py --batch 1024 --horizon 1.0 \
       --checkpoint-every 0 64 --repeats 1 --out-dir "$RES"
+    ;;
+  gradient)
+    cd benchmarks
+    step 470 fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
+      --steps grad check forward --out-dir "$RES" --cache-dir /tmp/asmc_cache
+    step 120 fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
+      --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir /tmp/asmc_cache
+    cd ..
     ;;
 esac

@@ -14,6 +14,7 @@ import pytest
 
 import asmc_jax as aj
 from asmc_jax import fused
+from asmc_jax.rollout import choose_engine
 
 TOLERANCE = 1e-10  # float64, relative
 
@@ -100,3 +101,23 @@ def test_fused_rejects_bad_inputs_naming_them():
   unbatched = jax.tree.map(lambda x: x[0], model)
   with pytest.raises(ValueError, match="B=2 .*; model are not"):
     fused.simulate_fused(plant, unbatched, gains, fault, reference, config)
+
+
+def test_simulate_engine_switch_broadcasts_like_the_xla_engine():
+  """``simulate(engine="fused")`` takes ``simulate``'s contract: unbatched leaves broadcast."""
+  plant, model, gains, fault, reference = _inputs(3)
+  model, reference, gains = (jax.tree.map(lambda x: x[0], t) for t in (model, reference, gains))
+  config = aj.RolloutConfig(horizon=0.03, transient=0.01, record_every=0)
+  expected = aj.simulate(plant, model, gains, fault, reference, config, engine="xla").metrics
+  got = aj.simulate(plant, model, gains, fault, reference, config, engine="fused").metrics
+  for name in aj.Metrics._fields:
+    np.testing.assert_allclose(np.asarray(getattr(got, name), float),
+                               np.asarray(getattr(expected, name), float),
+                               rtol=TOLERANCE, atol=1e-14, err_msg=name)
+  assert choose_engine("auto", config, reference, 4096) == (
+      "fused" if jax.default_backend() == "gpu" else "xla")
+  with pytest.raises(ValueError, match="engine='fused' needs .*record_every=1"):
+    aj.simulate(plant, model, gains, fault, reference, aj.RolloutConfig(horizon=0.01),
+                engine="fused")
+  with pytest.raises(ValueError, match="engine='gpu'"):
+    aj.simulate(plant, model, gains, fault, reference, config, engine="gpu")

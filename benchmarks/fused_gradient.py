@@ -1,0 +1,162 @@
+"""Reverse mode through the fused engine: cost, memory, compile and agreement.
+
+The paper's closed loop (ASMC, RK4, 1 ms, 4 s, sat, case-2 fault, one +-10 %
+plant per rollout), float32. The loss is a tuning loss summed over the
+batch (ISE + soft max |e| + 1e-6 int tau^2 + 1e-5 TV(tau), every joint);
+its gradient is taken with respect to every rollout's own gains ((B, 6) for
+each of alpha, a, psi0, delta: the per-rollout gradients that
+``asmc_jax.tuning`` assembles). Steps, each written to ``<name>.jsonl`` as
+soon as it finishes (so a run cut short keeps what it measured):
+
+* ``grad``: fused value-and-grad (``jax.value_and_grad`` through
+  ``simulate_fused``): compile (lower + compile) and run time, peak memory;
+* ``check``: the fused gradient of the first ``--check-batch`` rollouts
+  against the XLA path's (``vmap`` of ``value_and_grad`` through
+  ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
+* ``forward``: the fused forward alone, for the ratio;
+* ``xla_grad``: the XLA path's value-and-grad at ``--xla-batch``.
+
+Robot-steps/s = batch x steps / run time. Run twice with the same
+``--cache-dir`` to see what a warm persistent compilation cache saves.
+
+  python benchmarks/fused_gradient.py --batches 16384 --steps grad check forward
+"""
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import common  # pylint: disable=import-error
+from common import aj  # pylint: disable=import-error
+
+from asmc_jax import fused  # pylint: disable=wrong-import-order
+
+
+def tuning_loss(metrics) -> jax.Array:
+  """(B,) per-rollout loss: a weighted sum of the differentiable metrics."""
+  per_joint = (metrics.ise + metrics.soft_max_error + 1e-6 * metrics.tau_sq_integral
+               + 1e-5 * metrics.tau_variation)
+  return jnp.sum(per_joint, axis=-1)
+
+
+def fused_value_and_grad(config, checkpoint_every: int):
+  def loss(gains, plant, model, fault, reference):
+    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
+                                  validate=False, checkpoint_every=checkpoint_every)
+    return jnp.sum(tuning_loss(result.metrics))
+  return jax.jit(jax.value_and_grad(loss))
+
+
+def fused_forward(config):
+  def run(gains, plant, model, fault, reference):
+    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
+                                  validate=False)
+    return tuning_loss(result.metrics)
+  return jax.jit(run)
+
+
+def xla_value_and_grad(config):
+  def one(gains, plant, model, fault, reference):
+    return tuning_loss(jax.tree.map(
+        lambda x: x[None], aj.rollout(plant, model, gains, fault, reference, config).metrics))[0]
+  return jax.jit(jax.vmap(jax.value_and_grad(one)))
+
+
+def _timed(fn, args, repeats: int) -> dict:
+  compiled, lower_s, compile_s = common.compile_timed(fn, *args)
+  start = time.perf_counter()
+  jax.block_until_ready(compiled(*args))
+  first_s = time.perf_counter() - start
+  timing = common.time_median(compiled, *args, repeats=repeats, warmup=0)
+  return compiled, dict(lower_s=lower_s, compile_s=compile_s, first_run_s=first_s, **timing)
+
+
+def _relative(a, b) -> dict:
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-12 * np.max(np.abs(b)) + 1e-30)
+  return dict(median=float(np.median(rel)), p95=float(np.quantile(rel, 0.95)),
+              max=float(np.max(rel)), finite=bool(np.all(np.isfinite(a))))
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--batches", type=int, nargs="+", default=[16384])
+  parser.add_argument("--horizon", type=float, default=4.0)
+  parser.add_argument("--checkpoint-every", type=int, default=0,
+                      help="K of the adjoint; 0: ceil(sqrt(steps))")
+  parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
+                      choices=["grad", "check", "forward", "xla_grad"])
+  parser.add_argument("--check-batch", type=int, default=256)
+  parser.add_argument("--xla-batch", type=int, default=1024)
+  parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--cache-dir", default=None)
+  parser.add_argument("--name", default="fused_gradient")
+  parser.add_argument("--out-dir", default=str(common.RESULTS))
+  args = parser.parse_args()
+  if args.cache_dir:
+    jax.config.update("jax_compilation_cache_dir", args.cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+  info = common.device_info()
+  out = Path(args.out_dir) / f"{args.name}_{common.device_tag(info)}.jsonl"
+  out.parent.mkdir(parents=True, exist_ok=True)
+
+  def record(row: dict) -> None:
+    row = dict(row, device=info.get("device"), jax=info.get("jax"))
+    print(json.dumps(row), flush=True)
+    with out.open("a") as f:
+      f.write(json.dumps(row) + "\n")
+
+  record(dict(step="info", **info))
+  config = common.paper_config(horizon=args.horizon)
+  steps = config.num_steps
+  k = args.checkpoint_every or fused.default_checkpoint_every(config)
+  for batch in args.batches:
+    plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32)
+    inputs = (gains, plant, model, fault, reference)
+    grads = None
+    if "grad" in args.steps:
+      peak_before = common.device_peak_bytes()
+      compiled, timing = _timed(fused_value_and_grad(config, k), inputs, args.repeats)
+      loss, grads = compiled(*inputs)
+      record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
+                  robot_steps_per_s=batch * steps / timing["median_s"],
+                  loss=float(loss), grad_finite=bool(all(
+                      np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))),
+                  peak_bytes_before=peak_before, peak_bytes=common.device_peak_bytes(),
+                  memory=common.compiled_memory(compiled), **timing))
+    if "check" in args.steps and grads is not None:
+      m = min(args.check_batch, batch)
+      head = jax.tree.map(lambda x: x[:m], inputs)
+      reference_fn = xla_value_and_grad(common.paper_config(horizon=args.horizon,
+                                                            checkpoint_every=64))
+      start = time.perf_counter()
+      _, xla_grads = jax.block_until_ready(reference_fn(*head))
+      record(dict(step="check", batch=m, wall_s=time.perf_counter() - start,
+                  **{f"rel_{name}": _relative(getattr(grads, name)[:m], getattr(xla_grads, name))
+                     for name in aj.Gains._fields}))
+    if "forward" in args.steps:
+      compiled, timing = _timed(fused_forward(config), inputs, args.repeats)
+      record(dict(step="forward", batch=batch, num_steps=steps,
+                  robot_steps_per_s=batch * steps / timing["median_s"], **timing))
+    if "xla_grad" in args.steps:
+      m = min(args.xla_batch, batch)
+      head = jax.tree.map(lambda x: x[:m], inputs)
+      for every in (0, 64):
+        fn = xla_value_and_grad(common.paper_config(horizon=args.horizon,
+                                                    checkpoint_every=every))
+        compiled, timing = _timed(fn, head, 1)
+        record(dict(step="xla_grad", batch=m, num_steps=steps, checkpoint_every=every,
+                    robot_steps_per_s=m * steps / timing["median_s"],
+                    peak_bytes=common.device_peak_bytes(), **timing))
+
+
+if __name__ == "__main__":
+  main()

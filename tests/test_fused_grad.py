@@ -1,0 +1,168 @@
+"""Reverse mode through the fused engine against the XLA rollout and finite differences.
+
+The adjoint (``asmc_jax.fused``'s ``custom_vjp``) runs here as XLA vector code
+and in Pallas' interpreter (the GPU kernel's plumbing); the Triton form is
+only lowered. Two links of the IRB 120, float64, 30 samples, K = 7 (so the
+last segment has identity steps), gains inside the boundary layer (so
+d/da is not zero) and one rollout that diverges.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asmc_jax as aj
+from asmc_jax import fused
+
+RTOL = 1e-8  # float64, fused adjoint vs XLA reverse mode
+FD_RTOL = 1e-5  # central differences, step 1e-6 relative
+
+CONFIG = aj.RolloutConfig(horizon=0.03, transient=0.01, record_every=0, checkpoint_every=7)
+DIVERGING = aj.RolloutConfig(horizon=0.03, transient=0.01, record_every=0,
+                             checkpoint_every=7, position_limit=2e-3)
+
+
+def _two_link(robot):
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], robot)
+
+
+def _inputs(batch=2):
+  nominal = _two_link(aj.irb120(jnp.float64))
+  plant = aj.random_parameter_errors(jax.random.key(5), nominal, 0.1, batch)
+  tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tree)
+  gains = aj.Gains(alpha=jnp.array([[15.0, 12.0], [9.0, 15.0]]),
+                   boundary=jnp.array([[8.0, 10.0], [12.0, 6.0]]),
+                   psi0=jnp.array([[30.0, 20.0], [5.0, 0.0]]),
+                   delta=jnp.array([[300.0, 0.0], [100.0, 300.0]]))
+  fault = aj.Fault(jnp.array([[0.5, 0.8], [0.9, 0.6]]), jnp.array([0.0, 0.01]))
+  reference = tile(aj.Sinusoid(jnp.array([2.0, 1.5]), jnp.full(2, jnp.pi), jnp.zeros(2),
+                               jnp.zeros(2)))
+  return dict(plant=plant, model=tile(nominal), gains=gains, fault=fault, reference=reference)
+
+
+def _loss(metrics):
+  """A scalar of every differentiable metric."""
+  return (jnp.sum(metrics.ise) + jnp.sum(metrics.iae) + jnp.sum(metrics.soft_max_error)
+          + 1e-4 * jnp.sum(metrics.tau_sq_integral) + 1e-3 * jnp.sum(metrics.tau_variation)
+          + 1e-3 * jnp.sum(metrics.final_psi_hat) + jnp.sum(metrics.rms_error)
+          + jnp.sum(metrics.max_abs_error))
+
+
+WRT = ("gains", "fault", "plant", "model", "reference")
+
+
+def _fused_loss(config, backend, wrt_values, inputs):
+  merged = dict(inputs, **wrt_values)
+  return _loss(fused.simulate_fused(**merged, config=config, block=2, backend=backend,
+                                    validate=False).metrics)
+
+
+def _xla_loss(config, wrt_values, inputs):
+  merged = dict(inputs, **wrt_values)
+  return _loss(aj.simulate(**merged, config=config).metrics)
+
+
+@functools.lru_cache(maxsize=None)
+def _xla_grad(config):
+  inputs = _inputs()
+  wrt = {k: inputs[k] for k in WRT}
+  return jax.jit(jax.grad(functools.partial(_xla_loss, config)))(wrt, inputs)
+
+
+def _symmetric_inertia(grads):
+  """Inertia tensors are symmetric: the engines split d/dI_kl and d/dI_lk
+  differently, and only their sum (a symmetric perturbation) is defined."""
+  sym = lambda g: g + jnp.swapaxes(g, -1, -2)
+  if not isinstance(grads, dict):
+    return grads
+  return {k: v._replace(inertia=sym(v.inertia)) if isinstance(v, aj.Robot) else v
+          for k, v in grads.items()}
+
+
+def _assert_trees_close(got, expected, rtol):
+  got, expected = _symmetric_inertia(got), _symmetric_inertia(expected)
+  for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(got)[0],
+                          jax.tree.leaves(expected)):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = np.max(np.abs(b)) + 1e-300
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * scale,
+                               err_msg=jax.tree_util.keystr(path))
+
+
+@pytest.mark.parametrize("backend", ["xla", "interpret"])
+def test_fused_gradient_matches_xla_reverse_mode(backend):
+  inputs = _inputs()
+  wrt = {k: inputs[k] for k in WRT}
+  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, backend)))(wrt, inputs)
+  expected = _xla_grad(CONFIG)
+  _assert_trees_close(got, expected, RTOL)
+  # Not vacuous: every gain and the fault move the loss.
+  for leaf in jax.tree.leaves(got["gains"]) + [got["fault"].phi]:
+    assert np.all(np.abs(np.asarray(leaf)) > 0)
+
+
+def test_fused_gradient_of_diverging_rollouts_matches_xla():
+  inputs = _inputs()
+  metrics = fused.simulate_fused(**inputs, config=DIVERGING, block=2, backend="xla").metrics
+  assert bool(np.all(np.asarray(metrics.diverged)))
+  wrt = {k: inputs[k] for k in WRT}
+  got = jax.jit(jax.grad(functools.partial(_fused_loss, DIVERGING, "xla")))(wrt, inputs)
+  _assert_trees_close(got, _xla_grad(DIVERGING), RTOL)
+
+
+def test_fused_gradient_matches_central_differences():
+  inputs = _inputs()
+  loss = jax.jit(lambda w: _fused_loss(CONFIG, "xla", w, inputs))
+  grad = jax.jit(jax.grad(lambda w: _fused_loss(CONFIG, "xla", w, inputs)))
+  wrt = {"gains": inputs["gains"], "fault": inputs["fault"], "plant": inputs["plant"]}
+  g = grad(wrt)
+  picks = [("gains", lambda t: t.alpha, (0, 1)), ("gains", lambda t: t.boundary, (1, 0)),
+           ("gains", lambda t: t.psi0, (0, 0)), ("gains", lambda t: t.delta, (1, 1)),
+           ("fault", lambda t: t.phi, (0, 0)), ("plant", lambda t: t.mass, (0, 1)),
+           ("plant", lambda t: t.dh_a, (1, 0))]
+  for group, field, index in picks:
+    x = field(wrt[group])[index]
+    h = 1e-6 * max(abs(float(x)), 1.0)
+    shift = lambda d: {**wrt, group: jax.tree.map(
+        lambda leaf: leaf.at[index].add(d) if leaf is field(wrt[group]) else leaf, wrt[group])}
+    numeric = (float(loss(shift(h))) - float(loss(shift(-h)))) / (2 * h)
+    analytic = float(field(g[group])[index])
+    assert analytic == pytest.approx(numeric, rel=FD_RTOL, abs=1e-9), (group, index)
+
+
+def test_fused_gradient_kernels_lower_to_triton_for_cuda():
+  inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
+
+  def loss(gains):
+    return _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config, block=2,
+                                      backend="triton", validate=False).metrics)
+
+  text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert text.count("triton") >= 2  # the checkpointing forward and the backward kernel
+
+
+def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
+  """``tuning.loss_and_grad(engine="fused")``: the per-rollout gradients from one adjoint pass."""
+  from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
+  inputs = _inputs()
+  scenarios = tuning.Scenarios(plant=inputs["plant"], fault=inputs["fault"])
+  model = jax.tree.map(lambda x: x[0], inputs["model"])
+  reference = jax.tree.map(lambda x: x[0], inputs["reference"])
+  gains = jax.tree.map(lambda x: x[0], inputs["gains"])
+  loss = tuning.LossSpec(risk="cvar", cvar_fraction=0.5, chattering_weight=0.1,
+                         effort_weight=0.1)
+  norms = jnp.ones(4)
+  (value_x, aux_x), grad_x = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                                  CONFIG, loss, "xla")
+  (value_f, aux_f), grad_f = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                                  CONFIG, loss, "fused")
+  np.testing.assert_allclose(float(value_f), float(value_x), rtol=1e-12)
+  np.testing.assert_array_equal(np.asarray(aux_f.dropped), np.asarray(aux_x.dropped))
+  _assert_trees_close(grad_f, grad_x, RTOL)
+  forward, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, loss, "fused")
+  np.testing.assert_allclose(float(forward), float(value_x), rtol=1e-12)
