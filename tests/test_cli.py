@@ -37,6 +37,20 @@ def test_paper_writes_figures_and_summary(tmp_path, cache_dir):
   assert "| case | controller |" in proc.stdout
 
 
+def test_paper_claims_hold_in_float32_at_full_size(tmp_path, cache_dir):
+  """The README's configuration (float32, 4 s), outside the float64 test session."""
+  out = tmp_path / "paper"
+  proc = _asmc("paper", "--out", str(out), "--no-figures", cache_dir=cache_dir)
+  assert proc.returncode == 0, proc.stderr
+  summary = json.loads((out / "summary.json").read_text())
+  assert [c["holds"] for c in summary["claims"]] == [True] * 4, summary["claims"]
+  rows = {(r["case"], r["controller"]): r for r in summary["rows"]}
+  # The README's table, case 2, ASMC [mrad]: within its rounding.
+  readme = [3.26, 2.67, 3.72, 2.86, 2.62, 3.31]
+  got = [1e3 * e for e in rows[("case2", "ASMC")]["max_abs_error"]]
+  assert got == pytest.approx(readme, abs=0.006)
+
+
 @pytest.mark.parametrize("args, fragment", [
     (["--dt", "-0.001"], "dt=-0.001"),
     (["--horizon", "0"], "horizon=0.0"),

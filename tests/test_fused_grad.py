@@ -7,6 +7,7 @@ last segment has identity steps), gains inside the boundary layer (so
 d/da is not zero) and one rollout that diverges.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -166,3 +167,9 @@ def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
   _assert_trees_close(grad_f, grad_x, RTOL)
   forward, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, loss, "fused")
   np.testing.assert_allclose(float(forward), float(value_x), rtol=1e-12)
+
+
+def test_xla_reverse_mode_with_rematerialised_blocks_equals_plain_reverse_mode():
+  """``checkpoint_every > 0`` (blocks of ``jax.checkpoint``) changes memory, not the gradient."""
+  plain = _xla_grad(dataclasses.replace(CONFIG, checkpoint_every=0))
+  _assert_trees_close(_xla_grad(CONFIG), plain, 1e-12)

@@ -410,3 +410,12 @@ def test_tuning_with_scenarios_split_over_two_devices_equals_one(tuned):
   np.testing.assert_allclose(got["val"], [r.val_loss for r in tuned.history], rtol=1e-9)
   np.testing.assert_allclose(got["alpha"], tuned.gains.alpha, rtol=1e-9)
   np.testing.assert_allclose(got["delta"], tuned.gains.delta, rtol=1e-9)
+
+
+def test_early_stopping_after_patience_evaluations_without_improvement():
+  spec = _spec("asmc", learning_rate=1e-12, patience=2, steps=10)
+  result = tuning.tune(spec)
+  assert result.stop_reason == "no validation improvement in 2 evaluations"
+  evaluated = [r for r in result.history if r.val_loss is not None]
+  assert len(evaluated) == 2 and len(result.history) < 10
+  assert result.best_step == 0
