@@ -265,6 +265,48 @@ def paired_heatmaps_figure(x, y, values_by_controller: Mapping[str, object], tit
   return fig
 
 
+def _coord_label(coord) -> str:
+  """``long_name [units]`` of an xarray coordinate (its name if it has no attributes)."""
+  name = coord.attrs.get("long_name", coord.name)
+  units = coord.attrs.get("units")
+  return f"{name} [{units}]" if units else str(name)
+
+
+def dataarray_heatmap(ax, data, **kwargs):
+  """``degradation_heatmap`` of a 2-D ``xarray.DataArray`` (e.g. a slice of a sweep store).
+
+  Its dims are (y, x); the axes are labelled from the coordinates' ``long_name``
+  and ``units`` (``kwargs`` override any argument of ``degradation_heatmap``).
+  """
+  if data.ndim != 2:
+    raise ValueError(f"dataarray_heatmap needs a 2-D DataArray; got dims {data.dims}: "
+                     "select or reduce the other dims first (e.g. .max('joint'))")
+  y_dim, x_dim = data.dims
+  kwargs.setdefault("xlabel", _coord_label(data[x_dim]))
+  kwargs.setdefault("ylabel", _coord_label(data[y_dim]))
+  return degradation_heatmap(ax, data[x_dim].values, data[y_dim].values, data.values,
+                             **kwargs)
+
+
+def dataarray_heatmaps_figure(data, title: str, by: str = "controller",
+                              **kwargs) -> Figure:
+  """``paired_heatmaps_figure`` of a 3-D ``xarray.DataArray``, one panel per value of ``by``.
+
+  The other two dims are (y, x), labelled from their coordinates; the colour
+  bar from the variable's ``long_name`` and ``units``.
+  """
+  if data.ndim != 3 or by not in data.dims:
+    raise ValueError(f"dataarray_heatmaps_figure needs a 3-D DataArray with a {by!r} dim; "
+                     f"got dims {data.dims}")
+  data = data.transpose(by, ...)
+  y_dim, x_dim = data.dims[1:]
+  panels = {str(value): data.sel({by: value}).values for value in data[by].values}
+  kwargs.setdefault("colorbar_label", _coord_label(data))
+  return paired_heatmaps_figure(data[x_dim].values, data[y_dim].values, panels, title,
+                                xlabel=_coord_label(data[x_dim]),
+                                ylabel=_coord_label(data[y_dim]), **kwargs)
+
+
 def sweep_curves_figure(x, curves: Mapping[str, object], title: str, xlabel: str,
                         ylabel: str = "max |e| [rad]", threshold=TRACKING_BAND,
                         log_y: bool = True) -> Figure:

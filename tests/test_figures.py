@@ -124,3 +124,26 @@ def test_save_png_draws_the_same_pixels_as_savefig(tmp_path):
                    for n in ("fast", "default"))
   assert fast.shape == (450, 660, 3)
   np.testing.assert_array_equal(fast, default)
+
+
+def test_heatmaps_take_dataarrays_and_label_them_from_their_attributes():
+  import xarray as xr  # pylint: disable=import-outside-toplevel
+  phi = np.linspace(0.1, 1.0, 4)
+  values = np.outer(1.0 / phi, 1.0 / phi)[None] * np.array([1e-3, 4e-3])[:, None, None]
+  attrs = lambda name: {"long_name": name, "units": "1"}
+  data = xr.DataArray(
+      values, dims=("controller", "phi_j", "phi_i"),
+      coords={"controller": ["SMC", "ASMC"], "phi_j": ("phi_j", phi, attrs("phi_j")),
+              "phi_i": ("phi_i", phi, attrs("phi_i"))},
+      attrs={"long_name": "max |e|", "units": "rad"})
+  fig = plotting.dataarray_heatmaps_figure(data, "test")
+  axes = fig.axes
+  assert [ax.get_title() for ax in axes[:2]] == ["SMC", "ASMC"]
+  assert axes[0].get_xlabel() == "phi_i [1]" and axes[0].get_ylabel() == "phi_j [1]"
+  assert axes[-1].get_ylabel() == "max |e| [rad]"  # the colour bar
+  import matplotlib.figure  # pylint: disable=import-outside-toplevel
+  ax = matplotlib.figure.Figure().subplots()
+  mesh = plotting.dataarray_heatmap(ax, data.sel(controller="ASMC"))
+  np.testing.assert_allclose(mesh.get_array().reshape(4, 4), values[1])
+  with pytest.raises(ValueError, match="2-D DataArray"):
+    plotting.dataarray_heatmap(ax, data)
