@@ -97,11 +97,14 @@ class SweepRun:
     }
 
 
-def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
+def execute(spec: SweepSpec, out=None, *, progress: bool = False,
+            on_compiled=None) -> SweepRun:
   """Runs ``spec`` (resuming the store at ``out`` if it holds this sweep).
 
   With ``out=None`` the results stay in memory. Under ``jax.distributed``
   every process calls this with the same spec and ``out`` (a shared folder).
+  ``on_compiled()`` is called once the first chunk has compiled, before the
+  progress bar opens.
 
   Raises:
     FileExistsError: ``out`` holds another sweep or another batch size.
@@ -123,7 +126,7 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False) -> SweepRun:
                            processes=jax.process_count())
     for index, problem in sorted(damaged.items()):
       warnings.warn(f"{out}: committed chunk {index} is damaged ({problem}); redoing it")
-  stats = sweep_run.run_chunks(plan, store, progress=progress)
+  stats = sweep_run.run_chunks(plan, store, progress=progress, on_compiled=on_compiled)
   all_stats = sweep_run.gather_stats(stats)  # also waits for every process's commits
   if out is not None and jax.process_index() == 0:
     store.remove_partial_files()

@@ -29,7 +29,7 @@ import json
 import os
 import sys
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -170,9 +170,13 @@ def my_chunks(num_chunks: int, completed: np.ndarray, process: int, processes: i
   return todo, len(mine) - len(todo)
 
 
-def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = None
-               ) -> RunStats:
-  """Runs this process's unfinished chunks of ``plan`` and commits them to ``store``."""
+def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = None,
+               on_compiled: Optional[Callable[[], object]] = None) -> RunStats:
+  """Runs this process's unfinished chunks of ``plan`` and commits them to ``store``.
+
+  ``on_compiled`` is called once the first chunk is compiled and dispatched,
+  before the progress bar opens (the CLI stops its "compiling" line there).
+  """
   mesh = mesh or local_mesh()
   processes, process = jax.process_count(), jax.process_index()
   batch_size = store.batch_size
@@ -217,6 +221,8 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   t_run = time.perf_counter()
   stats.compile_s = t_run - t0
   stats.started = time.time()
+  if on_compiled is not None:
+    on_compiled()
 
   total = sum(b - a for a, b in (grid.range(i) for i in chunks))
   bar = tqdm(total=total, unit=" rollouts", desc=plan.spec.name, file=sys.stderr,

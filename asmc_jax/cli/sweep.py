@@ -94,8 +94,9 @@ def run(args) -> int:
   configure_runtime("keep")  # the persistent compilation cache
   # Until the bar opens: preparing the store, then compiling (or loading) the chunk's code.
   with Ticker(f"sweep {spec.name}: compiling the first chunk", until=tqdm_bar_open,
-              enabled=main_process and not args.no_progress):
-    result = sweep.execute(spec, args.out, progress=not args.no_progress)
+              enabled=main_process and not args.no_progress) as ticker:
+    result = sweep.execute(spec, args.out, progress=not args.no_progress,
+                           on_compiled=ticker.stop)
   if main_process:
     summary = sweep.summarize(result.dataset)
     print(sweep.format_summary(result.dataset, summary, result.throughput()))
