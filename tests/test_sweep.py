@@ -316,9 +316,13 @@ def _asmc(workdir, *args, env=None, timeout=SUBPROCESS_TIMEOUT):
 
 @pytest.fixture(scope="module")
 def reference(workdir):
-  """An uninterrupted one-process CLI run of the tiny sweep."""
+  """An uninterrupted one-process, one-device CLI run of the tiny sweep.
+
+  One device whatever the machine's core count, so the runs compared with it
+  (two processes, four devices, resumed) differ from it in their layout.
+  """
   out = workdir / "reference.zarr"
-  proc = _asmc(workdir, "tiny.toml", "--out", str(out), "--summary-json",
+  proc = _asmc(workdir, "tiny.toml", "--out", str(out), "--cpu-devices", "1", "--summary-json",
                str(workdir / "reference.json"))
   assert proc.returncode == 0, proc.stderr
   assert "rollouts/s" in proc.stdout and "robot-steps/s" in proc.stdout
@@ -421,6 +425,8 @@ def test_four_devices_equal_one(reference, workdir):
                str(doc_path), env=_env(workdir, XLA_FLAGS=flags))
   assert proc.returncode == 0, proc.stderr
   assert json.loads(doc_path.read_text())["throughput"]["devices_per_process"] == 4
+  reference_doc = json.loads((workdir / "reference.json").read_text())
+  assert reference_doc["throughput"]["devices_per_process"] == 1  # like against unlike
   xr.testing.assert_identical(sweep.load_results(out), reference)
 
 
