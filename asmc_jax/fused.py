@@ -175,19 +175,21 @@ def _xla_backward(s: _Settings, columns, checkpoints, ct_final, names):
 # --- Pallas plumbing -------------------------------------------------------------
 
 
+def _pad(x, shape, padded: int):
+  """``x`` zero-padded to ``shape`` on its leading axes and to ``padded`` rollouts
+  on its last by repeating rollout 0 (so padding rollouts stay finite)."""
+  x = jnp.pad(x, [(0, size - dim) for size, dim in zip(shape, x.shape[:-1])] + [(0, 0)])
+  return jnp.concatenate([x, jnp.repeat(x[..., :1], padded - x.shape[-1], axis=-1)], axis=-1)
+
+
 def _table(columns, dtype, block: int):
-  """The columns as one (rows, padded B) table; padding columns repeat rollout 0."""
+  """The columns as one (rows, padded B) table, rows padded to a power of two."""
   names = sorted(columns)
   batch = columns[names[0]].shape[0]
   padded = -(-batch // block) * block
   table = jnp.stack([jnp.asarray(columns[name], dtype) for name in names])
-  table = jnp.pad(table, ((0, _next_pow2(len(names)) - len(names)), (0, 0)))
-  table = jnp.concatenate([table, jnp.repeat(table[:, :1], padded - batch, axis=1)], axis=1)
+  table = _pad(table, (_next_pow2(len(names)),), padded)
   return table, {name: r for r, name in enumerate(names)}, batch, padded
-
-
-def _pad_rows(x, rows: int):
-  return jnp.pad(x, ((0, rows - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
 
 
 def _pallas_call(s: _Settings, kernel, inputs, outputs):
@@ -267,12 +269,8 @@ def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
   state_rows = _next_pow2(num_rows)
   K = s.checkpoint_every
-  pad_batch = lambda x: jnp.concatenate(
-      [x, jnp.repeat(x[..., :1], padded - batch, axis=-1)], axis=-1)
-  checkpoints = pad_batch(_pad_rows(jnp.moveaxis(
-      _pad_rows(jnp.moveaxis(checkpoints, 1, 0), state_rows), 0, 1),
-      _next_pow2(s.num_segments)))
-  ct_final = pad_batch(_pad_rows(ct_final, state_rows))
+  checkpoints = _pad(checkpoints, (_next_pow2(s.num_segments), state_rows), padded)
+  ct_final = _pad(ct_final, (state_rows,), padded)
 
   def kernel(table_ref, checkpoint_ref, ct_final_ref, ct_rows_ref, ct_values_ref,
              replay_ref):

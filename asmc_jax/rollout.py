@@ -25,6 +25,7 @@ from asmc_jax import validation
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.plants import BACKENDS, plant_dynamics
 from asmc_jax.robot import Robot
+from asmc_jax.trajectory import Sinusoid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,7 +283,6 @@ def choose_engine(engine: str, config: RolloutConfig, reference, batch: int) -> 
   a third of the time and is as fast in float64, so ``"auto"`` keeps it.
   """
   validation.check_choice("engine", engine, ENGINES)
-  from asmc_jax.trajectory import Sinusoid  # pylint: disable=import-outside-toplevel
   applies = (config.plant == "jax" and config.record_every == 0
              and isinstance(reference, Sinusoid))
   if engine == "fused" and not applies:

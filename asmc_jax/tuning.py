@@ -729,10 +729,7 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
   """
   if engine == "fused":
     tiled = _tile(gains, scenarios.fault.onset.shape[0])
-    metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
-                       engine="fused").metrics
-    parts = jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss)[1])(
-        tiled, metrics)
+    _, parts = _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss)
     return _loss_from_parts(parts, loss)
   one = lambda plant, fault: rollout_cost(gains, plant, fault, model, reference, normalizers,
                                           config, loss)[1]
@@ -741,6 +738,13 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model: Robot,
 
 def _tile(gains: controllers.Gains, batch: int) -> controllers.Gains:
   return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), gains)
+
+
+def _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss):
+  """(costs (B,), parts) of ``metrics_cost`` with per-rollout gains, on the fused engine."""
+  metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
+                     engine="fused").metrics
+  return jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(tiled, metrics)
 
 
 def _per_rollout_value_and_grad(gains, scenarios, model, reference, normalizers, config,
@@ -759,10 +763,7 @@ def _per_rollout_value_and_grad(gains, scenarios, model, reference, normalizers,
         gains, scenarios.plant, scenarios.fault)
 
   def total(tiled):
-    metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
-                       engine="fused").metrics
-    costs, parts = jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(
-        tiled, metrics)
+    costs, parts = _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss)
     return jnp.sum(costs), (costs, parts)
 
   (_, (costs, parts)), per_rollout = jax.value_and_grad(total, has_aux=True)(

@@ -17,7 +17,7 @@ import xarray as xr
 
 from asmc_jax import sweep, sweep_plan, sweep_store
 
-from test_sweep import TINY, TINY_TOML, _env  # pylint: disable=wrong-import-order
+from test_sweep import TINY, TINY_TOML, _env, run_concurrently  # pylint: disable=wrong-import-order
 
 SUBPROCESS_TIMEOUT = 600
 
@@ -153,19 +153,10 @@ from asmc_jax.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """
   env = _env(tmp_path, XLA_FLAGS="--xla_force_host_platform_device_count=1")
-  procs = [subprocess.Popen(
-      [sys.executable, "-c", code, "sweep", "tiny.toml", "--out", str(out), "--no-progress",
-       "--cpu-devices", "1", "--summary-json", str(tmp_path / f"run{i}.json")],
-      env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-      for i in range(2)]
-  try:
-    outputs = [p.communicate(timeout=SUBPROCESS_TIMEOUT) for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-  for p, (_, err) in zip(procs, outputs):
-    assert p.returncode == 0, err
+  run_concurrently(
+      [[sys.executable, "-c", code, "sweep", "tiny.toml", "--out", str(out), "--no-progress",
+        "--cpu-devices", "1", "--summary-json", str(tmp_path / f"run{i}.json")]
+       for i in range(2)], env=env, cwd=tmp_path)
   runs = [json.loads((tmp_path / f"run{i}.json").read_text())["throughput"] for i in range(2)]
   assert sum(r["chunks_run"] for r in runs) == 4  # none twice
   assert all(r["chunks_run"] + r["chunks_skipped"] == 4 for r in runs)

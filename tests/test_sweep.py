@@ -314,6 +314,21 @@ def _asmc(workdir, *args, env=None, timeout=SUBPROCESS_TIMEOUT):
                         timeout=timeout, cwd=workdir)
 
 
+def run_concurrently(argvs, env, cwd):
+  """Runs the commands ``argvs`` at once; asserts each exits 0; returns their (stdout, stderr)."""
+  procs = [subprocess.Popen(argv, env=env, cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True) for argv in argvs]
+  try:
+    outputs = [p.communicate(timeout=SUBPROCESS_TIMEOUT) for p in procs]
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  for p, (_, err) in zip(procs, outputs):
+    assert p.returncode == 0, err
+  return outputs
+
+
 @pytest.fixture(scope="module")
 def reference(workdir):
   """An uninterrupted one-process, one-device CLI run of the tiny sweep.
@@ -397,20 +412,11 @@ def test_two_processes_under_jax_distributed_equal_one(reference, workdir):
     port = s.getsockname()[1]
   out = workdir / "two_processes.zarr"
   doc_path = workdir / "two_processes.json"
-  procs = [subprocess.Popen(
-      [sys.executable, "-m", "asmc_jax.cli.main", "sweep", "tiny.toml", "--out", str(out),
-       "--no-progress", "--summary-json", str(doc_path), "--coordinator", f"127.0.0.1:{port}",
-       "--num-processes", "2", "--process-id", str(i)],
-      env=_env(workdir), cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-      for i in range(2)]
-  try:
-    outputs = [p.communicate(timeout=SUBPROCESS_TIMEOUT) for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-  for p, (_, err) in zip(procs, outputs):
-    assert p.returncode == 0, err
+  outputs = run_concurrently(
+      [[sys.executable, "-m", "asmc_jax.cli.main", "sweep", "tiny.toml", "--out", str(out),
+        "--no-progress", "--summary-json", str(doc_path), "--coordinator", f"127.0.0.1:{port}",
+        "--num-processes", "2", "--process-id", str(i)] for i in range(2)],
+      env=_env(workdir), cwd=workdir)
   assert "robot-steps/s" in outputs[0][0] and "robot-steps/s" not in outputs[1][0]
   throughput = json.loads(doc_path.read_text())["throughput"]
   assert throughput["processes"] == 2 and throughput["chunks_run"] == 4
