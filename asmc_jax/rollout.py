@@ -39,7 +39,9 @@ class RolloutConfig:
     plant_substeps: plant integration steps per control sample.
     switching: ``"sign"`` (eq. 9), ``"sat"`` (eq. 27) or ``"tanh"``.
     plant: plant backend, ``"jax"`` or ``"mjx"``.
-    transient: start of the window of ``max_abs_error`` and ``rms_error`` [s].
+    transient: start of the window of ``max_abs_error``, ``rms_error`` and
+      ``soft_max_error`` [s]; the window must hold a sample (transient <=
+      (num_steps - 1) dt).
     record_every: store the time series every this many samples; 0 stores none
       (metrics only, the fast path for sweeps).
     position_limit: |q| above which a rollout counts as diverged [rad].
@@ -78,6 +80,7 @@ class RolloutConfig:
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
     validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)
     validation.check_rollout_config(self)
+    validation.check_window(self)
 
   @property
   def num_steps(self) -> int:

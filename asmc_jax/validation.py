@@ -296,11 +296,14 @@ def check_rollout_config(config) -> None:
 
 
 def check_window(config, where: str = "") -> None:
-  """``transient < horizon``: the max|e| and RMS window holds samples."""
-  if not config.transient < config.horizon:
-    raise ValueError(f"{where}transient={config.transient!r} is not allowed; it must be "
-                     f"below {where}horizon={config.horizon!r} (the max|e| and RMS window "
-                     "starts at the transient, so it would be empty)")
+  """The max|e| and RMS window (samples t_k = k dt >= transient, k < num_steps) holds
+  at least one sample: transient <= (num_steps - 1) dt."""
+  last_sample = (config.num_steps - 1) * config.dt
+  if not config.transient <= last_sample:
+    raise ValueError(f"{where}transient={config.transient!r} is not allowed; it must be at "
+                     f"most the last sample time {last_sample:g} s of {where}horizon="
+                     f"{config.horizon!r} (the max|e| and RMS window starts at the "
+                     "transient, so it would be empty)")
 
 
 def check_writable_file(name: str, path) -> None:

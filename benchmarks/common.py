@@ -34,10 +34,12 @@ def enable_x64_if_needed(dtypes: Sequence[str]) -> None:
 
 
 def paper_config(**overrides) -> aj.RolloutConfig:
-  """The paper's scenario: RK4, 1 ms, 4 s, saturation, metrics only."""
+  """The paper's scenario: RK4, 1 ms, 4 s, saturation, metrics only (the max|e|
+  window from 1 s, or from half the horizon if that is shorter)."""
   kwargs = dict(dt=1e-3, horizon=4.0, integrator="rk4", switching="sat",
                 record_every=0)
   kwargs.update(overrides)
+  kwargs.setdefault("transient", min(1.0, kwargs["horizon"] / 2))
   return aj.RolloutConfig(**kwargs)
 
 

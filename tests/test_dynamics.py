@@ -292,7 +292,7 @@ def test_unforced_gravity_free_rollout_conserves_energy():
   """
   robot = ROBOTS["nominal"]._replace(gravity=jnp.zeros(()))
   q0, qd0 = _free_motion_start()
-  config = aj.RolloutConfig(dt=ENERGY_DT, horizon=ENERGY_HORIZON, record_every=1)
+  config = aj.RolloutConfig(dt=ENERGY_DT, horizon=ENERGY_HORIZON, transient=0.0, record_every=1)
   assert config.integrator == "rk4"
   result = aj.simulate(robot, ROBOTS["nominal"], aj.smc_gains(), aj.pdt(jnp.zeros(6)),
                        aj.paper_reference(), config, q0=q0, qd0=qd0)

@@ -53,7 +53,7 @@ def test_fused_matches_rollout(stage_form, backend):
 
 @pytest.mark.parametrize("backend", ["interpret", "xla"])
 def test_fused_divergence_matches_rollout(backend):
-  config = aj.RolloutConfig(horizon=0.05, record_every=0, position_limit=0.01)
+  config = aj.RolloutConfig(horizon=0.05, transient=0.0, record_every=0, position_limit=0.01)
   inputs = _inputs(2)
   expected = aj.simulate(*inputs, config=config).metrics
   got = fused.simulate_fused(*inputs, config=config, block=2, backend=backend).metrics
@@ -66,15 +66,15 @@ def test_fused_divergence_matches_rollout(backend):
 def test_fused_rejects_unsupported_config():
   inputs = _inputs(2)
   with pytest.raises(ValueError, match="record_every"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=1))
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=1))
   with pytest.raises(ValueError, match="block"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
                          block=3)
   with pytest.raises(ValueError, match="stage_form='scan'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
                          stage_form="scan")
   with pytest.raises(ValueError, match="backend='cuda'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, record_every=0),
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
                          backend="cuda")
 
 
@@ -83,7 +83,7 @@ def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
   """The GPU form (not the interpreter) lowers: Triton rejects some scalar ops."""
   plant, model, gains, fault, reference = _inputs(4, jnp.float32)
   q0 = jnp.zeros((4, 2), jnp.float32)
-  config = aj.RolloutConfig(horizon=0.01, record_every=0)
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
   run = jax.jit(lambda *a: fused._fused_batch(
       *a, q0, q0, config=config, block=2, num_warps=1, stage_form=stage_form,
       backend="triton").iae)
@@ -94,7 +94,7 @@ def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
 
 def test_fused_rejects_bad_inputs_naming_them():
   plant, model, gains, fault, reference = _inputs(2)
-  config = aj.RolloutConfig(horizon=0.01, record_every=0)
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
   bad_phi = fault._replace(phi=fault.phi.at[1, 0].set(1.5))
   with pytest.raises(ValueError, match="fault.phi"):
     fused.simulate_fused(plant, model, gains, bad_phi, reference, config)
@@ -117,7 +117,7 @@ def test_simulate_engine_switch_broadcasts_like_the_xla_engine():
   assert choose_engine("auto", config, reference, 4096) == (
       "fused" if jax.default_backend() == "gpu" else "xla")
   with pytest.raises(ValueError, match="engine='fused' needs .*record_every=1"):
-    aj.simulate(plant, model, gains, fault, reference, aj.RolloutConfig(horizon=0.01),
+    aj.simulate(plant, model, gains, fault, reference, aj.RolloutConfig(horizon=0.01, transient=0.0),
                 engine="fused")
   with pytest.raises(ValueError, match="engine='gpu'"):
     aj.simulate(plant, model, gains, fault, reference, config, engine="gpu")

@@ -158,7 +158,7 @@ def test_closed_loop_rk4_mjx_plant_matches_jax_plant():
       jnp.array([1.1, 0.9]))
   results = {}
   for backend in ("mjx", "jax"):
-    config = aj.RolloutConfig(plant=backend, horizon=1.0, record_every=10)
+    config = aj.RolloutConfig(plant=backend, horizon=1.0, transient=0.5, record_every=10)
     results[backend] = aj.simulate(plants, nominal, gains, fault, reference, config)
   q_mjx, q_jax = results["mjx"].series.q, results["jax"].series.q
   assert q_mjx.shape == (2, 100, 6)

@@ -17,7 +17,7 @@ import pytest
 import asmc_jax as aj
 from asmc_jax.rollout import _simulate_batch
 
-SHORT = aj.RolloutConfig(horizon=1.0, record_every=1)  # sat switching, RK4, 1 ms
+SHORT = aj.RolloutConfig(horizon=1.0, transient=0.5, record_every=1)  # sat switching, RK4, 1 ms
 DT = SHORT.dt
 K, BOUNDARY, DELTA = 30.0, 0.2, 300.0  # the paper's k, a, delta (smc/asmc_gains)
 # Sliding condition, eq. (26) with sat: over one sample the torque is held

@@ -92,7 +92,7 @@ def test_simulate_rejects_bad_input(name):
   edit, fragments = SIMULATE_CASES[name]
   args = _good()
   edit(args)
-  config = aj.RolloutConfig(horizon=0.01, record_every=0)
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
   with pytest.raises(ValueError) as info:
     aj.simulate(args.pop("plant"), args.pop("model"), args.pop("gains"),
                 args.pop("fault"), args.pop("reference"), config, **args)
