@@ -1,6 +1,6 @@
 """The devices a batch of rollouts is split over: one 1-D mesh, axis ``"batch"``.
 
-Sweeps (``asmc_jax.sweep_run``) and tuning (``asmc_jax.tuning``) place their
+Sweeps (``asmc_jax.sweep.run``) and tuning (``asmc_jax.tuning``) place their
 batch rows along this axis. On a CPU, JAX has one device unless the processor
 is split first: ``asmc sweep`` and ``asmc tune`` do it, and a script or a
 notebook calls ``asmc_jax.configure(cpu_devices="auto")`` (one device per core,

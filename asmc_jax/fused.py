@@ -417,7 +417,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       plumbing without a GPU). None: ``"triton"`` on a GPU, else ``"xla"``.
     validate: check the inputs as ``simulate`` does (phi in [0, 1], positive
       alpha and a, finite parameters, shapes); False for traced inputs that
-      were checked upstream (``asmc_jax.sweep_run``).
+      were checked upstream (``asmc_jax.sweep.run``).
     checkpoint_every: K, the samples between the adjoint's checkpoints
       (reverse mode only); 0: ``config.checkpoint_every``, or ceil(sqrt(T))
       if that is 0.

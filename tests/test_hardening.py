@@ -196,13 +196,13 @@ def test_absurd_sweep_specs_are_refused_before_allocating(tables, fragment):
 
 def test_the_size_limit_can_be_overridden():
   spec = sweep.load_spec(_sweep_spec(phi={"samples": 2 * 10**9}), allow_large=True)
-  assert aj.sweep_spec.estimate(spec.spec)["rollouts"] == 4 * 10**9
+  assert aj.sweep.size.estimate(spec.spec)["rollouts"] == 4 * 10**9
 
 
 def test_a_scale_level_that_overflows_float32_is_refused_by_the_plan():
   spec = sweep.load_spec(_sweep_spec(simulation={"dtype": "float32"},
                                      parameter_error={"mode": "scale", "levels": [0.0, 99.0]}))
-  aj.sweep_plan.expand(spec)  # 100 x the masses is finite and physical
+  aj.sweep.plan.expand(spec)  # 100 x the masses is finite and physical
   tiny = aj.robot.astype(aj.irb120(), jnp.float32)._replace(inertia=jnp.zeros((6, 3, 3)))
   with pytest.raises(ValueError, match="positive definite"):
     validation.check_robot("plant", tiny)

@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from asmc_jax import sweep, sweep_plan, sweep_store
+from asmc_jax import sweep
+from asmc_jax.sweep.plan import expand
+from asmc_jax.sweep.store import ChunkGrid, StoreDamagedError, ZarrStore
 
 from test_sweep import TINY, TINY_TOML, _env, run_concurrently  # pylint: disable=wrong-import-order
 
@@ -61,7 +63,7 @@ def test_the_store_opens_as_the_labelled_cube_in_plain_xarray(good):
 
 def test_chunk_grid_blocks_are_contiguous_and_cover_the_grid():
   for shape, batch in [((2, 8), 6), ((3, 4, 5), 7), ((2, 5, 5), 50), ((4,), 10), ((2, 3), 1)]:
-    grid = sweep_store.ChunkGrid.of(shape, batch)
+    grid = ChunkGrid.of(shape, batch)
     seen = np.zeros(shape, int)
     for i in range(grid.num_chunks):
       start, stop = grid.range(i)
@@ -89,11 +91,11 @@ def test_damaged_store_is_refused_on_read_and_redone_on_resume(good, tmp_path, d
   else:
     (out / ".asmc" / "commits" / "1.json").unlink()
   if damage == "record":  # no record: the chunk counts as not committed
-    assert not sweep_store.ZarrStore(str(out)).completed()[1]
-    with pytest.raises(sweep_store.StoreDamagedError, match="chunk 1 .*completed"):
+    assert not ZarrStore(str(out)).completed()[1]
+    with pytest.raises(StoreDamagedError, match="chunk 1 .*completed"):
       sweep.load_results(out)
   else:
-    with pytest.raises(sweep_store.StoreDamagedError,
+    with pytest.raises(StoreDamagedError,
                        match=r"chunk 1 \(rollouts 6\.\.7\): max_abs_error"):
       sweep.load_results(out)
   with pytest.warns(UserWarning, match="chunk 1 is damaged"):
@@ -104,7 +106,7 @@ def test_damaged_store_is_refused_on_read_and_redone_on_resume(good, tmp_path, d
 
 def test_claims_of_live_writers_are_respected_and_of_gone_ones_taken_over(good, tmp_path):
   out = _copy(good[0], tmp_path / "claims.zarr")
-  store = sweep_store.ZarrStore(str(out))
+  store = ZarrStore(str(out))
   claims = out / ".asmc" / "claims"
   host = socket.gethostname()
   (claims / "0").write_text(json.dumps({"host": host, "pid": os.getppid(), "time": 0}))
@@ -115,8 +117,8 @@ def test_claims_of_live_writers_are_respected_and_of_gone_ones_taken_over(good, 
   assert store.claim(1)  # its writer is gone
   assert store.claim(2)
   other = subprocess.run(  # another process cannot take chunk 2 while this one holds it
-      [sys.executable, "-c", f"from asmc_jax import sweep_store; "
-       f"print(sweep_store.ZarrStore({str(out)!r}).claim(2))"],
+      [sys.executable, "-c", f"from asmc_jax.sweep.store import ZarrStore; "
+       f"print(ZarrStore({str(out)!r}).claim(2))"],
       capture_output=True, text=True, check=True, timeout=SUBPROCESS_TIMEOUT)
   assert other.stdout.strip() == "False"
   store.release(2)
@@ -131,8 +133,8 @@ def test_stale_creation_folders_are_removed(tmp_path):
   live = tmp_path / f".s.zarr.creating-{host}-{os.getppid()}-def"
   for folder in (stale, live):
     (folder / "x").mkdir(parents=True)
-  plan = sweep_plan.expand(sweep.load_spec(TINY))
-  sweep_store.ZarrStore.open_or_create(tmp_path / "s.zarr", plan, 6)
+  plan = expand(sweep.load_spec(TINY))
+  ZarrStore.open_or_create(tmp_path / "s.zarr", plan, 6)
   assert not stale.exists() and live.exists()
 
 
@@ -143,12 +145,12 @@ def test_two_concurrent_runs_into_one_store_split_the_chunks(good, tmp_path):
   # Each commit takes 1 s, so the two runs overlap whatever their start-up times.
   code = """
 import sys, time
-from asmc_jax import sweep_store
-write = sweep_store.ZarrStore.write_chunk
+from asmc_jax.sweep.store import ZarrStore
+write = ZarrStore.write_chunk
 def slow_write(self, index, values):
   time.sleep(1.0)
   write(self, index, values)
-sweep_store.ZarrStore.write_chunk = slow_write
+ZarrStore.write_chunk = slow_write
 from asmc_jax.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """

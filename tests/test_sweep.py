@@ -23,7 +23,10 @@ import pytest
 import xarray as xr
 
 import asmc_jax as aj
-from asmc_jax import sweep, sweep_plan, sweep_run, sweep_store
+from asmc_jax import sweep
+from asmc_jax.sweep.plan import expand
+from asmc_jax.sweep.run import ENGINES, fused_rollout
+from asmc_jax.sweep.store import ZarrStore, result_layout
 from asmc_jax.metrics import masked_mean
 
 TINY_TOML = """
@@ -170,8 +173,8 @@ def test_gains_file_replaces_the_paper_gains(tmp_path):
 
 
 def test_random_draws_of_a_smaller_sweep_are_a_prefix_of_a_larger_one():
-  small = sweep_plan.expand(sweep.load_spec(TINY, size=4))
-  large = sweep_plan.expand(sweep.load_spec(TINY, size=8))
+  small = expand(sweep.load_spec(TINY, size=4))
+  large = expand(sweep.load_spec(TINY, size=8))
   np.testing.assert_array_equal(small.coords["phi"][1], large.coords["phi"][1][:4])
   np.testing.assert_array_equal(small.coords["plant_mass"][1], large.coords["plant_mass"][1][:4])
   assert np.all((large.coords["phi"][1] >= 0.3) & (large.coords["phi"][1] <= 1.0))
@@ -182,7 +185,7 @@ def test_random_draws_of_a_smaller_sweep_are_a_prefix_of_a_larger_one():
 def test_pairs_grid_degrades_two_joints_only():
   spec = _variant(phi={"mode": "pairs", "levels": [0.2, 0.6], "joints": [1, 3, 5]},
                   parameter_error=None)
-  plan = sweep_plan.expand(sweep.load_spec(spec))
+  plan = expand(sweep.load_spec(spec))
   assert plan.dims == ("controller", "pair", "phi_i", "phi_j")
   assert plan.shape == (2, 3, 2, 2)
   phi = plan.coords["phi"][1]
@@ -198,7 +201,7 @@ def test_pairs_grid_degrades_two_joints_only():
 def test_chunked_run_equals_one_big_vmap():
   spec = sweep.load_spec(TINY)
   ds = sweep.run_sweep(spec)  # 4 chunks of 6, 2, 6, 2 rollouts
-  plan = sweep_plan.expand(spec)
+  plan = expand(spec)
   plant, gains, fault = plan.inputs(np.arange(plan.num_rollouts))
   one_vmap = jax.jit(jax.vmap(functools.partial(aj.rollout, config=plan.config),
                               in_axes=(0, None, 0, 0, None)))
@@ -222,8 +225,7 @@ def test_fused_engine_matches_the_xla_engine(monkeypatch, backend):
   spec = _variant(simulation={"horizon": 0.03, "transient": 0.01, "integrator": "rk4"},
                   phi={"samples": 3}, run={"batch_size": 4})  # 6 rollouts, chunks of 4 and 2
   expected = sweep.run_sweep(spec)
-  monkeypatch.setitem(sweep_run.ENGINES, "fused",
-                      functools.partial(sweep_run.fused_rollout, backend=backend))
+  monkeypatch.setitem(ENGINES, "fused", functools.partial(fused_rollout, backend=backend))
   got = sweep.run_sweep(spec, engine="fused")
   assert got["completed"].all()
   for field in aj.Metrics._fields:
@@ -273,23 +275,23 @@ def test_time_series_only_when_asked_and_decimated(tmp_path):
   recorded = np.abs(ds["series_error"]).where(ds["time"] >= 0.1).max("time")
   assert (recorded <= ds["max_abs_error"]).all()  # every other sample of the same window
   assert (recorded > 0.5 * ds["max_abs_error"]).all()
-  assert "series_error" not in sweep_store.result_layout(sweep_plan.expand(sweep.load_spec(TINY)))
+  assert "series_error" not in result_layout(expand(sweep.load_spec(TINY)))
 
 
 def test_a_different_spec_or_batch_size_into_the_same_store_is_refused(tmp_path):
   out = tmp_path / "s.zarr"
-  plan = sweep_plan.expand(sweep.load_spec(TINY))
-  sweep_store.ZarrStore.open_or_create(out, plan, 6)
-  sweep_store.ZarrStore.open_or_create(out, plan, 6)  # the same sweep: reopened
-  other = sweep_plan.expand(sweep.load_spec(_variant(phi={"seed": 4})))
+  plan = expand(sweep.load_spec(TINY))
+  ZarrStore.open_or_create(out, plan, 6)
+  ZarrStore.open_or_create(out, plan, 6)  # the same sweep: reopened
+  other = expand(sweep.load_spec(_variant(phi={"seed": 4})))
   with pytest.raises(FileExistsError, match=r"holds a different sweep .* differs in phi.seed"):
-    sweep_store.ZarrStore.open_or_create(out, other, 6)
+    ZarrStore.open_or_create(out, other, 6)
   with pytest.raises(FileExistsError, match=r"--batch-size 6"):
-    sweep_store.ZarrStore.open_or_create(out, plan, 4)
+    ZarrStore.open_or_create(out, plan, 4)
   (tmp_path / "file.txt").write_text("x")
   with pytest.raises(FileExistsError, match="not an asmc sweep store"):
-    sweep_store.ZarrStore.open_or_create(tmp_path / "file.txt", plan, 6)
-  assert not sweep_store.ZarrStore(str(out)).completed().any()
+    ZarrStore.open_or_create(tmp_path / "file.txt", plan, 6)
+  assert not ZarrStore(str(out)).completed().any()
 
 
 # ---------------------------------------------------------------- subprocess runs
@@ -363,8 +365,8 @@ def test_resume_after_kill_loses_and_duplicates_nothing(reference, workdir):
   # Stall in the middle of committing chunk 1 (two of its arrays written), then kill -9.
   code = f"""
 import pathlib, sys, time
-from asmc_jax import sweep_store
-write = sweep_store.ZarrStore._write
+from asmc_jax.sweep.store import ZarrStore
+write = ZarrStore._write
 seen = []
 def stalling_write(self, name, start, stop, value):
   if start // self.batch_size == 1:
@@ -373,7 +375,7 @@ def stalling_write(self, name, start, stop, value):
       pathlib.Path({str(signal_file)!r}).write_text("x")
       time.sleep(600)
   write(self, name, start, stop, value)
-sweep_store.ZarrStore._write = stalling_write
+ZarrStore._write = stalling_write
 from asmc_jax.cli.main import main
 sys.exit(main(["sweep", "tiny.toml", "--out", {str(out)!r}, "--no-progress"]))
 """
@@ -390,7 +392,7 @@ sys.exit(main(["sweep", "tiny.toml", "--out", {str(out)!r}, "--no-progress"]))
   finally:
     if proc.poll() is None:
       proc.kill()
-  store = sweep_store.ZarrStore(str(out))
+  store = ZarrStore(str(out))
   np.testing.assert_array_equal(store.completed(), [True, False, False, False])
   partial = sweep.load_results(out)
   assert int(partial["completed"].sum()) == 6

@@ -43,7 +43,7 @@ def add_parser(subparsers) -> None:
                       help="validate and print the sweep's size, run nothing")
   parser.add_argument("--allow-large", action="store_true", default=None,
                       help="run a sweep beyond the size limits (rollouts, chunks, memory; "
-                           "see asmc_jax.sweep_spec)")
+                           "see asmc_jax.sweep.size)")
   parser.add_argument("--coordinator", default=None,
                       help="jax.distributed coordinator HOST:PORT (process 0's address)")
   parser.add_argument("--num-processes", type=int, default=None,
@@ -55,12 +55,12 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
-  from asmc_jax import sweep_run
+  from asmc_jax.sweep.run import initialize_distributed
   from asmc_jax.cli.main import configure_runtime, set_dtype
   from asmc_jax.cli.progress import Ticker, tqdm_bar_open
 
   configure_runtime(args.cpu_devices, cache=False)
-  sweep_run.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+  initialize_distributed(args.coordinator, args.num_processes, args.process_id)
   import jax
   from asmc_jax import sweep
 
@@ -79,12 +79,12 @@ def run(args) -> int:
   set_dtype(spec.spec["simulation"]["dtype"])
   main_process = jax.process_index() == 0
   if args.dry_run:
-    from asmc_jax import sweep_plan
-    plan = sweep_plan.expand(spec)
+    from asmc_jax.sweep.plan import expand
+    plan = expand(spec)
     sizes = " x ".join(f"{s} {d}" for d, s in zip(plan.dims, plan.shape))
     print(f"sweep {spec.name}: {plan.num_rollouts} rollouts ({sizes}), {plan.num_steps} "
           f"steps each, batch size {spec.batch_size}, spec hash {spec.hash[:12]}")
-    from asmc_jax.sweep_spec import estimate
+    from asmc_jax.sweep.size import estimate
     est = estimate(spec.spec)
     print(f"estimate: {est['chunks']} chunks, {est['steps']:.3g} robot-steps, inputs "
           f"{est['input_bytes'] / 2**20:.3g} MiB, one chunk's results "

@@ -24,10 +24,11 @@ import numpy as np
 from asmc_jax import validation
 from asmc_jax.controllers import Gains
 from asmc_jax.faults import Fault
+from asmc_jax.paper import NUM_JOINTS
 from asmc_jax.robot import Robot, irb120, random_parameter_error, scale_parameters
 from asmc_jax.plants import plant_params
 from asmc_jax.rollout import RolloutConfig, RolloutResult, rollout
-from asmc_jax.sweep_spec import NUM_JOINTS, PHI_STREAM, PLANT_STREAM, SweepSpec
+from asmc_jax.sweep.spec import PHI_STREAM, PLANT_STREAM, SweepSpec
 from asmc_jax.trajectory import paper_reference
 
 # Trailing dims of the plant parameters stored as coordinates.

@@ -1,7 +1,7 @@
 """Running a sweep: chunks of ``jit(vmap(rollout))`` sharded over the local devices.
 
 * A chunk is a block of the sweep grid of at most ``batch_size`` rollouts
-  (``sweep_store.ChunkGrid``: consecutive rollouts, the chunk of the store).
+  (``store.ChunkGrid``: consecutive rollouts, the chunk of the store).
   It is padded to the largest chunk's size, rounded up to a multiple of the
   local device count (repeating its last rollout), laid out on a 1-D ``Mesh``
   over ``jax.local_devices()`` with ``NamedSharding(mesh, P("batch"))``, run,
@@ -40,7 +40,8 @@ from tqdm import tqdm
 from asmc_jax.devices import BATCH_AXIS, local_mesh
 from asmc_jax.plants import plant_params
 from asmc_jax.rollout import RolloutConfig, rollout
-from asmc_jax import sweep_store
+from asmc_jax.sweep.store import (CLAIM_POLL_S, ChunkGrid, chunk_range, chunk_values,
+                                  result_layout)
 
 
 @dataclasses.dataclass
@@ -157,7 +158,7 @@ def padded_batch(batch_size: int, num_devices: int) -> int:
 
 def chunk_inputs(plan, index: int, batch_size: int, padded: int):
   """(start, stop, (plant, gains, fault)) of chunk ``index``, padded to ``padded`` rows."""
-  start, stop = sweep_store.chunk_range(index, plan.shape, batch_size)
+  start, stop = chunk_range(index, plan.shape, batch_size)
   rows = np.arange(start, stop)
   rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
   return start, stop, plan.inputs(rows)
@@ -180,7 +181,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   mesh = mesh or local_mesh()
   processes, process = jax.process_count(), jax.process_index()
   batch_size = store.batch_size
-  grid = sweep_store.ChunkGrid.of(plan.shape, batch_size)
+  grid = ChunkGrid.of(plan.shape, batch_size)
   chunks, skipped = my_chunks(grid.num_chunks, store.completed(), process, processes)
   stats = RunStats(skipped_chunks=skipped, num_steps=plan.num_steps, devices=mesh.size,
                    processes=processes)
@@ -206,7 +207,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   replicated = NamedSharding(mesh, P())
   model = jax.device_put(plan.model, replicated)
   reference = jax.device_put(plan.reference, replicated)
-  layout = sweep_store.result_layout(plan)
+  layout = result_layout(plan)
   fn = ENGINES[plan.spec.engine](plan.config, mesh)
 
   def launch(index):
@@ -230,7 +231,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
 
   def commit(done):
     index, count, result = done
-    values = sweep_store.chunk_values(jax.device_get(result), layout)
+    values = chunk_values(jax.device_get(result), layout)
     store.write_chunk(index, {k: v[:count] for k, v in values.items()})
     store.release(index)
     stats.rollouts += count
@@ -282,7 +283,7 @@ def _wait_for_others(store, others: list, stats: RunStats, take_over: bool = Fal
         others.remove(index)
         return index
     if others:
-      time.sleep(sweep_store.CLAIM_POLL_S)
+      time.sleep(CLAIM_POLL_S)
   return None
 
 

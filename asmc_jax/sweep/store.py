@@ -4,7 +4,7 @@ A store is one folder (zarr v3, consolidated metadata, safe to ``tar``) that
 ``xr.open_zarr(path)`` opens as the sweep's labelled N-D dataset:
 
 * result variables with the sweep's dims (``controller``, ``sample``, ...,
-  see ``asmc_jax.sweep_plan``) and their own trailing dims (``joint``;
+  see ``asmc_jax.sweep.plan``) and their own trailing dims (``joint``;
   ``time, joint`` for the time series ``series_<field>``), each with CF-style
   ``units`` and ``long_name`` attributes;
 * ``completed``: bool over the sweep's dims, False where a chunk has not been
@@ -58,9 +58,10 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from asmc_jax import sweep_spec
 from asmc_jax.metrics import Metrics
+from asmc_jax.paper import NUM_JOINTS
 from asmc_jax.rollout import Series
+from asmc_jax.sweep.spec import IDENTITY_EXCLUDED, differences
 
 STORE_FORMAT = "asmc-jax-sweep-store/2"
 COMPLETED = "completed"
@@ -118,7 +119,7 @@ ATTRS = {
     "plant_dh_d": ("m", "plant DH offsets d"),
     "plant_dh_a": ("m", "plant DH lengths a"),
 }
-ATTRS.update({f"phi_{j}": ("1", f"phi of joint {j}") for j in range(1, sweep_spec.NUM_JOINTS + 1)})
+ATTRS.update({f"phi_{j}": ("1", f"phi of joint {j}") for j in range(1, NUM_JOINTS + 1)})
 
 
 def variable_attrs(name: str) -> dict:
@@ -204,7 +205,7 @@ def chunk_range(index: int, shape, batch_size: int) -> tuple[int, int]:
 def _dims(name: str, shape: tuple) -> tuple[str, ...]:
   """Dims of a result leaf's axes: a last axis of length n is ``joint``."""
   dims = [f"{name}_axis{k}" for k in range(len(shape))]
-  if shape and shape[-1] == sweep_spec.NUM_JOINTS:
+  if shape and shape[-1] == NUM_JOINTS:
     dims[-1] = "joint"
   return tuple(dims)
 
@@ -489,10 +490,9 @@ class ZarrStore:
     attrs = self.attrs
     if attrs["spec_hash"] != plan.spec.hash:
       stored = json.loads(attrs["spec_normalised"])
-      excluded = sweep_spec.IDENTITY_EXCLUDED
-      changed = sweep_spec.differences(
-          {k: v for k, v in stored.items() if k not in excluded},
-          {k: v for k, v in plan.spec.spec.items() if k not in excluded})
+      changed = differences(
+          {k: v for k, v in stored.items() if k not in IDENTITY_EXCLUDED},
+          {k: v for k, v in plan.spec.spec.items() if k not in IDENTITY_EXCLUDED})
       raise FileExistsError(
           f"{self.path} holds a different sweep ({attrs['name']!r}, spec hash "
           f"{attrs['spec_hash'][:12]}); this spec hashes to {plan.spec.hash[:12]} and differs "

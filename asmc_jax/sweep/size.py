@@ -1,0 +1,115 @@
+"""The size of a sweep, estimated from its normalised spec before anything is allocated.
+
+A spec beyond these limits is refused unless ``run.allow_large = true``
+(``asmc sweep --allow-large``): more than ``MAX_ROLLOUTS`` rollouts, more than
+``MAX_CHUNKS`` chunks, or input tables plus one chunk's results (plus the whole
+result when it is kept in memory) above ``memory_limit()``, half the host's
+physical memory. ``asmc sweep --dry-run`` prints the estimate.
+"""
+
+import math
+import os
+
+from asmc_jax.paper import NUM_JOINTS
+
+MAX_ROLLOUTS = 10**9
+MAX_CHUNKS = 10**6
+# Values per rollout of the plant table (mass 6, com 18, inertia 54, dh_d 6, dh_a 6)
+# and of the metrics (9 per-joint fields, 2 scalars); time series: 8 fields per joint.
+PLANT_VALUES = 90
+METRIC_VALUES = 9 * NUM_JOINTS + 2
+SERIES_VALUES = 8 * NUM_JOINTS
+
+
+def _phi_count(phi: dict) -> int:
+  """Points of the phi dims of ``phi.mode``."""
+  mode = phi["mode"]
+  if mode == "random":
+    return phi["samples"]
+  if mode == "pairs":
+    return math.comb(len(phi["joints"]), 2) * len(phi["levels"]) ** 2
+  if mode == "uniform":
+    return len(phi["levels"])
+  if mode == "grid":
+    return math.prod(len(v) for v in phi["values"])
+  return len(phi["labels"])
+
+
+def memory_limit() -> int:
+  """Half the host's physical memory [bytes] (the size limit of a sweep's arrays)."""
+  try:
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+  except (ValueError, OSError, AttributeError):
+    return 8 * 2**30
+
+
+def estimate(spec: dict) -> dict:
+  """Sizes of a normalised spec's sweep, from the spec alone (nothing allocated).
+
+  Returns:
+    ``rollouts``, ``chunks``, ``steps`` (rollouts x samples), ``input_bytes``
+    (the phi and plant tables), ``chunk_bytes`` (one chunk's results),
+    ``result_bytes`` (the whole result, uncompressed).
+  """
+  itemsize = 4 if spec["simulation"]["dtype"] == "float32" else 8
+  phi = _phi_count(spec["phi"])
+  error = spec["parameter_error"]
+  plants = 1
+  if error["mode"] != "none":
+    plants = len(error["levels"])
+    if error["mode"] == "random":
+      plants *= phi if error["draws"] == "sample" else error["draws"]
+  draws = error["draws"] if error["mode"] == "random" and error["draws"] != "sample" else 1
+  levels = len(error["levels"]) if error["mode"] != "none" else 1
+  rollouts = (len(spec["controllers"]["names"]) * len(spec["onset"]["values"]) * levels
+              * draws * phi)
+  sim = spec["simulation"]
+  num_steps = int(round(sim["horizon"] / sim["dt"]))
+  per_rollout = METRIC_VALUES
+  if spec["output"]["series"]:
+    per_rollout += SERIES_VALUES * (num_steps // spec["output"]["series_every"])
+  batch = min(spec["run"]["batch_size"], rollouts)
+  return {"rollouts": rollouts,
+          "chunks": -(-rollouts // spec["run"]["batch_size"]),
+          "steps": rollouts * num_steps,
+          "input_bytes": (phi * NUM_JOINTS + plants * PLANT_VALUES) * itemsize,
+          "chunk_bytes": batch * per_rollout * itemsize,
+          "result_bytes": rollouts * per_rollout * itemsize}
+
+
+def _gib(num_bytes: int) -> str:
+  return f"{num_bytes / 2**30:.3g} GiB"
+
+
+def check_size(spec: dict, in_memory: bool = False) -> dict:
+  """``estimate(spec)``, refusing a sweep beyond the limits unless ``run.allow_large``.
+
+  Args:
+    spec: a normalised spec.
+    in_memory: the results are kept in memory (``run_sweep(out=None)``).
+
+  Raises:
+    ValueError: naming the size, the limit and the override.
+  """
+  sizes = estimate(spec)
+  if spec["run"]["allow_large"]:
+    return sizes
+  override = "set run.allow_large = true (asmc sweep --allow-large) to run it anyway"
+  if sizes["rollouts"] > MAX_ROLLOUTS:
+    raise ValueError(f"the sweep has {sizes['rollouts']:.3g} rollouts; at most "
+                     f"{MAX_ROLLOUTS:.0e} are allowed; shrink phi, onset, parameter_error "
+                     f"or controllers, or {override}")
+  if sizes["chunks"] > MAX_CHUNKS:
+    raise ValueError(f"run.batch_size={spec['run']['batch_size']} gives {sizes['chunks']} "
+                     f"chunks; at most {MAX_CHUNKS} are allowed; raise run.batch_size, or "
+                     f"{override}")
+  memory = sizes["input_bytes"] + sizes["chunk_bytes"]
+  if in_memory:
+    memory += sizes["result_bytes"]
+  if memory > memory_limit():
+    raise ValueError(f"the sweep needs about {_gib(memory)} of host memory (inputs "
+                     f"{_gib(sizes['input_bytes'])}, one chunk {_gib(sizes['chunk_bytes'])}"
+                     f"{', results ' + _gib(sizes['result_bytes']) if in_memory else ''}); "
+                     f"the limit is {_gib(memory_limit())} (half this host's memory); "
+                     f"shrink the sweep or run.batch_size, or {override}")
+  return sizes

@@ -1,0 +1,112 @@
+"""Per-controller robustness of a sweep's results, as numbers, text and JSON.
+
+Aggregates leave diverged rollouts out (they count as not within tolerance),
+so no NaN reaches a summary. The default tolerance is the spec's
+``summary.tolerance`` (the paper's +-0.005 rad band, ``paper.TRACKING_BAND``).
+"""
+
+import json
+from typing import Optional
+
+import numpy as np
+import xarray as xr
+
+from asmc_jax import paper
+from asmc_jax.sweep.api import SweepRun
+
+
+def _quantile(values: np.ndarray, q: float) -> Optional[float]:
+  return float(np.quantile(values, q)) if values.size else None
+
+
+def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
+  """Per-controller robustness of a sweep's results.
+
+  A rollout is within tolerance when it did not diverge and max|e| after the
+  transient is at most ``tolerance`` on every joint. Statistics of max|e|
+  (its max over joints) use the completed rollouts that did not diverge.
+
+  Args:
+    ds: results (``load_results`` / ``run_sweep``).
+    tolerance: [rad]; defaults to the spec's ``summary.tolerance``.
+
+  Returns:
+    ``{"tolerance", "rollouts", "completed", "controllers": {label: {
+    "rollouts", "within", "share_within", "diverged", "mean_max_error",
+    "median_max_error", "p95_max_error", "max_max_error"}}}``; statistics
+    are None where no rollout is left.
+  """
+  if tolerance is None:
+    tolerance = ds.attrs.get("tolerance", paper.TRACKING_BAND)
+  tolerance = float(tolerance)
+  worst = ds["max_abs_error"].max("joint")
+  controllers = {}
+  for label in ds["controller"].values:
+    sel = {"controller": label}
+    done = ds["completed"].sel(sel).values.ravel()
+    diverged = ds["diverged"].sel(sel).values.ravel() & done
+    kept = done & ~diverged
+    errors = worst.sel(sel).values.ravel()[kept]
+    within = int(np.sum(errors <= tolerance))
+    count = int(done.sum())
+    controllers[str(label)] = {
+        "rollouts": count,
+        "within": within,
+        "share_within": within / count if count else None,
+        "diverged": int(diverged.sum()),
+        "mean_max_error": float(errors.mean()) if errors.size else None,
+        "median_max_error": _quantile(errors, 0.5),
+        "p95_max_error": _quantile(errors, 0.95),
+        "max_max_error": float(errors.max()) if errors.size else None,
+    }
+  return {"tolerance": tolerance, "rollouts": int(ds["completed"].size),
+          "completed": int(ds["completed"].sum()), "controllers": controllers}
+
+
+def _fmt(value, spec: str) -> str:
+  return "-" if value is None else format(value, spec)
+
+
+def format_summary(ds: xr.Dataset, summary: dict, throughput: Optional[dict] = None) -> str:
+  """The summary as a few lines of text."""
+  dims = " x ".join(f"{ds.sizes[d]} {d}" for d in ds["completed"].dims)
+  lines = [f"sweep {ds.attrs['name']}: {summary['completed']}/{summary['rollouts']} rollouts "
+           f"({dims}), {ds.attrs['num_steps']} steps of {ds.attrs['dt']} s, "
+           f"{ds.attrs['dtype']}",
+           f"{'controller':<12} {'rollouts':>8} {'within ' + format(summary['tolerance'], 'g'):>12}"
+           f" {'median max|e|':>14} {'p95 max|e|':>11} {'diverged':>8}"]
+  for label, row in summary["controllers"].items():
+    share = None if row["share_within"] is None else 100 * row["share_within"]
+    lines.append(f"{label:<12} {row['rollouts']:>8} {_fmt(share, '.1f') + '%':>12} "
+                 f"{_fmt(row['median_max_error'], '.3g'):>14} "
+                 f"{_fmt(row['p95_max_error'], '.3g'):>11} {row['diverged']:>8}")
+  if throughput is not None:
+    if throughput["rollouts_run"]:
+      lines.append(
+          f"ran {throughput['rollouts_run']} rollouts in {throughput['run_s']:.1f} s "
+          f"(+{throughput['compile_s']:.1f} s compile) on {throughput['processes']} process(es)"
+          f" x {throughput['devices_per_process']} {throughput['backend']} device(s): "
+          f"{throughput['rollouts_per_s']:.3g} rollouts/s, "
+          f"{throughput['robot_steps_per_s']:.3g} robot-steps/s")
+    else:
+      lines.append("nothing to run: every chunk was already committed")
+  return "\n".join(lines)
+
+
+def summary_json(run: SweepRun, summary: dict) -> str:
+  """The ``--summary-json`` document."""
+  ds = run.dataset
+  doc = {
+      "name": ds.attrs["name"],
+      "spec_hash": ds.attrs["spec_hash"],
+      "out": run.out,
+      "dims": {d: int(ds.sizes[d]) for d in ds["completed"].dims},
+      "num_steps": ds.attrs["num_steps"],
+      "dt": ds.attrs["dt"],
+      "dtype": ds.attrs["dtype"],
+      "summary": summary,
+      "throughput": run.throughput(),
+      "versions": {"asmc_jax": ds.attrs["asmc_jax_version"], "jax": ds.attrs["jax_version"]},
+      "spec": ds.attrs["spec"],
+  }
+  return json.dumps(doc, indent=2)
