@@ -527,6 +527,33 @@ def loss_curve_figure(losses: Mapping[str, object], title: str = "tuning loss",
   return fig
 
 
+def tuning_history_figure(history: Sequence, initial_val_loss=None,
+                          title: str = "tuning loss") -> Figure:
+  """``loss_curve_figure`` of a tuning run: the training loss before each step, the
+  validation loss after it (from step 0 with ``initial_val_loss``), rejected steps
+  as red lines; a log scale unless a loss is <= 0.
+
+  Args:
+    history: ``tuning.StepRecord``s (``step``, ``loss``, ``val_loss``, ``accepted``).
+  """
+  val = [(r.step, r.val_loss) for r in history if r.val_loss is not None]
+  if initial_val_loss is not None:
+    val.insert(0, (0, initial_val_loss))
+  curves = {"training (before the step)": ([r.step for r in history],
+                                           [r.loss for r in history])}
+  if val:
+    curves["validation (after the step)"] = tuple(zip(*val))
+  positive = all(r.loss > 0 for r in history) and all(v > 0 for _, v in val)
+  fig = loss_curve_figure(curves, title, log_y=positive)
+  ax = fig.axes[0]
+  for r in history:
+    if not r.accepted:
+      ax.axvline(r.step, color="tab:red", alpha=0.3, lw=0.8)
+  ax.set_xlabel("optimisation step")
+  ax.set_ylabel("loss (risk of normalised costs)")
+  return fig
+
+
 def gains_comparison_figure(gains_by_name: Mapping[str, object], title: str,
                             fields=("alpha", "boundary", "psi0", "delta")) -> Figure:
   """Grouped bars of gain sets per joint, one panel per ``Gains`` field.

@@ -86,6 +86,14 @@ def test_tuning_figures_build():
   fig = plotting.loss_curve_figure({"train": np.geomspace(1, 0.1, 10),
                                     "held out": (np.array([0, 5, 9]), np.array([1.0, 0.5, 0.2]))})
   assert [len(line.get_xdata()) for line in fig.axes[0].lines] == [10, 3]
+  from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
+  Record = lambda step, loss, val_loss, accepted: tuning.StepRecord(
+      step, loss, val_loss, accepted, 1.0, 0.1, 0.01, 0.0, 0.4)
+  history = [Record(1, 2.0, 1.5, True), Record(2, 1.5, None, False), Record(3, 1.0, 0.8, True)]
+  fig = plotting.tuning_history_figure(history, initial_val_loss=2.5)
+  ax = fig.axes[0]
+  assert [list(line.get_xdata()) for line in ax.lines[:2]] == [[1, 2, 3], [0, 1, 3]]
+  assert len(ax.lines) == 3 and ax.get_yscale() == "log"  # the rejected step 2 is a red line
 
 
 def test_sweep_curves_take_per_joint_values():

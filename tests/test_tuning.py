@@ -20,6 +20,7 @@ import pytest
 import asmc_jax as aj
 from asmc_jax import gains_io
 from asmc_jax import tuning
+from asmc_jax.tuning import loss as tuning_loss
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FD_RTOL = 1e-4
@@ -340,7 +341,7 @@ def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(pro
     if aux.dropped[b]:
       metrics = jax.tree.map(lambda x: x[b], aux.metrics)
       g = jax.grad(lambda g_: tuning.stability_penalty(
-          tuning._direct_stability_ratio(g_, metrics, CONFIG.dt), strict))(gains)
+          tuning_loss._direct_stability_ratio(g_, metrics, CONFIG.dt), strict))(gains)
     else:
       g = jax.grad(lambda g_: tuning.rollout_cost(g_, one.plant, one.fault, model, reference,
                                                   norms, CONFIG, strict)[0])(gains)
@@ -359,14 +360,14 @@ def test_a_rollout_with_a_nonfinite_gradient_is_left_out(problem, monkeypatch, p
   worst = int(jnp.argmax(aux.costs))  # CVaR of the worst half of 2 = that rollout alone
   target = worst if poisoned == "worst" else 1 - worst
   mass = scenarios.plant.mass[target, 0]
-  original = tuning.rollout_cost
+  original = tuning_loss.rollout_cost
 
   def poisoned_cost(g, plant, fault, *args):
     cost, metrics = original(g, plant, fault, *args)
     return cost + _zero_with_inf_derivative(g.alpha[0], plant.mass[0] == mass), metrics
 
-  monkeypatch.setattr(tuning, "rollout_cost", poisoned_cost)
-  fresh = jax.jit(lambda *a: tuning._batch_loss_and_grad(*a, CONFIG, LOSS))  # traces the patch
+  monkeypatch.setattr(tuning_loss, "rollout_cost", poisoned_cost)
+  fresh = jax.jit(lambda *a: tuning_loss._batch_loss_and_grad(*a, CONFIG, LOSS))  # traces the patch
   (value_p, aux_p), grad = fresh(gains, scenarios, model, reference, norms)
   assert float(value_p) == float(value)
   np.testing.assert_array_equal(aux_p.dropped, np.arange(2) == target)
@@ -376,7 +377,7 @@ def test_a_rollout_with_a_nonfinite_gradient_is_left_out(problem, monkeypatch, p
     if poisoned == "other":  # the dropped rollout had no weight: nothing changes
       np.testing.assert_array_equal(g, getattr(clean, field))
     else:  # only the direct derivative of the worst rollout's stability penalty is left
-      ratio = lambda gains_: tuning._direct_stability_ratio(
+      ratio = lambda gains_: tuning_loss._direct_stability_ratio(
           gains_, jax.tree.map(lambda x: x[target], aux.metrics), CONFIG.dt)
       direct = jax.grad(lambda gains_: tuning.stability_penalty(ratio(gains_), LOSS))(gains)
       np.testing.assert_allclose(g, getattr(direct, field), rtol=1e-12, atol=0)

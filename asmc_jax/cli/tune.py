@@ -13,7 +13,8 @@ import os
 import pathlib
 import sys
 import time
-import tomllib
+
+from asmc_jax import paper, schema
 
 
 def add_parser(subparsers) -> None:
@@ -35,11 +36,8 @@ def add_parser(subparsers) -> None:
 
 
 def _peek_dtype(path: str, quick: bool) -> str:
-  with open(path, "rb") as f:
-    try:
-      config = tomllib.load(f)
-    except tomllib.TOMLDecodeError as err:
-      raise ValueError(f"{path} is not valid TOML: {err}") from None
+  """The spec's dtype, read before JAX starts (``set_dtype`` must come first)."""
+  config, _ = schema.load_toml(path)
   dtype = config.get("dtype", "float32")
   if quick and isinstance(config.get("quick"), dict):
     dtype = config["quick"].get("dtype", dtype)
@@ -67,42 +65,6 @@ def _table(header: list[str], rows: list[list]) -> str:
   return "\n".join(lines)
 
 
-def plot_loss_curve(history, path, initial_val_loss=None) -> None:
-  """Training and validation loss against the optimisation step (log scale)."""
-  import matplotlib  # pylint: disable=import-outside-toplevel
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
-
-  fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-  steps = [r.step for r in history]
-  ax.plot(steps, [r.loss for r in history], label="training (before the step)")
-  val = [(r.step, r.val_loss) for r in history if r.val_loss is not None]
-  if initial_val_loss is not None:
-    val.insert(0, (0, initial_val_loss))
-  if val:
-    ax.plot(*zip(*val), marker=".", label="validation (after the step)")
-  rejected = [r.step for r in history if not r.accepted]
-  for step in rejected:
-    ax.axvline(step, color="tab:red", alpha=0.3, lw=0.8)
-  ax.set_xlabel("optimisation step")
-  ax.set_ylabel("loss (risk of normalised costs)")
-  if all(r.loss > 0 for r in history) and all(v > 0 for _, v in val):
-    ax.set_yscale("log")
-  ax.grid(True, which="both", alpha=0.3)
-  ax.legend()
-  fig.tight_layout()
-  fig.savefig(path)
-  plt.close(fig)
-
-
-def step_log_line(record, wall_s: float) -> dict:
-  """One line of ``log.jsonl``: a ``tuning.StepRecord`` and the wall time since start [s]."""
-  line = dict(record._asdict())
-  line["step_s"], line["val_s"] = line.pop("step_time"), line.pop("val_time")
-  line["wall_s"] = wall_s
-  return line
-
-
 def run(args) -> int:
   # pylint: disable=import-outside-toplevel
   from asmc_jax.cli.main import configure_runtime, set_dtype
@@ -114,9 +76,8 @@ def run(args) -> int:
     raise ValueError(f"--steps={args.steps} is not allowed; it must be an integer >= 0")
   set_dtype(_peek_dtype(args.config, args.quick))
   configure_runtime(args.cpu_devices)
-  import numpy as np
   from tqdm import tqdm
-  from asmc_jax import gains_io, tuning
+  from asmc_jax import gains_io, plotting, tuning
 
   spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps)
   out = pathlib.Path(args.out)
@@ -139,7 +100,7 @@ def run(args) -> int:
       bars.append(tqdm(total=spec.optimizer.steps, initial=r.step - 1, unit=" step",
                        desc="tuning", file=sys.stderr, disable=args.no_progress,
                        dynamic_ncols=True))
-    log.write(json.dumps(step_log_line(r, time.perf_counter() - run_started)) + "\n")
+    log.write(json.dumps(tuning.step_log_line(r, time.perf_counter() - run_started)) + "\n")
     log.flush()
     val = f"{r.val_loss:.5g}" if r.val_loss is not None else "-"
     status = "" if r.accepted else "  rejected (non-finite loss or gradient)"
@@ -163,30 +124,34 @@ def run(args) -> int:
   tuning_s = time.perf_counter() - started
   checking = Ticker("evaluating the gains: validation batch, dt/2, the paper's cases",
                     enabled=not args.no_progress).begin()
-  model, reference, _, _, _ = tuning.setup(spec)
-  paper = tuning.paper_gains(spec.controller, model.mass.dtype)
-  candidates = {"paper": paper}
-  initial = result.initial_gains
-  if not all(np.allclose(getattr(initial, f), getattr(paper, f)) for f in paper._fields):
-    candidates["initial"] = initial
-  candidates["tuned"] = result.gains
-
-  validation_rows, discrete, half_dt, cases = {}, {}, {}, {}
-  for name, gains in candidates.items():
-    loss, aux = tuning.evaluate(gains, result.val, model, reference, result.normalizers,
-                                spec.rollout, spec.loss)
-    validation_rows[name] = tuning.summarize(aux, float(loss))
-    discrete[name] = tuning.discrete_time_report(gains, aux, spec.rollout.dt,
-                                                 spec.loss.stability_margin)
-    half_dt[name] = tuning.half_dt_check(gains, result.val, model, reference,
-                                         result.normalizers, spec)
-    cases[name] = tuning.evaluate_paper_cases(gains, model, reference, spec)
-
+  comparison = tuning.compare(spec, result)
   checking.stop()
-  names = list(candidates)
   print(f"\nstopped: {result.stop_reason}; best validation loss at step {result.best_step}; "
         f"tuning {tuning_s:.1f} s (compilation included), "
         f"{time.perf_counter() - run_started:.1f} s wall so far")
+  _print_comparison(spec, comparison)
+
+  metadata = tuning.run_metadata(spec, result, args.config, args.quick)
+  gains_io.save_gains(out / "gains.json", {spec.controller: result.gains}, metadata)
+  plotting.save_png(plotting.tuning_history_figure(result.history, result.initial_val_loss),
+                    out / "loss_curve.png", dpi=120)
+  report = tuning.run_report(spec, result, comparison, metadata, tuning_s,
+                             time.perf_counter() - run_started)
+  (out / "report.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
+  print(f"wrote {out / 'gains.json'}, {out / 'loss_curve.png'}, {out / 'report.json'}, "
+        f"{out / 'log.jsonl'}")
+  print(f"wall time {time.perf_counter() - run_started:.1f} s (start-up, compilation, tuning "
+        f"and checks), of which tuning {tuning_s:.1f} s")
+  return 0
+
+
+def _print_comparison(spec, comparison) -> None:
+  """The before/after tables, the warnings (stderr) and the discrete-time line."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  names = list(comparison.gains)
+  validation_rows, half_dt, cases = (comparison.validation, comparison.half_dt,
+                                     comparison.paper_cases)
   print(f"\nvalidation batch ({spec.validation_size} held-out scenarios):")
   keys = ["loss", "performance", "ise", "soft_max", "effort", "chattering", "max_abs_error",
           "worst_max_abs_error", "max_abs_tau", "diverged", "max_stability_ratio"]
@@ -196,63 +161,23 @@ def run(args) -> int:
           ["performance at dt/2"] + [half_dt[n]["performance_half_dt"] for n in names],
           ["relative change"] + [half_dt[n]["relative_change"] for n in names]]
   print(_table([f"dt halved ({spec.rollout.dt / 2:g} s)"] + names, rows))
-  print(f"\npaper cases, plant = nominal x {tuning.PAPER_PLANT_SCALE}: max |e| [rad] "
-        f"for t >= 1 s (horizon {spec.paper_horizon} s)")
+  print(f"\npaper cases, plant = nominal x {paper.PLANT_SCALE}: max |e| [rad] "
+        f"for t >= {paper.TRANSIENT:g} s (horizon {spec.paper_horizon} s)")
+  joints = range(1, paper.NUM_JOINTS + 1)
   rows = []
-  for case in ("normal", "case1", "case2"):
+  for case in paper.CASES:
     for n in names:
       flag = " (diverged)" if cases[n][f"{case}_diverged"] else ""
       rows.append([f"{case} {n}{flag}"] + cases[n][case] + [max(cases[n][case])])
-  print(_table(["case, gains"] + [f"e{j + 1}" for j in range(6)] + ["max"], rows))
+  print(_table(["case, gains"] + [f"e{j}" for j in joints] + ["max"], rows))
   print("\ngains:")
-  rows = [[f"{field} {n}"] + np.asarray(getattr(candidates[n], field)).tolist()
-          for field in paper._fields for n in names]
-  print(_table(["field, gains"] + [f"j{j + 1}" for j in range(6)], rows))
-
-  tuned_dt = discrete["tuned"]
-  warnings = []
-  if not tuned_dt["within_margin"]:
-    warnings.append(f"tuned gains exceed the discrete-time margin: dt max(psi/a, alpha) = "
-                    f"{tuned_dt['max_ratio']:.3g} > {spec.loss.stability_margin} "
-                    "(the sampled loop is unstable at 2)")
-  if not half_dt["tuned"]["ok"]:
-    warnings.append(f"the tuned performance changes by "
-                    f"{half_dt['tuned']['relative_change']:.1%} "
-                    f"with dt halved (tolerance {spec.half_dt_tolerance:.0%}): the gains "
-                    "may rely on the sampling")
-  for w in warnings:
+  fields = comparison.gains["paper"]._fields
+  rows = [[f"{field} {n}"] + np.asarray(getattr(comparison.gains[n], field)).tolist()
+          for field in fields for n in names]
+  print(_table(["field, gains"] + [f"j{j}" for j in joints], rows))
+  for w in comparison.warnings:
     print(f"warning: {w}", file=sys.stderr)
+  tuned_dt, tuned_half = comparison.discrete_time["tuned"], half_dt["tuned"]
   print(f"\ndiscrete-time check: tuned dt max(psi/a, alpha) = {tuned_dt['max_ratio']:.3g} "
         f"(margin {spec.loss.stability_margin}, limit 2); performance change with dt/2 "
-        f"{half_dt['tuned']['relative_change']:.2%}")
-
-  metadata = dict(
-      config=os.path.abspath(args.config), quick=args.quick, controller=spec.controller,
-      tuned=list(spec.params.tune), shared=list(spec.params.shared),
-      initial_val_loss=result.initial_val_loss, best_val_loss=result.best_val_loss,
-      best_step=result.best_step, steps_run=len(result.history),
-      horizon=spec.rollout.horizon, dt=spec.rollout.dt, switching=spec.rollout.switching)
-  gains_io.save_gains(out / "gains.json", {spec.controller: result.gains}, metadata)
-  plot_loss_curve(result.history, out / "loss_curve.png", result.initial_val_loss)
-  step_times = [r.step_time for r in result.history]
-  report = dict(
-      metadata=metadata,
-      spec=tuning.spec_to_dict(spec),
-      stop_reason=result.stop_reason,
-      tuning_seconds=tuning_s,
-      wall_seconds=time.perf_counter() - run_started,
-      median_step_seconds=float(np.median(step_times[1:] or step_times or [float("nan")])),
-      first_step_seconds=step_times[0] if step_times else None,
-      median_validation_seconds=float(np.median([r.val_time for r in result.history]))
-      if result.history else None,
-      normalizers=np.asarray(result.normalizers).tolist(),
-      history=[r._asdict() for r in result.history],
-      gains={n: gains_io.gains_to_dict(g) for n, g in candidates.items()},
-      validation=validation_rows, half_dt=half_dt, discrete_time=discrete,
-      paper_cases=cases, warnings=warnings)
-  (out / "report.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
-  print(f"wrote {out / 'gains.json'}, {out / 'loss_curve.png'}, {out / 'report.json'}, "
-        f"{out / 'log.jsonl'}")
-  print(f"wall time {time.perf_counter() - run_started:.1f} s (start-up, compilation, tuning "
-        f"and checks), of which tuning {tuning_s:.1f} s")
-  return 0
+        f"{tuned_half['relative_change']:.2%}")

@@ -1,0 +1,126 @@
+"""Gain tuning by gradient descent through the batched rollout (optax).
+
+The tuner minimises a risk measure of per-rollout costs over a batch of
+scenarios (a PDT fault, eq. (2), and a perturbed plant each):
+
+  cost_b = w_ise I_b / I_0 + w_max S_b / S_0 + w_effort E_b / E_0
+           + w_chatter V_b / V_0 + stability penalty_b + divergence penalty_b
+  loss   = mean_b cost_b   or   CVaR_beta = mean of the worst ceil(beta B) costs
+
+with the tracking terms I = sum_j int e_j^2 dt (whole horizon) and S = the
+mean over joints of a smooth max |e_j| for t >= transient
+(``metrics.soft_max_error``), the effort E = sum_j int tau_j^2 dt and the
+chattering V = sum_j sum_k |tau_j[k] - tau_j[k-1]| (total variation of tau_c).
+I_0, S_0, E_0, V_0 are the batch means for the initial gains, so the weights
+are relative and the initial mean cost is the sum of the weights.
+
+Tunable gains (``Gains`` fields alpha, boundary a, delta, and psi0: k of
+eq. (25) for SMC, psi_hat(0) of eq. (8) for ASMC) are optimised as
+unconstrained parameters theta with gain = exp(theta) or softplus(theta), per
+joint or one value shared by all joints.
+
+Discrete-time limit: the controller is sampled every dt with the torque held,
+so inside the boundary layer s[k+1] ~ (1 - dt psi / a) s[k]: the sampled loop
+is unstable once psi / a dt > 2, long before the continuous one. A tuner that
+pushed psi / a up would "win" on integration artefacts. The stability penalty
+
+  w_stab sum_j relu(r_j - margin)^2 / margin^2,   r_j = dt max(psi_hat_j(T) / a_j, alpha_j)
+
+(psi_hat is non-decreasing, so its final value is its maximum) keeps the gains
+below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluates tuned gains
+with dt halved, and ``discrete_time_report`` flags gains past the margin.
+Near the limit the derivative through the rollout itself explodes, so the
+gradient is assembled per rollout: one with r above ``trust_ratio`` (1 by
+default) or with a non-finite gradient contributes only its penalty's
+derivative at a fixed trajectory (``_batch_loss_and_grad``).
+
+Everything heavy is one of two jitted functions of the gains,
+``loss_and_grad`` and ``evaluate``; both call the one ``rollout`` under
+``vmap``. The optimiser step (chain rule through the reparameterisation,
+clipping, Adam, the finite guard) is a third, small jitted function.
+
+Modules, each knowing only those above it: ``spec`` (the problem and its
+TOML reader), ``scenarios``, ``loss``, ``params`` (reparameterisation and
+optimiser step), ``loop`` (``tune``), ``report`` (checks of tuned gains and
+the record of a run).
+"""
+
+from asmc_jax.tuning.spec import (CONTROLLERS, ENGINES, MAX_SCENARIOS, OPTIMIZERS,
+                                  PAPER_PLANT_SCALE, PHI_DISTRIBUTIONS, RISKS, TRANSFORMS,
+                                  TUNABLE, LossSpec, OptimizerSpec, ParamSpec, ScenarioSpec,
+                                  TuneSpec, check_spec, load_spec, paper_gains,
+                                  spec_from_dict, spec_to_dict)
+from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
+from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, cost_terms,
+                                  evaluate, loss_and_grad, metrics_cost, normalizers_for,
+                                  risk_measure, rollout_cost, stability_penalty,
+                                  stability_ratio)
+from asmc_jax.tuning.loss import _batch_loss_and_grad, _direct_stability_ratio
+from asmc_jax.tuning.params import (Params, gains_from_params, guarded_update, init_params,
+                                    make_optimizer, make_step)
+from asmc_jax.tuning.loop import StepRecord, TuneResult, device_shardings, setup, tune
+from asmc_jax.tuning.report import (Comparison, candidate_gains, compare,
+                                    discrete_time_report, evaluate_paper_cases,
+                                    half_dt_check, half_dt_config, run_metadata, run_report,
+                                    step_log_line, summarize, tuned_gains_warnings)
+
+__all__ = (
+    "CONTROLLERS",
+    "ENGINES",
+    "MAX_SCENARIOS",
+    "OPTIMIZERS",
+    "PAPER_PLANT_SCALE",
+    "PHI_DISTRIBUTIONS",
+    "RISKS",
+    "TRANSFORMS",
+    "TUNABLE",
+    "Comparison",
+    "LossAux",
+    "LossSpec",
+    "OptimizerSpec",
+    "ParamSpec",
+    "Params",
+    "RolloutCost",
+    "ScenarioSpec",
+    "Scenarios",
+    "StepRecord",
+    "Terms",
+    "TuneResult",
+    "TuneSpec",
+    "batch_loss",
+    "candidate_gains",
+    "check_spec",
+    "compare",
+    "cost_terms",
+    "device_shardings",
+    "discrete_time_report",
+    "evaluate",
+    "evaluate_paper_cases",
+    "gains_from_params",
+    "guarded_update",
+    "half_dt_check",
+    "half_dt_config",
+    "init_params",
+    "load_spec",
+    "loss_and_grad",
+    "make_optimizer",
+    "make_step",
+    "metrics_cost",
+    "normalizers_for",
+    "paper_gains",
+    "paper_scenarios",
+    "risk_measure",
+    "rollout_cost",
+    "run_metadata",
+    "run_report",
+    "sample_scenarios",
+    "setup",
+    "spec_from_dict",
+    "spec_to_dict",
+    "stability_penalty",
+    "stability_ratio",
+    "step_log_line",
+    "summarize",
+    "tune",
+    "tuned_gains_warnings",
+)

@@ -1,0 +1,223 @@
+"""Checks and reports of tuned gains: dt halved, the sampled-loop margin, the
+paper's cases, and the record of a run (``report.json``, ``log.jsonl``).
+"""
+
+import dataclasses
+import os
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import controllers, gains_io, paper
+from asmc_jax.robot import Robot
+from asmc_jax.rollout import RolloutConfig
+from asmc_jax.tuning.loop import StepRecord, TuneResult, setup
+from asmc_jax.tuning.loss import LossAux, Terms, evaluate
+from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios
+from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict
+
+
+def half_dt_config(config: RolloutConfig) -> RolloutConfig:
+  """``config`` with the control sample time (and plant step) halved."""
+  return dataclasses.replace(config, dt=config.dt / 2)
+
+
+def half_dt_check(gains: controllers.Gains, scenarios: Scenarios, model: Robot, reference,
+                  normalizers, spec: TuneSpec) -> dict[str, float]:
+  """Performance of ``gains`` at dt and at dt / 2 on the same scenarios.
+
+  The performance is the loss without the stability penalty (which depends on
+  dt by design). Each of its terms is a time integral or a dt-independent sum,
+  so gains that do not lean on the sampling give nearly the same value.
+
+  Returns:
+    ``{"performance", "performance_half_dt", "relative_change", "ok",
+    "loss", "loss_half_dt"}``.
+  """
+  loss, aux = evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
+                       spec.loss, spec.engine)
+  loss_half, aux_half = evaluate(gains, scenarios, model, reference, normalizers,
+                                 half_dt_config(spec.rollout), spec.loss, spec.engine)
+  base, half = float(aux.performance), float(aux_half.performance)
+  change = abs(half - base) / max(abs(base), 1e-30)
+  return dict(performance=base, performance_half_dt=half, relative_change=change,
+              ok=bool(change <= spec.half_dt_tolerance), loss=float(loss),
+              loss_half_dt=float(loss_half))
+
+
+def discrete_time_report(gains: controllers.Gains, aux: LossAux, dt: float,
+                         margin: float) -> dict[str, Any]:
+  """How close ``gains`` sit to the sampled-loop limit dt psi / a = 2.
+
+  Returns:
+    per-joint max over the batch of dt psi_hat_max / a and dt alpha, the max
+    ratio, and flags ``within_margin`` (<= margin) and ``unstable_sampled``
+    (>= 2, the explicit-sampling limit).
+  """
+  ratio = np.asarray(aux.stability_ratio).max(axis=0)
+  psi_max = np.maximum(np.asarray(aux.metrics.final_psi_hat).max(axis=0),
+                       np.asarray(gains.psi0))
+  return dict(
+      psi_over_a_dt=(dt * psi_max / np.asarray(gains.boundary)).tolist(),
+      alpha_dt=(dt * np.asarray(gains.alpha)).tolist(),
+      max_ratio=float(ratio.max()), margin=margin,
+      within_margin=bool(ratio.max() <= margin),
+      unstable_sampled=bool(ratio.max() >= 2.0))
+
+
+def summarize(aux: LossAux, loss: float) -> dict[str, Any]:
+  """Batch statistics of one evaluation, as plain floats."""
+  m = aux.metrics
+  live = ~np.asarray(m.diverged)
+  mean = lambda x: float(np.mean(np.asarray(x)[live])) if live.any() else float("nan")
+  return dict(
+      loss=float(loss), performance=float(aux.performance),
+      ise=mean(aux.terms.ise), soft_max=mean(aux.terms.soft_max),
+      effort=mean(aux.terms.effort),
+      chattering=mean(aux.terms.chattering),
+      max_abs_error=mean(np.max(np.asarray(m.max_abs_error), axis=-1)),
+      worst_max_abs_error=float(np.max(np.asarray(m.max_abs_error)[live])) if live.any()
+      else float("nan"),
+      soft_max_error=mean(np.mean(np.asarray(m.soft_max_error), axis=-1)),
+      max_abs_tau=mean(np.max(np.asarray(m.max_abs_tau), axis=-1)),
+      diverged=int((~live).sum()),
+      max_stability_ratio=float(np.max(np.asarray(aux.stability_ratio))))
+
+
+def evaluate_paper_cases(gains: controllers.Gains, model: Robot, reference,
+                         spec: TuneSpec) -> dict[str, list[float]]:
+  """max |e| per joint after the transient (1 s) in the paper's normal, case 1 and case 2
+  (Sec. 4; plant = nominal x 1.1).
+
+  Returns:
+    ``{case: [n floats]}`` plus ``"<case>_diverged"`` flags.
+  """
+  config = dataclasses.replace(spec.rollout, horizon=spec.paper_horizon,
+                               transient=paper.TRANSIENT, checkpoint_every=0)
+  scenarios = paper_scenarios(model)
+  ones = jnp.ones(len(Terms._fields), model.mass.dtype)
+  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss, spec.engine)
+  out = {}
+  for i, case in enumerate(paper.CASES):
+    out[case] = np.asarray(aux.metrics.max_abs_error[i]).tolist()
+    out[f"{case}_diverged"] = bool(aux.metrics.diverged[i])
+  return out
+
+
+# --- The record of a run ---------------------------------------------------------------
+
+
+def step_log_line(record: StepRecord, wall_s: float) -> dict[str, Any]:
+  """One line of ``log.jsonl``: ``record`` (times as ``step_s``, ``val_s``) and the wall
+  time since the start of the run ``wall_s`` [s]."""
+  line = dict(record._asdict())
+  line["step_s"], line["val_s"] = line.pop("step_time"), line.pop("val_time")
+  line["wall_s"] = wall_s
+  return line
+
+
+class Comparison(NamedTuple):
+  """Candidate gains side by side: each dict maps a candidate's name (``"paper"``,
+  ``"initial"`` where the initial gains are not the paper's, ``"tuned"``) to its entry.
+
+  Attributes:
+    gains: the ``Gains``.
+    validation: ``summarize`` of the held-out batch.
+    discrete_time: ``discrete_time_report`` on that batch.
+    half_dt: ``half_dt_check`` on that batch.
+    paper_cases: ``evaluate_paper_cases``.
+    warnings: what the checks found wrong with the tuned gains, one sentence each.
+  """
+
+  gains: dict[str, controllers.Gains]
+  validation: dict[str, dict]
+  discrete_time: dict[str, dict]
+  half_dt: dict[str, dict]
+  paper_cases: dict[str, dict]
+  warnings: list[str]
+
+
+def candidate_gains(spec: TuneSpec, result: TuneResult, dtype) -> dict[str, controllers.Gains]:
+  """The paper's gains, the initial ones unless they are the paper's, the tuned ones."""
+  published = paper_gains(spec.controller, dtype)
+  candidates = {"paper": published}
+  initial = result.initial_gains
+  if not all(np.allclose(getattr(initial, f), getattr(published, f))
+             for f in published._fields):
+    candidates["initial"] = initial
+  candidates["tuned"] = result.gains
+  return candidates
+
+
+def tuned_gains_warnings(spec: TuneSpec, discrete_time: dict, half_dt: dict) -> list[str]:
+  """Warnings on the tuned gains: past the sampled-loop margin, or a performance that
+  moves with dt halved by more than ``spec.half_dt_tolerance``."""
+  warnings = []
+  if not discrete_time["within_margin"]:
+    warnings.append(f"tuned gains exceed the discrete-time margin: dt max(psi/a, alpha) = "
+                    f"{discrete_time['max_ratio']:.3g} > {spec.loss.stability_margin} "
+                    "(the sampled loop is unstable at 2)")
+  if not half_dt["ok"]:
+    warnings.append(f"the tuned performance changes by {half_dt['relative_change']:.1%} "
+                    f"with dt halved (tolerance {spec.half_dt_tolerance:.0%}): the gains "
+                    "may rely on the sampling")
+  return warnings
+
+
+def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
+  """The paper's, the initial and the tuned gains on ``result``'s held-out batch, with
+  dt halved, and in the paper's cases."""
+  model, reference, _, _, _ = setup(spec)
+  candidates = candidate_gains(spec, result, model.mass.dtype)
+  validation, discrete, half_dt, cases = {}, {}, {}, {}
+  for name, gains in candidates.items():
+    loss, aux = evaluate(gains, result.val, model, reference, result.normalizers,
+                         spec.rollout, spec.loss)
+    validation[name] = summarize(aux, float(loss))
+    discrete[name] = discrete_time_report(gains, aux, spec.rollout.dt,
+                                          spec.loss.stability_margin)
+    half_dt[name] = half_dt_check(gains, result.val, model, reference, result.normalizers,
+                                  spec)
+    cases[name] = evaluate_paper_cases(gains, model, reference, spec)
+  warnings = tuned_gains_warnings(spec, discrete["tuned"], half_dt["tuned"])
+  return Comparison(candidates, validation, discrete, half_dt, cases, warnings)
+
+
+def run_metadata(spec: TuneSpec, result: TuneResult, config_path: str,
+                 quick: bool) -> dict[str, Any]:
+  """What ``gains.json`` records of the run that tuned its gains."""
+  return dict(
+      config=os.path.abspath(config_path), quick=quick, controller=spec.controller,
+      tuned=list(spec.params.tune), shared=list(spec.params.shared),
+      initial_val_loss=result.initial_val_loss, best_val_loss=result.best_val_loss,
+      best_step=result.best_step, steps_run=len(result.history),
+      horizon=spec.rollout.horizon, dt=spec.rollout.dt, switching=spec.rollout.switching)
+
+
+def run_report(spec: TuneSpec, result: TuneResult, comparison: Comparison,
+               metadata: dict, tuning_seconds: float, wall_seconds: float) -> dict[str, Any]:
+  """``report.json``: the spec, the history, the timings and ``comparison``.
+
+  Args:
+    tuning_seconds: wall time of ``tune`` (compilation included) [s].
+    wall_seconds: wall time of the whole run so far (start-up included) [s].
+  """
+  history = result.history
+  step_times = [r.step_time for r in history]
+  return dict(
+      metadata=metadata,
+      spec=spec_to_dict(spec),
+      stop_reason=result.stop_reason,
+      tuning_seconds=tuning_seconds,
+      wall_seconds=wall_seconds,
+      median_step_seconds=float(np.median(step_times[1:] or step_times or [float("nan")])),
+      first_step_seconds=step_times[0] if step_times else None,
+      median_validation_seconds=float(np.median([r.val_time for r in history]))
+      if history else None,
+      normalizers=np.asarray(result.normalizers).tolist(),
+      history=[r._asdict() for r in history],
+      gains={n: gains_io.gains_to_dict(g) for n, g in comparison.gains.items()},
+      validation=comparison.validation, half_dt=comparison.half_dt,
+      discrete_time=comparison.discrete_time, paper_cases=comparison.paper_cases,
+      warnings=comparison.warnings)

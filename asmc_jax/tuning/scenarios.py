@@ -1,0 +1,50 @@
+"""Batches of closed-loop scenarios: a PDT fault (eq. (2)) and a perturbed plant each."""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from asmc_jax import paper
+from asmc_jax.faults import Fault
+from asmc_jax.robot import Robot, random_parameter_errors, scale_parameters
+from asmc_jax.tuning.spec import ScenarioSpec
+
+
+class Scenarios(NamedTuple):
+  """A batch of B closed-loop scenarios.
+
+  Attributes:
+    plant: ``Robot`` with a leading axis B on every leaf.
+    fault: ``Fault`` with phi (B, n) and onset (B,).
+  """
+
+  plant: Robot
+  fault: Fault
+
+
+def sample_scenarios(key: jax.Array, nominal: Robot, spec: ScenarioSpec,
+                     num: int) -> Scenarios:
+  """``num`` scenarios drawn from ``spec``; dtype that of ``nominal``."""
+  dtype = nominal.mass.dtype
+  n = nominal.num_joints
+  key_phi, key_onset, key_plant = jax.random.split(key, 3)
+  if spec.phi == "uniform":
+    phi = jax.random.uniform(key_phi, (num, n), dtype, spec.phi_low, spec.phi_high)
+  else:
+    table = jnp.asarray(spec.phi_list, dtype)
+    phi = table[jnp.arange(num) % table.shape[0]]
+  onset = jax.random.uniform(key_onset, (num,), dtype, spec.onset_low, spec.onset_high)
+  base = scale_parameters(nominal, spec.plant_scale, spec.fields)
+  plant = random_parameter_errors(key_plant, base, spec.parameter_error, num, spec.fields)
+  return Scenarios(plant=plant, fault=Fault(phi, onset))
+
+
+def paper_scenarios(nominal: Robot) -> Scenarios:
+  """The paper's cases (normal, case 1, case 2; Sec. 4) on its plant, nominal x 1.1."""
+  dtype = nominal.mass.dtype
+  num = len(paper.CASES)
+  plant = scale_parameters(nominal, paper.PLANT_SCALE)
+  plant = jax.tree.map(lambda x: jnp.broadcast_to(x, (num,) + x.shape), plant)
+  phi = jnp.asarray([paper.CASE_PHI[c] for c in paper.CASES], dtype)
+  return Scenarios(plant=plant, fault=Fault(phi, jnp.zeros(num, dtype)))

@@ -1,0 +1,405 @@
+"""A tuning problem: its frozen dataclasses, their checks and the TOML reader.
+
+``TuneSpec`` and its sections are static arguments of ``jit`` (a change
+recompiles). ``load_spec`` reads ``tuning/*.toml`` through ``spec_from_dict``;
+``check_spec`` refuses an inconsistent spec, naming the option.
+"""
+
+import dataclasses
+from typing import Any, Mapping, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from asmc_jax import controllers, paper, schema, validation
+from asmc_jax.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
+from asmc_jax.rollout import RolloutConfig
+
+ENGINES = ("xla", "fused")
+CONTROLLERS = ("asmc", "smc")
+TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0"),
+           "smc": ("alpha", "boundary", "psi0")}
+TRANSFORMS = ("log", "softplus")
+RISKS = ("mean", "cvar")
+OPTIMIZERS = ("adam", "adamw", "sgd")
+PHI_DISTRIBUTIONS = ("uniform", "list")
+PAPER_PLANT_SCALE = paper.PLANT_SCALE
+# Scenarios per batch above which a spec is refused unless ``allow_large``
+# (``batch.allow_large = true``): each is a rollout per step, its reverse pass kept.
+MAX_SCENARIOS = 10**6
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+  """Which gains are tuned and how they are kept positive.
+
+  Attributes:
+    tune: names of tuned ``Gains`` fields (SMC: alpha, boundary, psi0; ASMC:
+      also delta).
+    shared: tuned fields with one value for all joints.
+    transform: ``"log"`` (gain = exp(theta)) or ``"softplus"``.
+  """
+
+  tune: tuple[str, ...] = ("alpha", "boundary", "delta")
+  shared: tuple[str, ...] = ()
+  transform: str = "log"
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioSpec:
+  """The distribution of training and validation scenarios.
+
+  Attributes:
+    phi: ``"uniform"`` (phi ~ U[phi_low, phi_high]^n) or ``"list"`` (cycle
+      through ``phi_list``; a batch of L x P rollouts pairs every phi with P
+      plants).
+    phi_low, phi_high: bounds of the uniform distribution, in [0, 1].
+    phi_list: fault vectors for ``"list"``, each of length n.
+    onset_low, onset_high: fault onset ~ U[onset_low, onset_high] [s].
+    plant_scale: the plants are the nominal robot scaled by this (1.1 is the
+      paper's "10 % error in all parameters") ...
+    parameter_error: ... then given independent errors U[-e, e].
+    fields: perturbed ``Robot`` fields.
+  """
+
+  phi: str = "uniform"
+  phi_low: float = 0.5
+  phi_high: float = 1.0
+  phi_list: tuple[tuple[float, ...], ...] = ()
+  onset_low: float = 0.0
+  onset_high: float = 0.0
+  plant_scale: float = 1.0
+  parameter_error: float = 0.1
+  fields: tuple[str, ...] = INERTIAL_FIELDS
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSpec:
+  """Per-rollout cost and the risk measure over the batch (static: recompiles).
+
+  Attributes:
+    ise_weight: weight of sum_j int e_j^2 dt over the horizon.
+    soft_max_weight: weight of the mean over joints of the smooth max |e_j|
+      for t >= transient.
+    effort_weight: weight of sum_j int tau_j^2 dt.
+    chattering_weight: weight of the total variation of tau_c.
+    risk: ``"mean"`` or ``"cvar"`` (mean of the worst ``cvar_fraction``).
+    cvar_fraction: beta in (0, 1].
+    stability_margin: allowed dt max(psi / a, alpha).
+    stability_weight: weight of the squared hinge past the margin.
+    divergence_penalty: cost added to a diverged rollout (no gradient; it
+      keeps truncated accumulators from looking cheap).
+    trust_ratio: a rollout whose largest dt max(psi / a, alpha) exceeds this
+      contributes to the gradient only through its stability penalty, taken
+      with the trajectory held fixed: the derivative through a loop this close
+      to the sampling limit grows geometrically with the horizon (measured on
+      the IRB 120 over 2 s: |grad| ~1e3 below 1.25, 1e9 to inf above 1.5).
+  """
+
+  ise_weight: float = 1.0
+  soft_max_weight: float = 0.0
+  effort_weight: float = 0.0
+  chattering_weight: float = 0.0
+  risk: str = "mean"
+  cvar_fraction: float = 0.25
+  stability_margin: float = 0.5
+  stability_weight: float = 100.0
+  divergence_penalty: float = 10.0
+  trust_ratio: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSpec:
+  """optax optimiser, clipping and stopping rules.
+
+  Attributes:
+    name: ``"adam"``, ``"adamw"`` or ``"sgd"``.
+    learning_rate: step size in theta (log-gains: relative change per step).
+    steps: maximum number of optimisation steps.
+    clip_norm: ``optax.clip_by_global_norm`` threshold.
+    patience: stop after this many validations without improvement; 0 never.
+    min_improvement: relative decrease of the validation loss that counts.
+    eval_every: validate every this many steps.
+    max_rejections: stop after this many consecutive non-finite steps.
+    resample: draw a fresh training batch every step (else one fixed batch).
+  """
+
+  name: str = "adam"
+  learning_rate: float = 0.05
+  steps: int = 100
+  clip_norm: float = 1.0
+  patience: int = 20
+  min_improvement: float = 1e-4
+  eval_every: int = 1
+  max_rejections: int = 10
+  resample: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+  """A whole tuning problem; ``load_spec`` reads it from TOML.
+
+  Attributes:
+    controller: ``"asmc"`` or ``"smc"``.
+    init: initial gains (the paper's unless the config gives others).
+    rollout: static rollout options (``record_every`` is forced to 0).
+    params, scenarios, loss, optimizer: see their classes.
+    train_size, validation_size: batch sizes.
+    seed: PRNG seed of the scenarios.
+    dtype: ``"float32"`` or ``"float64"``.
+    paper_horizon: horizon of the paper-case evaluation [s].
+    half_dt_tolerance: allowed relative change of the validation loss with dt halved.
+    allow_large: allow batches above ``MAX_SCENARIOS``.
+    engine: ``"xla"`` (reverse mode through ``rollout``; any plant) or
+      ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
+      pure-JAX plant).
+  """
+
+  controller: str = "asmc"
+  init: Optional[controllers.Gains] = dataclasses.field(default=None, compare=False)
+  rollout: RolloutConfig = RolloutConfig(horizon=2.0, record_every=0)
+  params: ParamSpec = ParamSpec()
+  scenarios: ScenarioSpec = ScenarioSpec()
+  loss: LossSpec = LossSpec()
+  optimizer: OptimizerSpec = OptimizerSpec()
+  train_size: int = 16
+  validation_size: int = 16
+  seed: int = 0
+  dtype: str = "float32"
+  paper_horizon: float = 4.0
+  half_dt_tolerance: float = 0.05
+  allow_large: bool = False
+  engine: str = "xla"
+
+
+def paper_gains(controller: str, dtype=None) -> controllers.Gains:
+  """The paper's gains (Sec. 4) of ``"asmc"`` or ``"smc"``.
+
+  The leaves are strongly typed ``dtype`` arrays (JAX's default float if None),
+  as ``evaluate`` and ``loss_and_grad`` should get them: a weakly typed gain
+  would compile them a second time.
+  """
+  validation.check_choice("controller", controller, CONTROLLERS)
+  gains = controllers.asmc_gains() if controller == "asmc" else controllers.smc_gains()
+  dtype = dtype or jnp.zeros(()).dtype
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
+
+
+def check_positive_start(gains: controllers.Gains, params: ParamSpec) -> None:
+  """Every tuned gain starts > 0, as the log / softplus reparameterisation needs."""
+  for name in params.tune:
+    value = np.asarray(getattr(gains, name))
+    if np.any(value <= 0):
+      raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
+                       f"(the {params.transform} reparameterisation needs a positive "
+                       f"start); set init.{name} > 0 in the config")
+
+
+def check_spec(spec: TuneSpec) -> None:
+  """Raises ``ValueError`` naming the first inconsistent option of ``spec``."""
+  n = paper.NUM_JOINTS
+  schema.check_field_types("", spec)
+  for section in ("params", "scenarios", "loss", "optimizer"):
+    schema.check_field_types(section, getattr(spec, section))
+  for i, phi in enumerate(spec.scenarios.phi_list):
+    if not isinstance(phi, (tuple, list)) or not all(map(schema.is_number, phi)):
+      schema.fail(f"scenarios.phi_list[{i}]", phi, f"it must be a list of {n} numbers")
+  if not isinstance(spec.rollout, RolloutConfig):
+    raise ValueError(f"rollout={spec.rollout!r} is not allowed; give a RolloutConfig")
+  validation.check_window(spec.rollout, "rollout.")
+  for name in ("train_size", "validation_size"):
+    size = getattr(spec, name)
+    if isinstance(size, int) and size > MAX_SCENARIOS and not spec.allow_large:
+      raise ValueError(f"{name} (batch.{name.split('_')[0]})={size} is not allowed; at most "
+                       f"{MAX_SCENARIOS} scenarios per "
+                       "batch (each is a rollout per step); set batch.allow_large = true "
+                       "to run it anyway")
+  validation.check_choice("controller", spec.controller, CONTROLLERS)
+  p = spec.params
+  schema.names("params.tune", p.tune, TUNABLE[spec.controller])
+  if not p.tune:
+    raise ValueError("params.tune is empty; name at least one of "
+                     f"{TUNABLE[spec.controller]}")
+  for name in schema.names("params.shared", p.shared):
+    if name not in p.tune:
+      raise ValueError(f"params.shared entry {name!r} is not tuned; tuned: {p.tune}")
+  validation.check_choice("params.transform", p.transform, TRANSFORMS)
+  s = spec.scenarios
+  validation.check_choice("scenarios.phi", s.phi, PHI_DISTRIBUTIONS)
+  validation.check_in_range("scenarios.phi_low", s.phi_low, 0.0, 1.0)
+  validation.check_in_range("scenarios.phi_high", s.phi_high, 0.0, 1.0)
+  if s.phi_low > s.phi_high:
+    raise ValueError(f"scenarios.phi_low={s.phi_low} exceeds phi_high={s.phi_high}")
+  if s.phi == "list":
+    if not s.phi_list:
+      raise ValueError("scenarios.phi='list' needs a non-empty scenarios.phi_list")
+    for i, phi in enumerate(s.phi_list):
+      if len(phi) != n:
+        raise ValueError(f"scenarios.phi_list[{i}] has {len(phi)} entries; expected {n}")
+      validation.check_in_range(f"scenarios.phi_list[{i}]", phi, 0.0, 1.0)
+  validation.check_finite_scalar("scenarios.onset_low", s.onset_low)
+  validation.check_finite_scalar("scenarios.onset_high", s.onset_high)
+  if not 0.0 <= s.onset_low <= s.onset_high:
+    raise ValueError(f"scenarios onset range [{s.onset_low}, {s.onset_high}] is not "
+                     "allowed; it must satisfy 0 <= onset_low <= onset_high")
+  validation.check_positive_scalar("scenarios.plant_scale", s.plant_scale)
+  validation.check_in_range("scenarios.parameter_error", s.parameter_error, 0.0, 0.9)
+  schema.names("scenarios.fields", s.fields, PERTURBABLE_FIELDS)
+  l = spec.loss
+  validation.check_choice("loss.risk", l.risk, RISKS)
+  if not 0.0 < l.cvar_fraction <= 1.0:
+    raise ValueError(f"loss.cvar_fraction={l.cvar_fraction} is not allowed; it must be in (0, 1]")
+  for name in ("ise_weight", "soft_max_weight", "effort_weight", "chattering_weight",
+               "stability_weight", "divergence_penalty"):
+    value = getattr(l, name)
+    validation.check_finite_scalar(f"loss.{name}", value)
+    if value < 0:
+      raise ValueError(f"loss.{name}={value} is not allowed; it must be >= 0")
+  if l.ise_weight + l.soft_max_weight + l.effort_weight + l.chattering_weight <= 0:
+    raise ValueError("loss weights are all zero; give ise_weight, soft_max_weight, "
+                     "effort_weight or chattering_weight > 0")
+  validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
+  validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
+  if l.soft_max_weight > 0 and spec.rollout.horizon <= spec.rollout.transient:
+    raise ValueError(f"loss.soft_max_weight > 0 uses t >= transient={spec.rollout.transient} "
+                     f"s, but horizon={spec.rollout.horizon} s leaves no samples; "
+                     "lengthen the horizon, shorten rollout.transient or use ise_weight")
+  o = spec.optimizer
+  validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
+  validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
+  validation.check_int("optimizer.steps", o.steps, minimum=0)
+  validation.check_positive_scalar("optimizer.clip_norm", o.clip_norm)
+  validation.check_int("optimizer.patience", o.patience, minimum=0)
+  validation.check_finite_scalar("optimizer.min_improvement", o.min_improvement)
+  validation.check_int("optimizer.eval_every", o.eval_every, minimum=1)
+  validation.check_int("optimizer.max_rejections", o.max_rejections, minimum=1)
+  validation.check_int("train_size", spec.train_size, minimum=1)
+  validation.check_int("validation_size", spec.validation_size, minimum=1)
+  validation.check_int("seed", spec.seed, minimum=0)
+  validation.check_choice("engine", spec.engine, ENGINES)
+  if spec.engine == "fused" and spec.rollout.plant != "jax":
+    raise ValueError(f"engine='fused' needs rollout.plant='jax', got {spec.rollout.plant!r}")
+  validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
+  validation.check_positive_scalar("paper_horizon", spec.paper_horizon)
+  if spec.paper_horizon <= paper.TRANSIENT:
+    raise ValueError(f"paper_horizon={spec.paper_horizon} is not allowed; the paper cases "
+                     f"report max |e| for t >= {paper.TRANSIENT:g} s, so it must exceed "
+                     f"{paper.TRANSIENT:g}")
+  validation.check_positive_scalar("half_dt_tolerance", spec.half_dt_tolerance)
+  if spec.rollout.record_every:
+    raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
+  init = spec.init if spec.init is not None else paper_gains(spec.controller)
+  validation.check_gains(init, n)
+  if spec.controller == "smc" and np.any(np.asarray(init.delta) != 0):
+    raise ValueError("init.delta must be 0 for controller 'smc'")
+  check_positive_start(init, p)
+
+
+# --- TOML ------------------------------------------------------------------------
+
+_SECTIONS = ("rollout", "init", "params", "scenarios", "loss", "optimizer",
+             "batch", "evaluation", "quick")
+_TOP = ("controller", "dtype", "seed", "engine")
+_ROLLOUT_KEYS = ("dt", "horizon", "integrator", "plant_substeps", "switching",
+                 "plant", "transient", "position_limit", "velocity_limit",
+                 "checkpoint_every")
+
+
+def _section(config: Mapping, name: str, allowed) -> dict:
+  """The table ``[name]`` of ``config`` ({} if absent), its keys in ``allowed``."""
+  table = schema.table(name, config.get(name, {}))
+  schema.check_keys(name, table, allowed)
+  return table
+
+
+def _fields_of(cls) -> tuple[str, ...]:
+  return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def spec_from_dict(config: Mapping, quick: bool = False,
+                   steps: Optional[int] = None) -> TuneSpec:
+  """A ``TuneSpec`` from a parsed TOML document (see ``tuning/*.toml``).
+
+  Args:
+    config: the document; sections ``rollout``, ``init``, ``params``,
+      ``scenarios``, ``loss``, ``optimizer``, ``batch``, ``evaluation`` and
+      ``quick`` (same sections, merged over the others when ``quick``).
+    quick: apply the ``[quick]`` overrides.
+    steps: override ``optimizer.steps``.
+
+  Raises:
+    ValueError: unknown keys or values out of range.
+  """
+  schema.check_keys("", config, _TOP + _SECTIONS)
+  config = dict(config)
+  overrides = config.pop("quick", {})
+  if quick:
+    schema.check_keys("quick", schema.table("quick", overrides), _SECTIONS[:-1] + _TOP)
+    config = schema.merge(config, overrides)
+  controller = config.get("controller", "asmc")
+  validation.check_choice("controller", controller, CONTROLLERS)
+  dtype = config.get("dtype", "float32")
+  validation.check_choice("dtype", dtype, ("float32", "float64"))
+  rollout_kw = _section(config, "rollout", _ROLLOUT_KEYS)
+  rollout_cfg = RolloutConfig(**{"horizon": 2.0, **rollout_kw, "record_every": 0})
+  init_kw = _section(config, "init", controllers.Gains._fields)
+  base = paper_gains(controller)
+  init = controllers.Gains(**{
+      f: jnp.asarray(np.asarray(schema.per_joint(f"init.{f}", init_kw[f]), float))
+      if f in init_kw else getattr(base, f)
+      for f in controllers.Gains._fields})
+  params_kw = _section(config, "params", _fields_of(ParamSpec))
+  for key in ("tune", "shared"):
+    if key in params_kw:
+      params_kw[key] = schema.names(f"params.{key}", params_kw[key])
+  if "tune" not in params_kw and controller == "smc":
+    params_kw["tune"] = TUNABLE["smc"]
+  scen_kw = _section(config, "scenarios", _fields_of(ScenarioSpec))
+  if "phi_list" in scen_kw:
+    phi_list = scen_kw["phi_list"]
+    if not isinstance(phi_list, list) or not all(isinstance(p, list) for p in phi_list):
+      schema.fail("scenarios.phi_list", phi_list,
+                  f"it must be a list of lists of {paper.NUM_JOINTS} numbers")
+    scen_kw["phi_list"] = tuple(tuple(phi) for phi in phi_list)
+  if "fields" in scen_kw:
+    scen_kw["fields"] = schema.names("scenarios.fields", scen_kw["fields"])
+  loss_kw = _section(config, "loss", _fields_of(LossSpec))
+  opt_kw = _section(config, "optimizer", _fields_of(OptimizerSpec))
+  if steps is not None:
+    opt_kw["steps"] = steps
+  batch_kw = _section(config, "batch", ("train", "validation", "allow_large"))
+  eval_kw = _section(config, "evaluation", ("paper_horizon", "half_dt_tolerance"))
+  try:
+    spec = TuneSpec(
+        controller=controller, init=init, rollout=rollout_cfg,
+        params=ParamSpec(**params_kw), scenarios=ScenarioSpec(**scen_kw),
+        loss=LossSpec(**loss_kw), optimizer=OptimizerSpec(**opt_kw),
+        train_size=batch_kw.get("train", 16),
+        validation_size=batch_kw.get("validation", 16),
+        seed=config.get("seed", 0), dtype=dtype, engine=config.get("engine", "xla"),
+        allow_large=batch_kw.get("allow_large", False), **eval_kw)
+  except TypeError as err:
+    raise ValueError(str(err)) from None
+  check_spec(spec)
+  return spec
+
+
+def spec_to_dict(spec: TuneSpec) -> dict[str, Any]:
+  """``spec`` as plain JSON-ready values (the report's record of the run)."""
+  out = {}
+  for field in dataclasses.fields(spec):
+    value = getattr(spec, field.name)
+    if field.name == "init":
+      value = None if value is None else {
+          f: np.asarray(getattr(value, f)).tolist() for f in controllers.Gains._fields}
+    elif dataclasses.is_dataclass(value):
+      value = dataclasses.asdict(value)
+    out[field.name] = value
+  return out
+
+
+def load_spec(path, quick: bool = False, steps: Optional[int] = None) -> TuneSpec:
+  """Reads a tuning config (TOML); see ``spec_from_dict``."""
+  config, _ = schema.load_toml(path)
+  return spec_from_dict(config, quick=quick, steps=steps)
