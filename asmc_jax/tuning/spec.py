@@ -342,7 +342,10 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   dtype = config.get("dtype", "float32")
   validation.check_choice("dtype", dtype, ("float32", "float64"))
   rollout_kw = _section(config, "rollout", _ROLLOUT_KEYS)
-  rollout_cfg = RolloutConfig(**{"horizon": 2.0, **rollout_kw, "record_every": 0})
+  try:
+    rollout_cfg = RolloutConfig(**{"horizon": 2.0, **rollout_kw, "record_every": 0})
+  except ValueError as err:  # RolloutConfig names its own fields; the spec's are rollout.*
+    raise ValueError(f"rollout.{err}") from None
   init_kw = _section(config, "init", controllers.Gains._fields)
   base = paper_gains(controller)
   init = controllers.Gains(**{
