@@ -13,15 +13,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import controllers
+from asmc_jax import paper
 from asmc_jax import validation
-from asmc_jax.faults import Fault, PAPER_CASES
+from asmc_jax.faults import Fault
 from asmc_jax.robot import INERTIAL_FIELDS, irb120, scale_parameters
 from asmc_jax.rollout import RolloutConfig, RolloutResult, simulate
 from asmc_jax.trajectory import paper_reference
 
-CASES = ("normal", "case1", "case2")
+CASES = paper.CASES
 CONTROLLERS = ("SMC", "ASMC")
-TRACKING_BAND = 0.005  # rad, the paper's "+-0.005" for ASMC in case 2
+TRACKING_BAND = paper.TRACKING_BAND
 MAX_PLANT_ERROR = 100.0  # a plant 101 x the nominal parameters
 
 
@@ -71,7 +72,7 @@ def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers
                      f"in (-1, {MAX_PLANT_ERROR}]")
   for name, g in (gains or {}).items():
     validation.check_choice("gains key", name, CONTROLLERS)
-    validation.check_gains(g, len(PAPER_CASES["normal"]))
+    validation.check_gains(g, paper.NUM_JOINTS)
     if name == "SMC" and np.any(np.asarray(g.delta) != 0):
       raise ValueError(f"gains['SMC'].delta={np.asarray(g.delta).tolist()} is not allowed; "
                        "SMC has delta = 0")
@@ -79,7 +80,7 @@ def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers
 
 def run_case_study(config: RolloutConfig = RolloutConfig(),
                    gains: Optional[Mapping[str, controllers.Gains]] = None,
-                   plant_error: float = 0.1,
+                   plant_error: float = paper.PLANT_ERROR,
                    error_fields=INERTIAL_FIELDS,
                    dtype=None) -> CaseStudy:
   """Runs the six closed loops of the case study in one batched call.
@@ -102,7 +103,7 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)
   gains = dict(paper_gains(dtype), **(gains or {}))
   labels = tuple((case, name) for name in CONTROLLERS for case in CASES)
-  phi = jnp.asarray([PAPER_CASES[case] for case, _ in labels], dtype)
+  phi = jnp.asarray([paper.CASE_PHI[case] for case, _ in labels], dtype)
   stacked = jax.tree.map(lambda *g: jnp.stack([jnp.asarray(x, dtype) for x in g]),
                          *[gains[name] for _, name in labels])
   fault = Fault(phi=phi, onset=jnp.zeros(len(labels), dtype))

@@ -28,13 +28,13 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.dynamics import inverse_dynamics
-from asmc_jax.robot import Robot
+from asmc_jax import dynamics
+from asmc_jax import paper
 
-PAPER_ALPHA = 15.0
-PAPER_BOUNDARY = 0.2
-PAPER_K = 30.0
-PAPER_DELTA = 300.0
+PAPER_ALPHA = paper.ALPHA
+PAPER_BOUNDARY = paper.BOUNDARY
+PAPER_K = paper.K
+PAPER_DELTA = paper.DELTA
 
 
 class Gains(NamedTuple):
@@ -127,19 +127,26 @@ def init(gains: Gains) -> ControllerState:
   return ControllerState(psi_hat=gains.psi0)
 
 
-def step(gains: Gains, state: ControllerState, model: Robot, q: jax.Array,
+def step(gains: Gains, state: ControllerState, model, q: jax.Array,
          qd: jax.Array, desired: tuple[jax.Array, jax.Array, jax.Array],
-         dt, switching: str = "sat") -> tuple[ControlOutput, ControllerState]:
+         dt, switching: str = "sat",
+         inverse_dynamics: Callable = dynamics.inverse_dynamics
+         ) -> tuple[ControlOutput, ControllerState]:
   """One control sample of SMC / ASMC.
 
   Args:
     gains: controller gains.
     state: adaptive gains psi_hat at this sample.
-    model: the controller's model of the robot (M_hat, C_hat, g_hat).
+    model: the controller's model of the robot (M_hat, C_hat, g_hat), as
+      ``inverse_dynamics`` takes it (a ``Robot`` or ``dynamics.Arm`` for the
+      default).
     q, qd: (n,) measured joint angles and rates.
     desired: (q_d, q'_d, q''_d), each (n,).
     dt: () sample time [s], used to integrate eq. (11).
     switching: ``"sign"``, ``"sat"`` or ``"tanh"`` (static).
+    inverse_dynamics: ``(model, q, qd, qdd) -> tau`` of the controller's
+      model; ``dynamics.inverse_dynamics`` (RNEA) by default, e.g. an MJX
+      model's inverse dynamics otherwise.
 
   Returns:
     the control output at this sample and the state at the next one.

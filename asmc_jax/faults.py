@@ -10,6 +10,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from asmc_jax import paper
+
 
 class Fault(NamedTuple):
   """A PDT fault that starts at ``onset``; healthy (Phi = I) before it.
@@ -22,6 +24,10 @@ class Fault(NamedTuple):
 
   phi: jax.Array
   onset: jax.Array
+
+
+# Dimensions of each field of one (unbatched) fault; a batch adds a leading axis.
+UNBATCHED_NDIM = Fault(phi=1, onset=0)
 
 
 def healthy(num_joints: int = 6, dtype=None) -> Fault:
@@ -45,8 +51,8 @@ def actuator_torque(fault: Fault, t: jax.Array, tau_c: jax.Array) -> jax.Array:
   return degradation(fault, t) * tau_c
 
 
-# The paper's three cases (Sec. 4).
-NORMAL_PHI = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
-CASE1_PHI = (0.9, 0.9, 0.9, 0.9, 0.9, 0.9)
-CASE2_PHI = (0.5, 0.8, 0.8, 0.5, 0.5, 0.5)
-PAPER_CASES = {"normal": NORMAL_PHI, "case1": CASE1_PHI, "case2": CASE2_PHI}
+# The paper's three cases (Sec. 4), from ``asmc_jax.paper``.
+NORMAL_PHI = paper.CASE_PHI["normal"]
+CASE1_PHI = paper.CASE_PHI["case1"]
+CASE2_PHI = paper.CASE_PHI["case2"]
+PAPER_CASES = paper.CASE_PHI

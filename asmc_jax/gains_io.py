@@ -24,11 +24,12 @@ from typing import Any, Mapping, Optional
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax import paper
 from asmc_jax.controllers import Gains
 
 FORMAT = "asmc-jax-gains/1"
 CONTROLLERS = ("asmc", "smc")
-NUM_JOINTS = 6
+NUM_JOINTS = paper.NUM_JOINTS
 _POSITIVE = ("alpha", "boundary")
 _NONNEGATIVE = ("psi0", "delta")
 _NUMBER = r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"

@@ -32,9 +32,7 @@ float64 there.)
 Integration: the rollout integrates the MJX plant with its own integrator
 (``asmc_jax.integrators``, RK4 by default) around ``forward_dynamics``, exactly
 as it integrates the pure-JAX plant, so the two plants differ only in how
-eq. (1) is evaluated. ``mjx_rk4_step`` steps MuJoCo's own RK4 (``mjx.step``)
-for comparison; it uses the same Butcher tableau and a zero-order hold on the
-torque, so it agrees with ours to rounding.
+eq. (1) is evaluated.
 
 Cost: the MJX plant is the independent check, not the fast path. On CPU a
 closed-loop step with it is about two orders of magnitude slower than with
@@ -218,17 +216,3 @@ def inverse_dynamics(model: mjx.Model, q: jax.Array, qd: jax.Array,
   with jax.named_scope("mjx_inverse_dynamics"):
     data = mjx.inverse(model, _data(model, q, qvel=qd, qacc=qdd))
     return data.qfrc_inverse.astype(q.dtype)
-
-
-def mjx_rk4_step(model: mjx.Model, q: jax.Array, qd: jax.Array, tau: jax.Array,
-                 dt) -> tuple[jax.Array, jax.Array]:
-  """One step of MuJoCo's own RK4 (``mjx.step``), the integrators' signature.
-
-  ``(model, q, qd, tau, dt) -> (q_next, qd_next)`` with the torque held over
-  the step; for comparison with ``asmc_jax.integrators.rk4``.
-  """
-  model = model.replace(opt=model.opt.replace(
-      timestep=jnp.asarray(dt, model.opt.timestep.dtype),
-      integrator=mjx.IntegratorType.RK4))
-  data = mjx.step(model, _data(model, q, qvel=qd, qfrc_applied=tau))
-  return data.qpos.astype(q.dtype), data.qvel.astype(q.dtype)

@@ -13,6 +13,8 @@ from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
+from asmc_jax import paper
+
 JOINT_LABELS = tuple(f"joint {i}" for i in range(1, 7))
 CONTROLLER_STYLES = {"SMC": dict(color="tab:blue"), "ASMC": dict(color="tab:red")}
 
@@ -74,7 +76,7 @@ def responses_figure(series_by_controller: Mapping[str, object], title: str) -> 
 
 
 def errors_figure(series_by_controller: Mapping[str, object], title: str,
-                  band: float = 0.005) -> Figure:
+                  band: float = paper.TRACKING_BAND) -> Figure:
   """Tracking errors e = q_d - q per joint (the paper's Figs. 3, 5, 9).
 
   The y range is the band of the paper's claims (+-5 ``band``) unless an
@@ -154,7 +156,7 @@ def max_error_bars_figure(table: Sequence[Mapping], title: str) -> Figure:
       row = next(r for r in rows if r["controller"] == name)
       ax.bar(np.arange(n) + i * width, row["max_abs_error"], width, label=name,
              **_style(name, i))
-    ax.axhline(0.005, color="0.3", ls=":", lw=1)
+    ax.axhline(paper.TRACKING_BAND, color="0.3", ls=":", lw=1)
     ax.set_yscale("log")
     ax.set_xticks(np.arange(n) + 0.4 - width / 2, [str(j + 1) for j in range(n)])
     ax.set_xlabel("joint")
@@ -169,7 +171,7 @@ def max_error_bars_figure(table: Sequence[Mapping], title: str) -> Figure:
 # Sweeps, Monte-Carlo, tuning and the case study as a whole. Arrays are NumPy
 # (or anything ``np.asarray`` takes); a non-finite value is a diverged rollout.
 
-TRACKING_BAND = 0.005  # rad, the band of the paper's case-2 claim for ASMC
+TRACKING_BAND = paper.TRACKING_BAND
 GAIN_LABELS = {"alpha": r"$\alpha$ [1/s]", "boundary": "boundary $a$ [rad/s]",
                "psi0": r"$k$ / $\hat\psi(0)$ [rad/s$^2$]", "delta": r"$\delta$"}
 
@@ -554,13 +556,8 @@ def gains_comparison_figure(gains_by_name: Mapping[str, object], title: str,
   return fig
 
 
-PAPER_FIGURES = {"normal": (2, 3, None, None), "case1": (4, 5, 6, 7),
-                 "case2": (8, 9, 10, 11)}
-CASE_TITLES = {
-    "normal": "normal case (no fault)",
-    "case1": "case 1: 10% torque loss in all actuators",
-    "case2": "case 2: 50% loss in actuators 1, 4, 5, 6 and 20% in 2, 3",
-}
+PAPER_FIGURES = paper.CASE_FIGURES
+CASE_TITLES = paper.CASE_TITLES
 
 
 def paper_figures(labels, series) -> dict[str, Figure]:

@@ -18,8 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-NUM_JOINTS = 6
-GRAVITY = 9.807
+from asmc_jax import paper
+
+NUM_JOINTS = paper.NUM_JOINTS
+GRAVITY = paper.GRAVITY
 
 # Fields scaled by a "parameter error" unless the caller names others.
 INERTIAL_FIELDS = ("mass", "com", "inertia")
@@ -53,6 +55,11 @@ class Robot(NamedTuple):
   @property
   def num_joints(self) -> int:
     return self.dh_d.shape[-1]
+
+
+# Dimensions of each field of one (unbatched) robot; a batch adds a leading axis.
+UNBATCHED_NDIM = Robot(dh_d=1, dh_a=1, dh_alpha=1, theta_offset=1, mass=1, com=2, inertia=3,
+                       gravity=0)
 
 
 def irb120(dtype=None) -> Robot:

@@ -19,12 +19,13 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax import controllers
+from asmc_jax import dynamics
 from asmc_jax import faults as faults_lib
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.plants import BACKENDS, plant_dynamics
-from asmc_jax.robot import Robot
+from asmc_jax.robot import UNBATCHED_NDIM, Robot
 from asmc_jax.trajectory import Sinusoid
 
 
@@ -183,6 +184,9 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
   q0 = jnp.zeros(n, dtype) if q0 is None else q0
   qd0 = jnp.zeros(n, dtype) if qd0 is None else qd0
   dt = jnp.asarray(config.dt, dtype)
+  model = dynamics.prepare(model)
+  if config.plant == "jax":
+    plant = dynamics.prepare(plant)
 
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
@@ -331,9 +335,10 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)
   qd0 = jnp.zeros(n, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
   validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
-  robot_ndim = [1, 1, 1, 1, 1, 2, 3, 0]
+  robot_ndim = list(UNBATCHED_NDIM)
   args = [("plant", plant, robot_ndim), ("model", model, robot_ndim),
-          ("gains", gains, [1] * 4), ("fault", fault, [1, 0]),
+          ("gains", gains, [1] * len(controllers.Gains._fields)),
+          ("fault", fault, list(faults_lib.UNBATCHED_NDIM)),
           ("reference", reference, [1] * len(jax.tree.leaves(reference))),
           ("q0", q0, [1]), ("qd0", qd0, [1])]
   batch = max(_batch_size(args), 1)

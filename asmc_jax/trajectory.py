@@ -9,7 +9,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-PAPER_AMPLITUDE = (2.0, 1.5, 1.0, 2.5, 2.0, 3.0)
+from asmc_jax import paper
+
+PAPER_AMPLITUDE = paper.REFERENCE_AMPLITUDE
 
 
 class Sinusoid(NamedTuple):
@@ -40,6 +42,6 @@ def paper_reference(dtype=None) -> Sinusoid:
   """Eq. (24): q_d = [2, 1.5, 1, 2.5, 2, 3] sin(pi t)."""
   amplitude = jnp.asarray(PAPER_AMPLITUDE, dtype)
   return Sinusoid(amplitude=amplitude,
-                  omega=jnp.full_like(amplitude, jnp.pi),
+                  omega=jnp.full_like(amplitude, paper.REFERENCE_OMEGA),
                   phase=jnp.zeros_like(amplitude),
                   offset=jnp.zeros_like(amplitude))

@@ -5,7 +5,8 @@ eq. (2); RK4 plant at the control period with the torque held) so that their
 robot-steps per second compare with ``asmc_jax.rollout``:
 
 * ``mjx_rollout``: the controller's model M_hat, C_hat q' + g_hat comes from
-  MJX too (``mjx_plant.inverse_dynamics``), and the plant is RK4 around
+  MJX too (``controllers.step`` with ``inverse_dynamics=mjx_plant.inverse_dynamics``),
+  and the plant is RK4 around
   ``mjx_plant.forward_dynamics``; ``lax.scan`` over time, ``vmap`` over the
   batch, as in the MJX tutorials.
 * ``pinocchio_loop``: a serial Python loop with Pinocchio (``pin.crba`` and
@@ -38,20 +39,16 @@ def mjx_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
   dtype = gains.alpha.dtype
   n = gains.alpha.shape[-1]
   dt = jnp.asarray(config.dt, dtype)
-  switch = aj.controllers.SWITCHING[config.switching]
 
   def step(carry, _):
     k, q, qd, psi_hat, iae = carry
     t = k.astype(dtype) * dt
-    q_des, qd_des, qdd_des = reference.at(t)
-    error, error_rate = q_des - q, qd_des - qd
-    surface = gains.alpha * error + error_rate
-    accel = qdd_des + gains.alpha * error_rate + psi_hat * switch(surface, gains.boundary)
-    tau = mjx_plant.inverse_dynamics(controller_model, q, qd, accel)
-    tau_a = aj.faults.actuator_torque(fault, t, tau)
+    out, controller = aj.controllers.step(
+        gains, aj.controllers.ControllerState(psi_hat), controller_model, q, qd,
+        reference.at(t), dt, config.switching, inverse_dynamics=mjx_plant.inverse_dynamics)
+    tau_a = aj.faults.actuator_torque(fault, t, out.tau)
     q, qd = integrators.rk4(mjx_plant.forward_dynamics, plant_model, q, qd, tau_a, dt)
-    psi_hat = psi_hat + dt * gains.delta * jnp.abs(surface)
-    return (k + 1, q, qd, psi_hat, iae + dt * jnp.abs(error)), None
+    return (k + 1, q, qd, controller.psi_hat, iae + dt * jnp.abs(out.error)), None
 
   zeros = jnp.zeros(n, dtype)
   carry = (jnp.zeros((), jnp.int32), zeros, zeros, gains.psi0, zeros)

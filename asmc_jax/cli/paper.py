@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+from asmc_jax import paper
 from asmc_jax.cli.main import (DTYPES, INTEGRATORS, PLANTS, SWITCHINGS, choices_metavar,
                                configure_runtime, set_dtype)
 
@@ -30,7 +31,7 @@ def add_parser(subparsers) -> None:
                       help="plant integrator")
   parser.add_argument("--dt", type=float, default=1e-3, help="control and plant step [s]")
   parser.add_argument("--horizon", type=float, default=4.0, help="simulated time [s]")
-  parser.add_argument("--transient", type=float, default=1.0,
+  parser.add_argument("--transient", type=float, default=paper.TRANSIENT,
                       help="start of the max |e| window [s]")
   parser.add_argument("--no-figures", action="store_true", help="write the table only")
   parser.set_defaults(run=run)
@@ -72,7 +73,7 @@ def write_figures(study, out: str) -> list[str]:
 
   figures = plotting.paper_figures(study.labels, study.result.series)
   figures["max_error_summary"] = plotting.max_error_bars_figure(
-      study.table, "max |e| after the transient, per joint (dotted: 0.005 rad)")
+      study.table, f"max |e| after the transient, per joint (dotted: {paper.TRACKING_BAND} rad)")
   asmc2 = study.labels.index(("case2", "ASMC"))
   figures["psi_hat_case2"] = plotting.adaptive_gains_figure(
       jax.tree.map(lambda x: x[asmc2], study.result.series), "ASMC adaptive gains, case 2")
