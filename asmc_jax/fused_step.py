@@ -1,25 +1,31 @@
-"""The fused engine's side of the closed loop: inputs as per-rollout columns.
+"""The closed loop of ``rollout`` as straight-line code on per-joint scalars.
 
-The fused engine (``asmc_jax.fused``) runs ``closed_loop.control_sample``
-(the step the XLA engine scans too), one rollout per GPU thread or as XLA
-vector code on (B,) arrays. Here: the columns a rollout's inputs become
-(``columns``: the plant's and the model's ``dynamics.Arm``, computed once
-per robot by ``_arm_rows``; gains, reference, fault and initial state), the
-step reading them (``step_fn``), and the state as rows of one dtype for the
-checkpoints and the adjoint.
+The fused engine (``asmc_jax.fused``) runs this step, one rollout per GPU
+thread or as XLA vector code on (B,) arrays. Every per-joint quantity is a
+scalar (or an array of one shape, one entry per rollout): the dynamics are
+``asmc_jax.dynamics.recursions`` (RNEA, CRBA of eq. (20) and an unrolled
+Cholesky solve: the code the array API of ``asmc_jax.dynamics`` wraps) on
+the ``prepare``d robot; the control law is ``controllers.sliding_mode_law``,
+the fault ``faults.actuator_torque``, the integrators those of
+``asmc_jax.integrators`` and the metrics ``metrics.update``.
+
+A rollout's inputs are named scalar columns (``columns``): the plant's and
+the model's ``dynamics.Arm`` (computed once per robot, ``_arm_rows``),
+gains, reference, fault and initial state.
 """
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import closed_loop
 from asmc_jax import controllers
 from asmc_jax import dynamics
 from asmc_jax import faults as faults_lib
 from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
-from asmc_jax.dynamics.recursions import forward_dynamics
+from asmc_jax.dynamics.recursions import forward_dynamics, rnea
+from asmc_jax.dynamics.vectors import JointVector
+from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import RolloutConfig
 from asmc_jax.trajectory import Sinusoid
@@ -75,41 +81,90 @@ def columns(plant, model, gains, fault, reference, q0, qd0) -> dict:
 STAGE_FORMS = {"loop": integrators.looped_rk4, "unrolled": integrators.unrolled_rk4}
 
 
+def _metric_layout(n: int, dtype):
+  """(name, per_joint, initial value) of every ``Accumulator`` field."""
+  with jax.ensure_compile_time_eval():
+    acc = metrics_lib.init(n, dtype)
+  return [(name, np.ndim(value) == 1, np.asarray(value).reshape(-1)[0])
+          for name, value in acc._asdict().items()]
+
+
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
             differentiable: bool = False):
-  """``closed_loop.control_sample`` on the columns: ``(step, init)``.
+  """The scan body of ``rollout`` on per-joint scalars: ``(step, init)``.
 
-  ``step(k, state, get) -> state`` is control sample k with every input read
-  from the columns (``get(name)``, see ``columns``): the plant's and the
-  model's ``Arm``, gains, the ``Sinusoid`` reference, the fault. ``init(get)``
-  is the ``closed_loop.LoopState`` at k = 0. Every value is a scalar or an
-  array of one shape (one per rollout).
+  ``step(k, carry, get) -> carry`` is control sample k: the control law
+  (``controllers.sliding_mode_law``, eqs. (6), (8), (11), (25)) with the
+  controller's inverse dynamics by ``rnea``, the fault (eq. (2)), the plant's
+  integrator on ``forward_dynamics``, the divergence check and freeze and
+  ``metrics.update``, as ``rollout``'s step does on arrays. ``get(name)``
+  reads one input column (see ``columns``) and ``init(get)`` is the carry at
+  k = 0. Every value is a scalar or an array of one shape (one per rollout).
 
   ``differentiable`` swaps ``looped_rk4`` for ``looped_rk4_adjoint`` (same
   values; a reverse mode that Pallas' Triton lowering takes).
   """
   dt = jnp.asarray(config.dt, dtype)
+  layout = _metric_layout(n, dtype)
   rk4 = STAGE_FORMS[stage_form]
   if differentiable and stage_form == "loop":
     rk4 = integrators.looped_rk4_adjoint
-  plant_step = closed_loop.plant_step(config, forward_dynamics, rk4)
+  integrate = dict(INTEGRATORS, rk4=rk4)[config.integrator]
+  h = config.dt / config.plant_substeps
 
-  def step(k, state, get):
+  def plant_step(plant, q, qd, tau_a):
+    substep = lambda _, s: integrate(forward_dynamics, plant, s[0], s[1], tau_a, h)
+    if config.plant_substeps == 1:
+      return substep(0, (q, qd))
+    return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
+
+  def step(k, carry, get):
+    q, qd, psi_hat, acc = carry
     plant, model = _arm(get, "plant", n), _arm(get, "model", n)
     t = k.astype(dtype) * dt
-    gains = [controllers.Gains(*(get(f"{f}{i}") for f in controllers.Gains._fields))
-             for i in range(n)]
-    desired = [Sinusoid(*(get(f"{f}{i}") for f in Sinusoid._fields)).at(t) for i in range(n)]
-    fault = [faults_lib.Fault(get(f"phi{i}"), get("onset")) for i in range(n)]
-    state, _ = closed_loop.control_sample(
-        config, state, k, t, dt, model=model, gains=gains, desired=desired, fault=fault,
-        plant=lambda q, qd, tau_a: plant_step(plant, q, qd, tau_a))
-    return state
+    laws = []
+    for i in range(n):
+      gains = controllers.Gains(*(get(f"{f}{i}") for f in controllers.Gains._fields))
+      desired = Sinusoid(*(get(f"{f}{i}") for f in Sinusoid._fields)).at(t)
+      laws.append(controllers.sliding_mode_law(gains, psi_hat[i], q[i], qd[i], desired, dt,
+                                               config.switching))
+    tau = rnea(model, dynamics.placements(model, q), qd, [law.accel for law in laws])  # eqs. (8) / (25)
+    fault = lambda i: faults_lib.Fault(get(f"phi{i}"), get("onset"))
+    tau_a = JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
+    q_next, qd_next = plant_step(plant, JointVector(q), JointVector(qd), tau_a)
+    ok = None
+    for i in range(n):
+      ok_i = (jnp.isfinite(q_next[i]) & jnp.isfinite(qd_next[i]) & jnp.isfinite(tau[i])
+              & (jnp.abs(q_next[i]) <= config.position_limit)
+              & (jnp.abs(qd_next[i]) <= config.velocity_limit))
+      ok = ok_i if ok is None else ok & ok_i
+    shared = {name: acc[name] for name, per_joint, _ in layout if not per_joint}
+    diverged = shared["diverged"] | ~ok
+    new_acc = {}
+    for i in range(n):
+      joint_acc = metrics_lib.Accumulator(**{
+          name: acc[name][i] if per_joint else acc[name] for name, per_joint, _ in layout})
+      updated = metrics_lib.update(joint_acc, t, laws[i].error, tau[i], dt, config.transient,
+                                   k == 0, ~ok)
+      for name, per_joint, _ in layout:
+        if per_joint:
+          new_acc.setdefault(name, []).append(getattr(updated, name))
+        elif i == 0:
+          new_acc[name] = getattr(updated, name)
+    new_acc = {name: tuple(v) if isinstance(v, list) else v for name, v in new_acc.items()}
+    keep = lambda old, new: tuple(jnp.where(diverged, o, v) for o, v in zip(old, new))
+    psi_next = [law.psi_hat_next for law in laws]
+    return (keep(q, q_next), keep(qd, qd_next), keep(psi_hat, psi_next), new_acc)
 
   def init(get):
-    return closed_loop.init_state([get(f"q0{i}") for i in range(n)],
-                                  [get(f"qd0{i}") for i in range(n)],
-                                  [get(f"psi0{i}") for i in range(n)], dtype)
+    like = get("onset")
+    acc = {}
+    for name, per_joint, value in layout:
+      full = jnp.full(like.shape, value, jnp.asarray(value).dtype)
+      acc[name] = tuple(full for _ in range(n)) if per_joint else full
+    q0 = tuple(get(f"q0{i}") for i in range(n))
+    qd0 = tuple(get(f"qd0{i}") for i in range(n))
+    return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
 
   return step, init
 
@@ -127,24 +182,23 @@ def carry_to_rows(carry, dtype) -> tuple:
   return tuple(rows)
 
 
-def carry_from_rows(rows, n: int, dtype) -> closed_loop.LoopState:
+def carry_from_rows(rows, n: int, dtype):
   """Inverse of ``carry_to_rows``."""
   rows = list(rows)
   take = lambda count: [rows.pop(0) for _ in range(count)]
   q, qd, psi_hat = tuple(take(n)), tuple(take(n)), tuple(take(n))
   acc = {}
-  for name, per_joint, value in closed_loop.metric_layout(n, dtype):
+  for name, per_joint, value in _metric_layout(n, dtype):
     if per_joint:
       acc[name] = tuple(take(n))
     else:
       (row,) = take(1)
       acc[name] = row > 0.5 if np.asarray(value).dtype == bool else row
-  return closed_loop.LoopState(q, qd, psi_hat, acc)
+  return q, qd, psi_hat, acc
 
 
 def num_state_rows(n: int, dtype) -> int:
-  return 3 * n + sum(n if per_joint else 1
-                     for _, per_joint, _ in closed_loop.metric_layout(n, dtype))
+  return 3 * n + sum(n if per_joint else 1 for _, per_joint, _ in _metric_layout(n, dtype))
 
 
 def metric_fields(n: int, dtype) -> list:
@@ -156,8 +210,10 @@ def metric_fields(n: int, dtype) -> list:
 
 def outputs(carry, n: int, dtype) -> list:
   """Rows written by the kernel: every ``Metrics`` field, per joint or shared."""
-  per_joint = [metrics_lib.finalize(closed_loop.joint_metrics(carry, i), carry.psi_hat[i])
-               for i in range(n)]
+  _, _, psi_hat, acc = carry
+  per_joint = [metrics_lib.finalize(
+      metrics_lib.Accumulator(**{k: (v[i] if isinstance(v, tuple) else v)
+                                 for k, v in acc.items()}), psi_hat[i]) for i in range(n)]
   rows = []
   for name, joint_field in metric_fields(n, dtype):
     values = [getattr(m, name) for m in per_joint]

@@ -1,4 +1,4 @@
-"""Closed-loop rollouts: ``closed_loop.control_sample`` stepped by ``lax.scan``.
+"""Closed-loop rollouts: controller, fault and plant stepped by ``lax.scan``.
 
 Each control sample k (t_k = k dt):
 
@@ -7,11 +7,8 @@ Each control sample k (t_k = k dt):
   3. the plant integrates eq. (1) from t_k to t_k + dt (RK4 by default, in
      ``plant_substeps`` equal sub-steps).
 
-That step is written once, in ``asmc_jax.closed_loop``, for this engine and
-the fused one. ``rollout`` is one closed loop (the XLA engine: the step on
-the entries of (n,) arrays, scanned, optionally recording a ``Series``);
-``simulate`` validates its inputs, broadcasts them to one batch and runs
-``jit(vmap(rollout))`` or the fused engine.
+``rollout`` is written for one closed loop; ``simulate`` validates its inputs,
+broadcasts them to one batch and runs ``jit(vmap(rollout))``.
 """
 
 import dataclasses
@@ -21,14 +18,11 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from asmc_jax import closed_loop
 from asmc_jax import controllers
 from asmc_jax import dynamics
 from asmc_jax import faults as faults_lib
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
-from asmc_jax.dynamics import recursions
-from asmc_jax.dynamics.vectors import JointVector
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.plants import BACKENDS, plant_dynamics
 from asmc_jax.robot import UNBATCHED_NDIM, Robot
@@ -125,27 +119,29 @@ class RolloutResult(NamedTuple):
 
 class _Carry(NamedTuple):
   step: jax.Array
-  loop: closed_loop.LoopState
+  q: jax.Array
+  qd: jax.Array
+  controller: controllers.ControllerState
+  metrics: metrics_lib.Accumulator
 
 
-def _unstack(x) -> list:
-  return [x[..., i] for i in range(x.shape[-1])]
+def _plant_step(config: RolloutConfig, plant, q, qd, tau_a):
+  dynamics = plant_dynamics(config.plant)
+  integrate = INTEGRATORS[config.integrator]
+  h = config.dt / config.plant_substeps
+
+  def substep(_, state):
+    return integrate(dynamics, plant, state[0], state[1], tau_a, h)
+
+  if config.plant_substeps == 1:
+    return substep(0, (q, qd))
+  return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
 
 
-def _plant(config: RolloutConfig, plant):
-  """The plant over one sample on ``JointVector``s (``closed_loop.plant_step``)."""
-  if config.plant == "jax":
-    arm = dynamics.prepare(plant)
-    step = closed_loop.plant_step(config, recursions.forward_dynamics)
-    return lambda q, qd, tau_a: step(arm, q, qd, tau_a)
-  array_dynamics = plant_dynamics(config.plant)
-
-  def joint_dynamics(params, q, qd, tau):
-    qdd = array_dynamics(params, jnp.stack(q), jnp.stack(qd), jnp.stack(tau))
-    return JointVector(_unstack(qdd))
-
-  step = closed_loop.plant_step(config, joint_dynamics)
-  return lambda q, qd, tau_a: step(plant, q, qd, tau_a)
+def _in_bounds(config: RolloutConfig, q, qd, tau):
+  finite = jnp.isfinite(q).all() & jnp.isfinite(qd).all() & jnp.isfinite(tau).all()
+  return (finite & (jnp.abs(q) <= config.position_limit).all()
+          & (jnp.abs(qd) <= config.velocity_limit).all())
 
 
 def _scan_unrecorded(control_step, carry, num_steps: int, block: int):
@@ -192,27 +188,36 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
   qd0 = jnp.zeros(n, dtype) if qd0 is None else qd0
   dt = jnp.asarray(config.dt, dtype)
   model = dynamics.prepare(model)
-  plant = _plant(config, plant)
-  joint_gains = [controllers.Gains(*(g[i] for g in gains)) for i in range(n)]
-  joint_fault = [faults_lib.Fault(fault.phi[i], fault.onset) for i in range(n)]
+  if config.plant == "jax":
+    plant = dynamics.prepare(plant)
 
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
     desired = reference.at(t)
-    loop = carry.loop
-    next_loop, sample = closed_loop.control_sample(
-        config, loop, carry.step, t, dt, model=model, gains=joint_gains,
-        desired=[tuple(x[i] for x in desired) for i in range(n)], fault=joint_fault,
-        plant=plant)
-    record = Series(t=t, q=jnp.stack(loop.q), qd=jnp.stack(loop.qd), q_desired=desired[0],
-                    error=jnp.stack(sample.error), surface=jnp.stack(sample.surface),
-                    tau_c=jnp.stack(sample.tau_c), tau_a=jnp.stack(sample.tau_a),
-                    psi_hat=jnp.stack(loop.psi_hat))
-    return _Carry(carry.step + 1, next_loop), record
+    out, controller_next = controllers.step(
+        gains, carry.controller, model, carry.q, carry.qd, desired, dt,
+        config.switching)
+    tau_a = faults_lib.actuator_torque(fault, t, out.tau)
+    q_next, qd_next = _plant_step(config, plant, carry.q, carry.qd, tau_a)
+    ok = _in_bounds(config, q_next, qd_next, out.tau)
+    diverged = carry.metrics.diverged | ~ok
+    acc = metrics_lib.update(carry.metrics, t, out.error, out.tau, dt,
+                             config.transient, carry.step == 0, ~ok)
+    record = Series(t=t, q=carry.q, qd=carry.qd, q_desired=desired[0],
+                    error=out.error, surface=out.surface, tau_c=out.tau,
+                    tau_a=tau_a, psi_hat=carry.controller.psi_hat)
+    carry = _Carry(
+        step=carry.step + 1,
+        q=jnp.where(diverged, carry.q, q_next),
+        qd=jnp.where(diverged, carry.qd, qd_next),
+        controller=jax.tree.map(lambda new, old: jnp.where(diverged, old, new),
+                                controller_next, carry.controller),
+        metrics=acc)
+    return carry, record
 
-  carry = _Carry(step=jnp.zeros((), jnp.int32),
-                 loop=closed_loop.init_state(_unstack(q0), _unstack(qd0), _unstack(gains.psi0),
-                                             dtype))
+  carry = _Carry(step=jnp.zeros((), jnp.int32), q=q0, qd=qd0,
+                 controller=controllers.init(gains),
+                 metrics=metrics_lib.init(n, dtype))
 
   if config.record_every:
     def recorded_block(carry, _):
@@ -230,8 +235,7 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
                              config.checkpoint_every)
     series = None
 
-  metrics = metrics_lib.finalize(closed_loop.stacked_metrics(carry.loop),
-                                 jnp.stack(carry.loop.psi_hat))
+  metrics = metrics_lib.finalize(carry.metrics, carry.controller.psi_hat)
   return RolloutResult(metrics=metrics, series=series)
 
 

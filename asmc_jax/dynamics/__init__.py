@@ -1,11 +1,12 @@
 """Rigid-body dynamics of a serial arm, eq. (1): M(q) q'' + C(q, q') q' + g(q) = tau.
 
-The recursions are written once, on per-joint scalars
-(``asmc_jax.dynamics.recursions``), and run on what ``prepare(robot)``
-computed once per robot (``asmc_jax.dynamics.arm``). This module wraps them
-for one robot and one state as (n,) arrays; ``vmap`` batches them. Every
-function takes a ``Robot`` or its prepared ``Arm`` (prepare once when the
-same robot is evaluated many times, as the rollout does).
+Recursive algorithms for one robot and one state as (n,) arrays; ``vmap``
+batches them. They run in *joint frames*: body frame ``B_i`` is DH frame
+``i-1`` turned by ``Rz(q_i + theta_offset_i)``, so every joint turns about
+the local ``z`` axis. Every function takes a ``Robot`` or what
+``prepare(robot)`` computed from it once (an ``Arm``: the joint-frame link
+inertias and DH twists, as MJX's ``put_model``); the rollout prepares its
+robots once, outside the scan.
 
 * ``inverse_dynamics``: recursive Newton-Euler (RNEA).
 * ``mass_matrix``: composite rigid body algorithm (CRBA), equal to eq. (20).
@@ -15,7 +16,11 @@ same robot is evaluated many times, as the rollout does).
 * ``forward_dynamics``: M^{-1}(tau - C q' - g), eq. (3), by CRBA, RNEA and an
   unrolled Cholesky solve.
 * kinematics (``joint_transforms``, ``link_frames``, ``tool_position``) and
-  energies, as array code on a ``Robot``.
+  energies.
+
+The same recursions on per-joint scalars, the form one GPU thread of the fused
+engine runs, are ``asmc_jax.dynamics.recursions`` (tests hold the two equal to
+1e-10); see the README's architecture section for why there are two forms.
 """
 
 from typing import Union
@@ -23,9 +28,10 @@ from typing import Union
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.dynamics import recursions
 from asmc_jax.dynamics.arm import Arm, as_arm, body_inertias, placements, prepare
-from asmc_jax.dynamics.kinematics import joint_transforms, link_frames, tool_position
+from asmc_jax.dynamics.kinematics import (joint_transforms, link_frames, tool_position,
+                                          twist_rot_z)
+from asmc_jax.linalg import cholesky_solve
 from asmc_jax.robot import Robot
 
 __all__ = ["Arm", "prepare", "body_inertias", "inverse_dynamics", "mass_matrix",
@@ -36,8 +42,16 @@ __all__ = ["Arm", "prepare", "body_inertias", "inverse_dynamics", "mass_matrix",
 RobotLike = Union[Robot, Arm]
 
 
-def _entries(x: jax.Array) -> list:
-  return [x[i] for i in range(x.shape[-1])]
+def _placements(arm: Arm, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """``joint_transforms`` from an ``Arm``: (n, 3, 3) parent_R_child, (n, 3) origins."""
+  rotation = twist_rot_z(arm.cos_twist, arm.sin_twist, q + arm.theta_offset)
+  position = jnp.stack([arm.a, jnp.zeros_like(arm.a), arm.d], -1)
+  return rotation, position
+
+
+def _cross_z(v: jax.Array, s: jax.Array) -> jax.Array:
+  """v x (0, 0, s)."""
+  return jnp.stack([v[1] * s, -v[0] * s, jnp.zeros_like(s)])
 
 
 def inverse_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
@@ -53,8 +67,43 @@ def inverse_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
   """
   with jax.named_scope("rnea"):
     arm = as_arm(robot)
-    joints = placements(arm, _entries(q))
-    return jnp.stack(recursions.rnea(arm, joints, _entries(qd), _entries(qdd)))
+    rotation, position = _placements(arm, q)
+    mass, com, inertia = arm.mass, arm.com, arm.inertia
+    n = q.shape[-1]
+    zero = jnp.zeros(3, q.dtype)
+    omega, omega_dot = zero, zero
+    accel = jnp.zeros(3, q.dtype).at[2].set(arm.gravity)
+    forces, moments = [], []
+    for i in range(n):
+      rt = rotation[i].T
+      p = position[i]
+      accel = rt @ (accel + jnp.cross(omega_dot, p)
+                    + jnp.cross(omega, jnp.cross(omega, p)))
+      omega_in = rt @ omega
+      omega = omega_in.at[2].add(qd[i])
+      omega_dot = (rt @ omega_dot).at[2].add(qdd[i]) + _cross_z(omega_in, qd[i])
+      c = com[i]
+      accel_com = accel + jnp.cross(omega_dot, c) + jnp.cross(omega, jnp.cross(omega, c))
+      force = mass[i] * accel_com
+      moment = (inertia[i] @ omega_dot + jnp.cross(omega, inertia[i] @ omega)
+                + jnp.cross(c, force))
+      forces.append(force)
+      moments.append(moment)
+    tau = [None] * n
+    force, moment = forces[-1], moments[-1]
+    tau[-1] = moment[2]
+    for i in reversed(range(n - 1)):
+      child_force = rotation[i + 1] @ force
+      moment = (moments[i] + rotation[i + 1] @ moment
+                + jnp.cross(position[i + 1], child_force))
+      force = forces[i] + child_force
+      tau[i] = moment[2]
+    return jnp.stack(tau)
+
+
+def _skew_sq(p: jax.Array) -> jax.Array:
+  """[p]^T [p] = |p|^2 I - p p^T for p: (3,)."""
+  return jnp.dot(p, p) * jnp.eye(3, dtype=p.dtype) - jnp.outer(p, p)
 
 
 def mass_matrix(robot: RobotLike, q: jax.Array) -> jax.Array:
@@ -69,19 +118,46 @@ def mass_matrix(robot: RobotLike, q: jax.Array) -> jax.Array:
   """
   with jax.named_scope("crba"):
     arm = as_arm(robot)
-    entries = recursions.crba(arm, placements(arm, _entries(q)))
+    rotation, position = _placements(arm, q)
+    mass, com, inertia = arm.mass, arm.com, arm.inertia
+    n = q.shape[-1]
+    # Composite inertia of bodies i..n in B_i: mass, first moment, inertia about origin.
+    first = mass[:, None] * com
+    about_origin = inertia + mass[:, None, None] * jax.vmap(_skew_sq)(com)
+    comp_m = [None] * n
+    comp_h = [None] * n
+    comp_i = [None] * n
+    comp_m[-1], comp_h[-1], comp_i[-1] = mass[-1], first[-1], about_origin[-1]
+    for i in reversed(range(n - 1)):
+      r, p = rotation[i + 1], position[i + 1]
+      m_c = comp_m[i + 1]
+      h_r = r @ comp_h[i + 1]
+      cross_term = (2.0 * jnp.dot(p, h_r) * jnp.eye(3, dtype=q.dtype) - jnp.outer(h_r, p)
+                    - jnp.outer(p, h_r))
+      comp_m[i] = mass[i] + m_c
+      comp_h[i] = first[i] + h_r + m_c * p
+      comp_i[i] = about_origin[i] + r @ comp_i[i + 1] @ r.T + m_c * _skew_sq(p) + cross_term
+    entries = [[None] * n for _ in range(n)]
+    for i in range(n):
+      moment = comp_i[i][:, 2]
+      force = jnp.stack([-comp_h[i][1], comp_h[i][0], jnp.zeros_like(comp_h[i][0])])
+      entries[i][i] = moment[2]
+      for j in reversed(range(i)):
+        force = rotation[j + 1] @ force
+        moment = rotation[j + 1] @ moment + jnp.cross(position[j + 1], force)
+        entries[i][j] = entries[j][i] = moment[2]
     return jnp.stack([jnp.stack(row) for row in entries])
 
 
 def bias_forces(robot: RobotLike, q: jax.Array, qd: jax.Array) -> jax.Array:
   """C(q, qd) qd + g(q), eqs. (21)-(22): (n,) [N m]."""
-  arm = as_arm(robot)
-  return jnp.stack(recursions.rnea(arm, placements(arm, _entries(q)), _entries(qd), None))
+  return inverse_dynamics(robot, q, qd, jnp.zeros_like(qd))
 
 
 def gravity_vector(robot: RobotLike, q: jax.Array) -> jax.Array:
   """g(q) = (dP/dq)^T, eq. (22): (n,) [N m]."""
-  return bias_forces(robot, q, jnp.zeros_like(q))
+  zero = jnp.zeros_like(q)
+  return inverse_dynamics(robot, q, zero, zero)
 
 
 def coriolis_matrix(robot: RobotLike, q: jax.Array, qd: jax.Array) -> jax.Array:
@@ -115,8 +191,8 @@ def forward_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
     qdd: (n,) M^{-1} (tau - C qd - g).
   """
   with jax.named_scope("forward_dynamics"):
-    qdd = recursions.forward_dynamics(as_arm(robot), _entries(q), _entries(qd), _entries(tau))
-    return jnp.stack(qdd)
+    arm = as_arm(robot)
+    return cholesky_solve(mass_matrix(arm, q), tau - bias_forces(arm, q, qd))
 
 
 def kinetic_energy(robot: RobotLike, q: jax.Array, qd: jax.Array) -> jax.Array:

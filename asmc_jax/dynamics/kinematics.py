@@ -13,7 +13,11 @@ from asmc_jax.robot import Robot
 
 def rot_x_rot_z(alpha: jax.Array, theta: jax.Array) -> jax.Array:
   """Rx(alpha) @ Rz(theta) for arrays of angles: (...,) -> (..., 3, 3)."""
-  ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+  return twist_rot_z(jnp.cos(alpha), jnp.sin(alpha), theta)
+
+
+def twist_rot_z(ca: jax.Array, sa: jax.Array, theta: jax.Array) -> jax.Array:
+  """Rx(alpha) @ Rz(theta) from (cos alpha, sin alpha): (...,) -> (..., 3, 3)."""
   ct, st = jnp.cos(theta), jnp.sin(theta)
   zero = jnp.zeros_like(ct * ca)
   rows = [
