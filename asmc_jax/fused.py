@@ -444,6 +444,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
   qd0 = jnp.zeros((batch, n), dtype) if qd0 is None else qd0
+  validation.check_float32_steps(config.num_steps, dtype,
+                                 f"horizon={config.horizon} with dt={config.dt}")
   if validate:
     validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
     inputs = dict(plant=plant, model=model, gains=gains, fault=fault, reference=reference,

@@ -338,6 +338,8 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)
   qd0 = jnp.zeros(n, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
   validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
+  validation.check_float32_steps(config.num_steps, dtype,
+                                 f"horizon={config.horizon} with dt={config.dt}")
   robot_ndim = list(UNBATCHED_NDIM)
   args = [("plant", plant, robot_ndim), ("model", model, robot_ndim),
           ("gains", gains, [1] * len(controllers.Gains._fields)),

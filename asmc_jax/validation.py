@@ -7,6 +7,7 @@ Limits on finite but absurd numbers (each names the bad value when exceeded):
 
 * ``MIN_DT``: the smallest control sample time [s];
 * ``MAX_NUM_STEPS``: the most control samples per rollout (round(horizon / dt));
+  ``FLOAT32_MAX_STEPS`` (2^24) in float32;
 * robots must be physical: finite floating parameters, masses > 0 and inertia
   tensors that are symmetric, positive definite and satisfy the triangle
   inequality of principal moments (I_1 + I_2 >= I_3), to within
@@ -21,6 +22,9 @@ import numpy as np
 
 MIN_DT = 1e-9  # [s]
 MAX_NUM_STEPS = 10**8
+# float32 holds every integer up to 2^24 exactly: past it, t_k = k dt and the
+# metrics' sample counts drift, so float32 rollouts are limited to this many samples.
+FLOAT32_MAX_STEPS = 2**24
 INERTIA_RTOL = 64.0  # in units of the dtype's machine epsilon
 # Unbatched ndim of each leaf of the rollout inputs (a leaf may add one batch axis).
 ROBOT_NDIM = {"dh_d": 1, "dh_a": 1, "dh_alpha": 1, "theta_offset": 1, "mass": 1,
@@ -293,6 +297,23 @@ def check_rollout_config(config) -> None:
   if not np.isfinite(steps) or steps > MAX_NUM_STEPS:
     raise ValueError(f"horizon={config.horizon!r} with dt={config.dt!r} gives {steps:.3g} "
                      f"samples per rollout; at most {MAX_NUM_STEPS} are allowed")
+
+
+def check_float32_steps(num_steps: int, dtype, where: str = "horizon") -> None:
+  """At most ``FLOAT32_MAX_STEPS`` samples per rollout in float32."""
+  if np.dtype(dtype) == np.float32 and num_steps > FLOAT32_MAX_STEPS:
+    raise ValueError(f"{where} gives {num_steps} samples per rollout, which float32 cannot "
+                     f"count exactly; at most {FLOAT32_MAX_STEPS} (2^24) are allowed in "
+                     "float32: use float64, a shorter horizon or a longer dt")
+
+
+def memory_limit() -> int:
+  """Half the host's physical memory [bytes]: the most a run may plan to hold."""
+  import os  # pylint: disable=import-outside-toplevel
+  try:
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+  except (ValueError, OSError, AttributeError):
+    return 8 * 2**30
 
 
 def check_window(config, where: str = "") -> None:

@@ -122,6 +122,46 @@ def test_case_study_refuses_an_empty_window_and_absurd_plant_errors():
       case_study.run_case_study(aj.RolloutConfig(horizon=1.5), plant_error=error)
 
 
+def test_rollout_config_needs_a_sample_in_the_max_error_window():
+  assert aj.RolloutConfig(horizon=1.0, transient=0.999).num_steps == 1000  # t_999 = 0.999
+  for transient in (0.9995, 1.0, 2.0):
+    with pytest.raises(ValueError, match=f"transient={transient} .*last sample time 0.999"):
+      aj.RolloutConfig(horizon=1.0, transient=transient)
+  with pytest.raises(ValueError, match="simulation.transient=0.0995"):
+    sweep.load_spec({**copy.deepcopy(TINY), "simulation": {
+        **TINY["simulation"], "horizon": 0.1, "dt": 0.001, "transient": 0.0995}})
+
+
+def test_float32_rollouts_past_two_to_the_24_samples_are_refused():
+  long = aj.RolloutConfig(dt=1e-3, horizon=2.0**24 * 1e-3 + 1.0, record_every=0)
+  args = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _args())
+  for engine in ("xla", "fused"):
+    with pytest.raises(ValueError, match=r"16778216 samples .*float32.*2\^24"):
+      aj.simulate(config=long, engine=engine, **args)
+  with pytest.raises(ValueError, match="rollout.horizon=.*float32"):
+    tuning.spec_from_dict({"dtype": "float32", "rollout": {"horizon": 2.0**24 * 1e-3 + 1.0}})
+  with pytest.raises(ValueError, match="simulation.horizon=.*float32"):
+    sweep.load_spec({**copy.deepcopy(TINY), "simulation": {
+        **TINY["simulation"], "horizon": 2.0**24 * 1e-3 + 1.0, "dtype": "float32"}})
+  tuning.spec_from_dict({"dtype": "float64", "rollout": {"horizon": 2.0**24 * 1e-3 + 1.0,
+                                                         "checkpoint_every": 4096}})
+
+
+def test_tuning_refuses_a_gradient_step_beyond_the_hosts_memory(monkeypatch):
+  monkeypatch.setattr(validation, "memory_limit", lambda: 4 * 2**30)  # a host with 8 GiB
+  big = {"batch": {"train": 1024}, "rollout": {"horizon": 4.0}}
+  with pytest.raises(ValueError, match=r"batch.train=1024 x 4000 samples needs about 61"
+                                       r" GiB .*checkpoint_every"):
+    tuning.spec_from_dict(big)
+  checkpointed = tuning.spec_from_dict({**big, "rollout": {"horizon": 4.0,
+                                                           "checkpoint_every": 64}})
+  assert tuning.estimate_memory(checkpointed) < 1.1 * 2**30
+  fused_spec = tuning.spec_from_dict({**big, "engine": "fused"})
+  assert tuning.estimate_memory(fused_spec) < tuning.estimate_memory(checkpointed) / 10
+  tuning.spec_from_dict({"batch": {"train": 1024, "allow_large": True},
+                         "rollout": {"horizon": 4.0}})
+
+
 # ---------------------------------------------------------------- metrics overflow
 
 

@@ -8,9 +8,9 @@ physical memory. ``asmc sweep --dry-run`` prints the estimate.
 """
 
 import math
-import os
 
 from asmc_jax.paper import NUM_JOINTS
+from asmc_jax.validation import memory_limit
 
 MAX_ROLLOUTS = 10**9
 MAX_CHUNKS = 10**6
@@ -33,14 +33,6 @@ def _phi_count(phi: dict) -> int:
   if mode == "grid":
     return math.prod(len(v) for v in phi["values"])
   return len(phi["labels"])
-
-
-def memory_limit() -> int:
-  """Half the host's physical memory [bytes] (the size limit of a sweep's arrays)."""
-  try:
-    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
-  except (ValueError, OSError, AttributeError):
-    return 8 * 2**30
 
 
 def estimate(spec: dict) -> dict:

@@ -212,10 +212,15 @@ def _simulation(table: dict) -> dict:
     schema.fail("simulation.horizon", out["horizon"],
                 f"with simulation.dt={out['dt']} it gives {steps:.3g} samples per rollout; "
                 f"at most {validation.MAX_NUM_STEPS} are allowed")
-  if out["transient"] >= out["horizon"]:
+  num_steps = int(round(steps))
+  last_sample = (num_steps - 1) * out["dt"]
+  if not out["transient"] <= last_sample:
     schema.fail("simulation.transient", out["transient"],
-                f"it must be below simulation.horizon={out['horizon']} (the max|e| window "
-                "starts at the transient)")
+                f"it must be at most the last sample time {last_sample:g} s of "
+                f"simulation.horizon={out['horizon']} (the max|e| window starts at the "
+                "transient)")
+  validation.check_float32_steps(
+      num_steps, out["dtype"], f"simulation.horizon={out['horizon']} with simulation.dt={out['dt']}")
   return out
 
 

@@ -48,8 +48,8 @@ the record of a run).
 from asmc_jax.tuning.spec import (CONTROLLERS, ENGINES, MAX_SCENARIOS, OPTIMIZERS,
                                   PAPER_PLANT_SCALE, PHI_DISTRIBUTIONS, RISKS, TRANSFORMS,
                                   TUNABLE, LossSpec, OptimizerSpec, ParamSpec, ScenarioSpec,
-                                  TuneSpec, check_spec, load_spec, paper_gains,
-                                  spec_from_dict, spec_to_dict)
+                                  TuneSpec, check_memory, check_spec, estimate_memory,
+                                  load_spec, paper_gains, spec_from_dict, spec_to_dict)
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
 from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, cost_terms,
                                   evaluate, loss_and_grad, metrics_cost, normalizers_for,
@@ -65,6 +65,8 @@ from asmc_jax.tuning.report import (Comparison, candidate_gains, compare,
                                     step_log_line, summarize, tuned_gains_warnings)
 
 __all__ = (
+    "check_memory",
+    "estimate_memory",
     "CONTROLLERS",
     "ENGINES",
     "MAX_SCENARIOS",

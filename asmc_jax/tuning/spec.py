@@ -6,6 +6,7 @@ recompiles). ``load_spec`` reads ``tuning/*.toml`` through ``spec_from_dict``;
 """
 
 import dataclasses
+import math
 from typing import Any, Mapping, Optional
 
 import jax
@@ -261,10 +262,6 @@ def check_spec(spec: TuneSpec) -> None:
                      "effort_weight or chattering_weight > 0")
   validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
   validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
-  if l.soft_max_weight > 0 and spec.rollout.horizon <= spec.rollout.transient:
-    raise ValueError(f"loss.soft_max_weight > 0 uses t >= transient={spec.rollout.transient} "
-                     f"s, but horizon={spec.rollout.horizon} s leaves no samples; "
-                     "lengthen the horizon, shorten rollout.transient or use ise_weight")
   o = spec.optimizer
   validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
   validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
@@ -281,6 +278,9 @@ def check_spec(spec: TuneSpec) -> None:
   if spec.engine == "fused" and spec.rollout.plant != "jax":
     raise ValueError(f"engine='fused' needs rollout.plant='jax', got {spec.rollout.plant!r}")
   validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
+  validation.check_float32_steps(
+      spec.rollout.num_steps, spec.dtype,
+      f"rollout.horizon={spec.rollout.horizon} with rollout.dt={spec.rollout.dt}")
   validation.check_positive_scalar("paper_horizon", spec.paper_horizon)
   if spec.paper_horizon <= paper.TRANSIENT:
     raise ValueError(f"paper_horizon={spec.paper_horizon} is not allowed; the paper cases "
@@ -294,6 +294,51 @@ def check_spec(spec: TuneSpec) -> None:
   if spec.controller == "smc" and np.any(np.asarray(init.delta) != 0):
     raise ValueError("init.delta must be 0 for controller 'smc'")
   check_positive_start(init, p)
+  check_memory(spec)
+
+
+# Reverse-mode memory per rollout of one tuning step, from XLA's compiled temporaries of
+# value_and_grad through the XLA engine (float32, CPU; benchmarks/results/
+# tuning_memory*.md): 15.8 kB per rollout-sample kept for the reverse pass, and about
+# 0.6 kB per checkpoint (one carry) with rollout.checkpoint_every = K. float64 doubles both.
+XLA_BYTES_PER_SAMPLE = 16_000
+XLA_BYTES_PER_CHECKPOINT = 600
+# The fused engine's adjoint keeps S state rows per rollout per checkpoint and per
+# sample of the replayed segment (S = 75 for 6 joints; rounded up).
+FUSED_STATE_ROWS = 80
+
+
+def estimate_memory(spec: TuneSpec) -> int:
+  """Bytes one gradient step over ``spec.train_size`` scenarios holds for its reverse
+  pass (an estimate from measured per-sample costs; see ``XLA_BYTES_PER_SAMPLE``)."""
+  steps = spec.rollout.num_steps
+  scale = 2 if spec.dtype == "float64" else 1
+  every = spec.rollout.checkpoint_every
+  if spec.engine == "fused":
+    every = every or math.isqrt(steps - 1) + 1
+    per_rollout = (math.ceil(steps / every) + every) * FUSED_STATE_ROWS * 4 * scale
+  elif every:
+    per_rollout = (every * XLA_BYTES_PER_SAMPLE
+                   + math.ceil(steps / every) * XLA_BYTES_PER_CHECKPOINT) * scale
+  else:
+    per_rollout = steps * XLA_BYTES_PER_SAMPLE * scale
+  return spec.train_size * per_rollout
+
+
+def check_memory(spec: TuneSpec) -> None:
+  """Refuses a spec whose gradient step would need more than half this host's memory
+  (``validation.memory_limit``), unless ``allow_large``."""
+  need, limit = estimate_memory(spec), validation.memory_limit()
+  if need > limit and not spec.allow_large:
+    hint = ("set rollout.checkpoint_every (e.g. ceil(sqrt(steps))) to keep O(sqrt(steps)) "
+            "samples per rollout, " if not spec.rollout.checkpoint_every and spec.engine == "xla"
+            else "")
+    raise ValueError(
+        f"batch.train={spec.train_size} x {spec.rollout.num_steps} samples needs about "
+        f"{need / 2**30:.3g} GiB for its reverse pass (engine={spec.engine!r}, "
+        f"rollout.checkpoint_every={spec.rollout.checkpoint_every}); the limit is "
+        f"{limit / 2**30:.3g} GiB (half this host's memory): {hint}shrink batch.train or "
+        "the horizon, or set batch.allow_large = true to run it anyway")
 
 
 # --- TOML ------------------------------------------------------------------------
