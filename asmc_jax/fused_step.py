@@ -4,8 +4,8 @@ The fused engine (``asmc_jax.fused``) runs this step, one rollout per GPU
 thread or as XLA vector code on (B,) arrays. Every per-joint quantity is a
 scalar (or an array of one shape, one entry per rollout): the dynamics are
 ``asmc_jax.dynamics.recursions`` (RNEA, CRBA of eq. (20) and an unrolled
-Cholesky solve: the code the array API of ``asmc_jax.dynamics`` wraps) on
-the ``prepare``d robot; the control law is ``controllers.sliding_mode_law``,
+Cholesky solve: the per-joint scalar form of the array API of
+``asmc_jax.dynamics``) on the ``prepare``d robot; the control law is ``controllers.sliding_mode_law``,
 the fault ``faults.actuator_torque``, the integrators those of
 ``asmc_jax.integrators`` and the metrics ``metrics.update``.
 

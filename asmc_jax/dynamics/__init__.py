@@ -29,8 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax.dynamics.arm import Arm, as_arm, body_inertias, placements, prepare
-from asmc_jax.dynamics.kinematics import (joint_transforms, link_frames, tool_position,
-                                          twist_rot_z)
+from asmc_jax.dynamics.kinematics import link_frames, tool_position, twist_rot_z
 from asmc_jax.linalg import cholesky_solve
 from asmc_jax.robot import Robot
 
@@ -42,8 +41,18 @@ __all__ = ["Arm", "prepare", "body_inertias", "inverse_dynamics", "mass_matrix",
 RobotLike = Union[Robot, Arm]
 
 
-def _placements(arm: Arm, q: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """``joint_transforms`` from an ``Arm``: (n, 3, 3) parent_R_child, (n, 3) origins."""
+def joint_transforms(robot: RobotLike, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Placement of each body frame B_i in its parent B_{i-1} (the base for i=0).
+
+  Args:
+    robot: parameters (a ``Robot`` or its ``Arm``).
+    q: (n,) joint angles [rad].
+
+  Returns:
+    rotation: (n, 3, 3) parent_R_child.
+    position: (n, 3) child origin in parent coordinates [m].
+  """
+  arm = as_arm(robot)
   rotation = twist_rot_z(arm.cos_twist, arm.sin_twist, q + arm.theta_offset)
   position = jnp.stack([arm.a, jnp.zeros_like(arm.a), arm.d], -1)
   return rotation, position
@@ -67,7 +76,7 @@ def inverse_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
   """
   with jax.named_scope("rnea"):
     arm = as_arm(robot)
-    rotation, position = _placements(arm, q)
+    rotation, position = joint_transforms(arm, q)
     mass, com, inertia = arm.mass, arm.com, arm.inertia
     n = q.shape[-1]
     zero = jnp.zeros(3, q.dtype)
@@ -118,7 +127,7 @@ def mass_matrix(robot: RobotLike, q: jax.Array) -> jax.Array:
   """
   with jax.named_scope("crba"):
     arm = as_arm(robot)
-    rotation, position = _placements(arm, q)
+    rotation, position = joint_transforms(arm, q)
     mass, com, inertia = arm.mass, arm.com, arm.inertia
     n = q.shape[-1]
     # Composite inertia of bodies i..n in B_i: mass, first moment, inertia about origin.

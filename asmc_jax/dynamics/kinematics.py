@@ -1,4 +1,5 @@
-"""Kinematics of the standard-DH chain (Table 1) as array code.
+"""Kinematics of the standard-DH chain (Table 1) as array code (forward kinematics;
+the joint placements of the recursions are ``dynamics.joint_transforms``).
 
 Body frame ``B_i`` is DH frame ``i-1`` turned by ``Rz(q_i + theta_offset_i)``,
 so every joint turns about the local ``z`` axis and DH frame ``i`` is
@@ -32,24 +33,6 @@ def twist_rot_z(ca: jax.Array, sa: jax.Array, theta: jax.Array) -> jax.Array:
 def parent_dh(x: jax.Array) -> jax.Array:
   """Shifts a per-link DH column so that entry i holds link i-1's (0 for i=0)."""
   return jnp.concatenate([jnp.zeros_like(x[:1]), x[:-1]])
-
-
-def joint_transforms(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Placement of each body frame B_i in its parent B_{i-1} (the base for i=0).
-
-  Args:
-    robot: parameters.
-    q: (n,) joint angles [rad].
-
-  Returns:
-    rotation: (n, 3, 3) parent_R_child.
-    position: (n, 3) child origin in parent coordinates [m].
-  """
-  theta = q + robot.theta_offset
-  rotation = rot_x_rot_z(parent_dh(robot.dh_alpha), theta)
-  a, d = parent_dh(robot.dh_a), parent_dh(robot.dh_d)
-  position = jnp.stack([a, jnp.zeros_like(a), d], -1)
-  return rotation, position
 
 
 def link_frames(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:

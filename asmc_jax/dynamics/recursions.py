@@ -1,11 +1,12 @@
-"""The recursive algorithms of eq. (1), written once, on per-joint scalars.
+"""The recursive algorithms of eq. (1) on per-joint scalars.
 
 ``rnea`` (recursive Newton-Euler), ``crba`` (composite rigid body algorithm,
 eq. (20)) and ``forward_dynamics`` (eq. (3), by an unrolled Cholesky solve)
-take an ``Arm`` (``prepare``) and n per-joint scalars. The array API of
-``asmc_jax.dynamics`` wraps them for (n,) arrays; the fused engine runs them
-on one column per rollout. Either way the structure (6 joints, the first
-joint's structural zeros) is unrolled at trace time.
+take an ``Arm`` (``prepare``) and n per-joint scalars: the form one GPU
+thread of the fused engine runs, one column per rollout. The array API of
+``asmc_jax.dynamics`` is the same algorithms on (n,) arrays (tests hold the
+two equal). The structure (6 joints, the first joint's structural zeros) is
+unrolled at trace time.
 """
 
 import jax.numpy as jnp
