@@ -12,7 +12,13 @@
 #     the MuJoCo wheels in .whl/ to read the Panda's file);
 #   PART=gradient: the fused engine's value-and-grad, its agreement with the XLA path and
 #     its forward (fused_gradient.py), then the same value-and-grad in a second process
-#     with the same compilation cache (warm start).
+#     with the same compilation cache (warm start);
+#   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
+#     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
+#     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
+#   PART=heldout: the held-out Monte-Carlo (sweeps/monte_carlo.toml, 10,000, float64,
+#     fused) with the gains of a PART=tune run carried back in runs/device_tune/
+#     (adam/gains.json, cmaes/gains.json), then tuning_curves.py's table.
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
 # few files). Wheels for packages the GPU image lacks are expected in .whl/.
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
@@ -75,5 +81,21 @@ case "${PART:-fused}" in
     step 120 fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
       --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir /tmp/asmc_cache
     cd ..
+    ;;
+  tune)
+    T=${TUNE_SECONDS:-150}
+    step 270 tune_adam python3 -m asmc_jax.cli.main tune tuning/asmc_band.toml \
+      --out "$RES/adam" --no-progress --max-seconds $T
+    step 270 tune_cmaes python3 -m asmc_jax.cli.main tune tuning/asmc_band.toml \
+      --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
+    ;;
+  heldout)
+    for m in adam cmaes; do
+      step 250 heldout_$m python3 -m asmc_jax.cli.main sweep sweeps/monte_carlo.toml \
+        --engine fused --batch-size 10000 --gains runs/device_tune/$m/gains.json \
+        --out /tmp/mc_$m.zarr --no-progress --summary-json "$RES/heldout_$m.json"
+    done
+    step 30 tuning_curves python3 benchmarks/tuning_curves.py runs/device_tune \
+      --heldout "$RES" --out-dir "$RES"
     ;;
 esac

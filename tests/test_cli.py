@@ -1,12 +1,16 @@
 """The ``asmc`` command line and the examples: end to end, help, progress, bad input."""
 
 import json
+import math
 import os
+import pathlib
 import subprocess
 import sys
 import time
 
 import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _asmc(*args, cache_dir, timeout=600):
@@ -257,6 +261,31 @@ def test_tune_logs_every_step_and_reports_the_wall_time(tmp_path, cache_dir):
   assert last[:2] == ["wall", "time"]  # printed after report.json is written
   assert report["wall_seconds"] - 0.1 <= float(last[2]) <= report["wall_seconds"] + 30
   assert [r["step"] for r in report["history"]] == [1, 2, 3]
+
+
+def test_tune_runs_the_shipped_band_config_with_cma_es(tmp_path, cache_dir):
+  """tuning/asmc_band.toml (--quick) end to end with the gradient-free baseline."""
+  out = tmp_path / "cma"
+  proc = _asmc("tune", str(REPO / "tuning" / "asmc_band.toml"), "--quick", "--optimizer",
+               "cmaes", "--steps", "2", "--max-seconds", "600", "--no-progress", "--out",
+               str(out), cache_dir=cache_dir)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "2 CMA-ES generations" in proc.stdout and "sigma" in proc.stdout
+  report = json.loads((out / "report.json").read_text())
+  assert report["spec"]["optimizer"]["name"] == "cmaes"
+  assert report["spec"]["optimizer"]["max_seconds"] == 600
+  population = 4 + int(3 * math.log(18))  # 3 gains x 6 joints
+  assert [r["rollouts"] for r in report["history"]] == [(population + 1) * 4 * k
+                                                        for k in (1, 2)]
+  assert 0.0 <= report["validation"]["tuned"]["in_band"] <= 1.0
+  assert "in_band" in proc.stdout
+
+
+def test_tune_refuses_a_bad_optimizer_override_without_a_traceback(tmp_path, cache_dir):
+  proc = _asmc("tune", str(REPO / "tuning" / "asmc_band.toml"), "--quick", "--max-seconds",
+               "-1", "--out", str(tmp_path / "x"), cache_dir=cache_dir)
+  assert proc.returncode == 2
+  assert "optimizer.max_seconds=-1" in proc.stderr and "Traceback" not in proc.stderr
 
 
 # examples/custom_sweep.py's spec at --levels 2 --horizon 1.1: compiled here (cold, so the

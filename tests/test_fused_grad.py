@@ -155,17 +155,24 @@ def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
   model = jax.tree.map(lambda x: x[0], inputs["model"])
   reference = jax.tree.map(lambda x: x[0], inputs["reference"])
   gains = jax.tree.map(lambda x: x[0], inputs["gains"])
+  # Every term, and budgets the batch breaks (with multipliers): the budgets' share of
+  # the gradient reaches the fused adjoint as a second per-rollout cotangent.
   loss = tuning.LossSpec(risk="cvar", cvar_fraction=0.5, chattering_weight=0.1,
-                         effort_weight=0.1)
-  norms = jnp.ones(4)
+                         effort_weight=0.1, max_error_weight=0.3, band_weight=0.5,
+                         chattering_budget=1.0, effort_budget=1e-3,
+                         constraint="augmented_lagrangian")
+  norms = jnp.ones(len(tuning.Terms._fields))
+  multipliers = jnp.asarray([0.5, 0.2])
   (value_x, aux_x), grad_x = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
-                                                  CONFIG, loss, "xla")
+                                                  CONFIG, loss, "xla", None, multipliers)
   (value_f, aux_f), grad_f = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
-                                                  CONFIG, loss, "fused")
+                                                  CONFIG, loss, "fused", None, multipliers)
+  assert np.all(np.asarray(aux_x.violation) > 0)
   np.testing.assert_allclose(float(value_f), float(value_x), rtol=1e-12)
   np.testing.assert_array_equal(np.asarray(aux_f.dropped), np.asarray(aux_x.dropped))
   _assert_trees_close(grad_f, grad_x, RTOL)
-  forward, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, loss, "fused")
+  forward, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, loss, "fused",
+                               None, multipliers)
   np.testing.assert_allclose(float(forward), float(value_x), rtol=1e-12)
 
 

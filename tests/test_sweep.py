@@ -260,6 +260,16 @@ def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():
     assert row["within"] == 0
     for key in ("mean_max_error", "median_max_error", "p95_max_error"):
       assert np.isfinite(row[key]), key
+  for label, row in summary["controllers"].items():
+    kept = ~ds["diverged"].sel(controller=label)
+    sel = lambda name, label=label, kept=kept: ds[name].sel(controller=label).where(kept)
+    assert row["mean_chattering"] == pytest.approx(
+        float(sel("tau_variation").sum("joint", min_count=1).mean(skipna=True)))
+    assert row["max_max_tau"] == pytest.approx(float(sel("max_abs_tau").max()))
+    gains = ds.sel(controller=label)
+    ratio = ds.attrs["dt"] * np.maximum(sel("final_psi_hat") / gains["gain_boundary"],
+                                        gains["gain_alpha"])
+    assert row["max_stability_ratio"] == pytest.approx(float(ratio.max()))
   json.dumps(summary, allow_nan=False)
 
 

@@ -51,7 +51,7 @@ def problem():
   reference = aj.paper_reference()
   scenarios = tuning.sample_scenarios(jax.random.key(0), model,
                                       tuning.ScenarioSpec(onset_high=0.05), 2)
-  ones = jnp.ones(4)
+  ones = jnp.ones(len(tuning.Terms._fields))
   _, aux = tuning.evaluate(tuning.paper_gains("asmc"), scenarios, model, reference, ones, CONFIG, LOSS)
   return model, reference, scenarios, tuning.normalizers_for(aux)
 
@@ -259,7 +259,7 @@ def test_gains_file_errors(tmp_path):
 # --- Configs ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["asmc_robust", "smc"])
+@pytest.mark.parametrize("name", ["asmc_robust", "asmc_band", "smc"])
 @pytest.mark.parametrize("quick", [False, True])
 def test_shipped_configs_load(name, quick):
   spec = tuning.load_spec(REPO / "tuning" / f"{name}.toml", quick=quick, steps=7)

@@ -8,6 +8,7 @@ and on the paper's three cases. See ``tuning/*.toml`` for configs.
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -19,7 +20,7 @@ from asmc_jax import paper, schema
 
 def add_parser(subparsers) -> None:
   parser = subparsers.add_parser(
-      "tune", help="tune controller gains by gradient descent through the rollout",
+      "tune", help="tune controller gains by gradient descent through the rollout, or CMA-ES",
       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("config", help="tuning config, a TOML file (see tuning/)")
   parser.add_argument("--out", required=True, help="output folder (created if missing)")
@@ -27,6 +28,13 @@ def add_parser(subparsers) -> None:
                       help="apply the config's [quick] table: a size that runs in CPU minutes")
   parser.add_argument("--steps", type=int, default=None,
                       help="number of optimisation steps (default: optimizer.steps)")
+  parser.add_argument("--optimizer", default=None,
+                      choices=("adam", "adamw", "sgd", "cmaes"),
+                      help="replaces optimizer.name (cmaes: the gradient-free baseline on the "
+                           "same loss)")
+  parser.add_argument("--max-seconds", type=float, default=None,
+                      help="stop after this much tuning wall time (replaces "
+                           "optimizer.max_seconds; 0: no limit)")
   parser.add_argument("--robot", default=None, metavar="NAME|FILE",
                       help="robot replacing the config's robot: a shipped model (irb120, ur5e, "
                            "panda) or an MJCF / URDF file (relative to the working directory)")
@@ -36,6 +44,10 @@ def add_parser(subparsers) -> None:
   parser.add_argument("--no-progress", action="store_true",
                       help="no progress bar (the per-step lines are still printed)")
   parser.set_defaults(run=run)
+
+
+def _step_noun(spec) -> str:
+  return "CMA-ES generations" if spec.optimizer.name == "cmaes" else "steps"
 
 
 def _peek_dtype(path: str, quick: bool) -> str:
@@ -83,6 +95,11 @@ def run(args) -> int:
   from asmc_jax import gains_io, plotting, tuning
 
   spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps, robot=args.robot)
+  overrides = {k: v for k, v in (("name", args.optimizer), ("max_seconds", args.max_seconds))
+               if v is not None}
+  if overrides:
+    spec = dataclasses.replace(spec, optimizer=dataclasses.replace(spec.optimizer, **overrides))
+    tuning.check_spec(spec)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   print(f"tuning {spec.controller.upper()} gains {list(spec.params.tune)} of "
@@ -90,7 +107,8 @@ def run(args) -> int:
         f"{' (shared: ' + ', '.join(spec.params.shared) + ')' if spec.params.shared else ''}: "
         f"{spec.train_size} training / {spec.validation_size} validation rollouts, "
         f"horizon {spec.rollout.horizon} s, dt {spec.rollout.dt} s, "
-        f"{spec.optimizer.steps} steps, {spec.loss.risk} risk, {spec.dtype}", flush=True)
+        f"{spec.optimizer.steps} {_step_noun(spec)}, {spec.loss.risk} risk, "
+        f"{spec.dtype}, engine {tuning.resolve_engine(spec)}", flush=True)
   started = time.perf_counter()
   run_started = getattr(args, "started", started)  # set by main: the command's start
   log = open(out / "log.jsonl", "w", encoding="utf-8")  # pylint: disable=consider-using-with
@@ -110,9 +128,14 @@ def run(args) -> int:
     status = "" if r.accepted else "  rejected (non-finite loss or gradient)"
     if r.dropped:
       status += f"  ({r.dropped} rollouts steered by the penalty alone)"
+    if any(spec.loss.budgets):
+      status += "  budgets g " + ", ".join(f"{g:+.3g}" for g in r.violation)
+      if spec.loss.constraint == "augmented_lagrangian":
+        status += " lambda " + ", ".join(f"{m:.3g}" for m in r.multipliers)
+    size = "sigma" if spec.optimizer.name == "cmaes" else "|grad|"
     bars[0].write(f"step {r.step:4d}/{spec.optimizer.steps}  loss {r.loss:.5g}  val {val}  "
                   f"(penalty {r.stability_penalty:.3g}, dt psi/a {r.max_stability_ratio:.3g})"
-                  f"  |grad| {r.grad_norm:.3g}  step {r.step_time:.2f} s + val "
+                  f"  {size} {r.grad_norm:.3g}  step {r.step_time:.2f} s + val "
                   f"{r.val_time:.2f} s{status}", file=sys.stdout)
     sys.stdout.flush()
     bars[0].update(1)
@@ -157,8 +180,9 @@ def _print_comparison(spec, comparison) -> None:
   validation_rows, half_dt, cases = (comparison.validation, comparison.half_dt,
                                      comparison.paper_cases)
   print(f"\nvalidation batch ({spec.validation_size} held-out scenarios):")
-  keys = ["loss", "performance", "ise", "soft_max", "effort", "chattering", "max_abs_error",
-          "worst_max_abs_error", "max_abs_tau", "diverged", "max_stability_ratio"]
+  keys = ["loss", "performance", "in_band", "ise", "soft_max", "effort", "chattering",
+          "max_abs_error", "p95_max_abs_error", "worst_max_abs_error", "max_abs_tau",
+          "diverged", "max_stability_ratio"]
   print(_table(["metric"] + names, [[k] + [validation_rows[n][k] for n in names]
                                     for k in keys]))
   rows = [["performance at dt"] + [half_dt[n]["performance"] for n in names],

@@ -19,6 +19,17 @@ def _quantile(values: np.ndarray, q: float) -> Optional[float]:
   return float(np.quantile(values, q)) if values.size else None
 
 
+def _kept_stats(kept: np.ndarray, arrays) -> dict:
+  """Chattering, max |tau| and stability-ratio statistics of the ``kept`` rollouts;
+  ``arrays`` are laid out as ``completed``."""
+  values = [np.asarray(x.values).ravel()[kept] for x in arrays]
+  if not kept.any():
+    return dict.fromkeys(("mean_chattering", "mean_max_tau", "max_max_tau",
+                          "max_stability_ratio"))
+  return {"mean_chattering": float(values[0].mean()), "mean_max_tau": float(values[1].mean()),
+          "max_max_tau": float(values[1].max()), "max_stability_ratio": float(values[2].max())}
+
+
 def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
   """Per-controller robustness of a sweep's results.
 
@@ -33,13 +44,21 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
   Returns:
     ``{"tolerance", "rollouts", "completed", "controllers": {label: {
     "rollouts", "within", "share_within", "diverged", "mean_max_error",
-    "median_max_error", "p95_max_error", "max_max_error"}}}``; statistics
-    are None where no rollout is left.
+    "median_max_error", "p95_max_error", "max_max_error", "mean_chattering",
+    "mean_max_tau", "max_max_tau", "max_stability_ratio"}}}``: chattering is
+    sum_j TV(tau_c,j), max_tau max_j max |tau_c,j|, the stability ratio
+    dt max(psi_hat(T) / a, alpha) over rollouts and joints (the sampled loop's
+    gain inside the boundary layer; unstable at 2); statistics are None where no
+    rollout is left.
   """
   if tolerance is None:
     tolerance = ds.attrs.get("tolerance", paper.TRACKING_BAND)
   tolerance = float(tolerance)
   worst = ds["max_abs_error"].max("joint")
+  chattering = ds["tau_variation"].sum("joint")
+  max_tau = ds["max_abs_tau"].max("joint")
+  ratio = float(ds.attrs["dt"]) * np.maximum(ds["final_psi_hat"] / ds["gain_boundary"],
+                                             ds["gain_alpha"]).max("joint")
   controllers = {}
   for label in ds["controller"].values:
     sel = {"controller": label}
@@ -58,6 +77,8 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
         "median_max_error": _quantile(errors, 0.5),
         "p95_max_error": _quantile(errors, 0.95),
         "max_max_error": float(errors.max()) if errors.size else None,
+        **_kept_stats(kept, [x.sel(sel).transpose(*ds["completed"].sel(sel).dims)
+                             for x in (chattering, max_tau, ratio)]),
     }
   return {"tolerance": tolerance, "rollouts": int(ds["completed"].size),
           "completed": int(ds["completed"].sum()), "controllers": controllers}

@@ -39,32 +39,54 @@ Everything heavy is one of two jitted functions of the gains,
 ``vmap``. The optimiser step (chain rule through the reparameterisation,
 clipping, Adam, the finite guard) is a third, small jitted function.
 
+Objectives a researcher states directly are terms and options of the same
+loss: the true max |e| (``max_error_weight``; with ``risk = "quantile"`` a
+quantile of it), a smooth share of scenarios outside a tracking band
+(``band_weight``), and budgets on the batch means of chattering and effort
+(a penalty or an augmented Lagrangian). ``optimizer.name = "cmaes"`` runs the
+gradient-free baseline, CMA-ES, on that same loss.
+
 Modules, each knowing only those above it: ``spec`` (the problem and its
 TOML reader), ``scenarios``, ``loss``, ``params`` (reparameterisation and
-optimiser step), ``loop`` (``tune``), ``report`` (checks of tuned gains and
-the record of a run).
+optimiser step), ``loop`` (``tune``, gradient steps), ``cma_es`` (the
+gradient-free search), ``report`` (checks of tuned gains and the record of a
+run).
 """
 
-from asmc_jax.tuning.spec import (CONTROLLERS, ENGINES, MAX_SCENARIOS, OPTIMIZERS,
-                                  PAPER_PLANT_SCALE, PHI_DISTRIBUTIONS, RISKS, TRANSFORMS,
-                                  TUNABLE, LossSpec, OptimizerSpec, ParamSpec, ScenarioSpec,
-                                  TuneSpec, check_memory, check_spec, estimate_memory,
-                                  load_spec, paper_gains, spec_from_dict, spec_to_dict)
+from asmc_jax.tuning.spec import (BUDGETED, CONSTRAINTS, CONTROLLERS, ENGINES,
+                                  MAX_SCENARIOS, OPTIMIZERS, PAPER_PLANT_SCALE,
+                                  PHI_DISTRIBUTIONS, RISKS, TRANSFORMS, TUNABLE, WEIGHTS,
+                                  LossSpec, OptimizerSpec, ParamSpec, ScenarioSpec, TuneSpec,
+                                  check_memory, check_spec, estimate_memory, load_spec,
+                                  paper_gains, resolve_engine, spec_from_dict, spec_to_dict)
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
-from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, cost_terms,
-                                  evaluate, loss_and_grad, metrics_cost, normalizers_for,
-                                  risk_measure, rollout_cost, stability_penalty,
-                                  stability_ratio)
+from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, budget_violation,
+                                  constraint_term, cost_terms, evaluate, in_band_indicator,
+                                  loss_and_grad, metrics_cost, normalizers_for,
+                                  population_loss, risk_measure, rollout_cost,
+                                  stability_penalty, stability_ratio, updated_multipliers)
 from asmc_jax.tuning.loss import _batch_loss_and_grad, _direct_stability_ratio
 from asmc_jax.tuning.params import (Params, gains_from_params, guarded_update, init_params,
                                     make_optimizer, make_step)
-from asmc_jax.tuning.loop import Setup, StepRecord, TuneResult, device_shardings, setup, tune
+from asmc_jax.tuning.loop import (Run, Setup, StepRecord, TuneResult, device_shardings,
+                                  prepare_run, setup, tune)
 from asmc_jax.tuning.report import (Comparison, candidate_gains, compare,
                                     discrete_time_report, evaluate_paper_cases,
                                     half_dt_check, half_dt_config, run_metadata, run_report,
                                     step_log_line, summarize, tuned_gains_warnings)
 
 __all__ = (
+    "prepare_run",
+    "Run",
+    "updated_multipliers",
+    "population_loss",
+    "in_band_indicator",
+    "constraint_term",
+    "budget_violation",
+    "resolve_engine",
+    "WEIGHTS",
+    "CONSTRAINTS",
+    "BUDGETED",
     "check_memory",
     "estimate_memory",
     "CONTROLLERS",

@@ -17,11 +17,13 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from asmc_jax import controllers, spec_robot, trajectory
 from asmc_jax.devices import BATCH_AXIS, local_mesh
-from asmc_jax.tuning.loss import Terms, evaluate, loss_and_grad, normalizers_for
+from asmc_jax.tuning.loss import (Terms, evaluate, loss_and_grad, normalizers_for,
+                                  population_loss, updated_multipliers)
 from asmc_jax.tuning.params import (Params, gains_from_params, init_params, make_optimizer,
                                     make_step)
 from asmc_jax.tuning.scenarios import Scenarios, sample_scenarios
-from asmc_jax.tuning.spec import TuneSpec, check_spec, paper_gains
+from asmc_jax.tuning.spec import (BUDGETED, TuneSpec, check_spec, paper_gains,
+                                  resolve_engine)
 
 
 class StepRecord(NamedTuple):
@@ -33,7 +35,12 @@ class StepRecord(NamedTuple):
   (None when not validated or rejected). ``step_time`` is the wall time of the
   gradient and update [s], ``val_time`` that of the validation. ``dropped``
   counts training rollouts whose trajectory derivative was left out of the
-  gradient (past ``loss.trust_ratio``, or not finite).
+  gradient (past ``loss.trust_ratio``, or not finite). ``rollouts`` counts the
+  training rollouts run so far (a gradient step's count as one each, though
+  it costs a reverse pass too), ``elapsed`` the wall time since the first
+  step started [s]. ``violation`` and ``multipliers`` are the budgets' g_k
+  and lambda_k (``LossAux.violation``). CMA-ES records the loss at its mean
+  before the generation and its step size as ``grad_norm``.
   """
 
   step: int
@@ -46,6 +53,10 @@ class StepRecord(NamedTuple):
   stability_penalty: float
   max_stability_ratio: float
   dropped: int = 0
+  rollouts: int = 0
+  elapsed: float = 0.0
+  violation: tuple = ()
+  multipliers: tuple = ()
 
 
 @dataclasses.dataclass
@@ -59,9 +70,11 @@ class TuneResult:
     history: one ``StepRecord`` per step.
     best_val_loss, initial_val_loss: validation losses.
     best_step: step of ``gains`` (0: the initial gains were never beaten).
-    normalizers: (4,) I_0, S_0, E_0, V_0.
+    normalizers: (6,) the loss terms' scales (``normalizers_for``).
     stop_reason: why the loop ended.
     train, val: the scenario batches (the last training batch if resampled).
+    engine: the engine that ran (``"auto"`` resolved).
+    multipliers: (2,) the budgets' final lambda (augmented Lagrangian).
   """
 
   gains: controllers.Gains
@@ -75,6 +88,8 @@ class TuneResult:
   stop_reason: str
   train: Scenarios
   val: Scenarios
+  engine: str = "xla"
+  multipliers: Optional[jax.Array] = None
 
 
 class Setup(NamedTuple):
@@ -133,9 +148,103 @@ def device_shardings(*batch_sizes: int) -> Optional[tuple[NamedSharding, NamedSh
   return NamedSharding(mesh, PartitionSpec(BATCH_AXIS)), NamedSharding(mesh, PartitionSpec())
 
 
+class Run(NamedTuple):
+  """What both optimisers share: placed batches and the two evaluations.
+
+  ``train_grad(gains, batch, multipliers)`` is ``loss_and_grad`` on a training
+  batch, ``population_loss(gains, batch)`` the loss of each of P gain sets
+  ((P, n) leaves), ``validate(gains)`` the validation loss (budgets as the penalty,
+  lambda = 0), ``sample_train()`` a fresh placed training batch,
+  ``place_rows`` places a batch as the training batch is.
+  """
+
+  spec: TuneSpec
+  engine: str
+  model: Any
+  reference: Any
+  init: controllers.Gains
+  q0: Any
+  train: Scenarios
+  val: Scenarios
+  normalizers: jax.Array
+  train_grad: Callable
+  population_loss: Callable
+  validate: Callable
+  sample_train: Callable
+  place_rows: Callable
+
+
+def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
+                val: Optional[Scenarios] = None) -> Run:
+  """Samples and places the batches and fixes the normalisers for ``spec``."""
+  check_spec(spec)
+  engine = resolve_engine(spec)
+  model, reference, init, key, sampled_val, q0 = setup(spec)
+  val = sampled_val if val is None else val
+  keys = {"key": key}
+
+  def draw():
+    keys["key"], sub = jax.random.split(keys["key"])
+    return sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+
+  if train is None:
+    train = draw()
+  shardings = device_shardings(train.fault.onset.shape[0], val.fault.onset.shape[0])
+  if shardings is None:
+    place_rows = place_shared = lambda tree: tree
+  else:  # committed from the start, so no step sees new input shardings (a recompile)
+    place_rows = lambda tree: jax.device_put(tree, shardings[0])
+    place_shared = lambda tree: jax.device_put(tree, shardings[1])
+  train, val = place_rows(train), place_rows(val)
+  model, reference, init, q0 = place_shared((model, reference, init, q0))
+  config, loss_spec = spec.rollout, spec.loss
+  dtype = model.mass.dtype
+  ones = place_shared(jnp.ones(len(Terms._fields), dtype))
+  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
+                                engine, q0)
+  normalizers = place_shared(normalizers_for(aux0))
+
+  def train_grad(gains, batch, multipliers):
+    return loss_and_grad(gains, batch, model, reference, normalizers, config, loss_spec,
+                         engine, q0, multipliers)
+
+  def population(gains, batch):
+    return population_loss(gains, batch, model, reference, normalizers, config, loss_spec,
+                           engine, q0)
+
+  def validate(gains):
+    return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec,
+                          engine, q0)[0])
+
+  return Run(spec, engine, model, reference, init, q0, train, val, normalizers, train_grad,
+             population, validate, lambda: place_rows(draw()), place_rows)
+
+
+class _Best:
+  """The best validation loss so far, its parameters, and the patience count."""
+
+  def __init__(self, val: float, params):
+    self.val, self.params, self.step, self.stale = val, params, 0, 0
+
+  def offer(self, val_loss, params, step: int, spec) -> Optional[str]:
+    """Keeps ``params`` if ``val_loss`` improves; a stop reason once patience runs out."""
+    if val_loss is None or not np.isfinite(val_loss):
+      return None
+    if val_loss < self.val * (1.0 - spec.min_improvement):
+      self.val, self.params, self.step, self.stale = val_loss, params, step, 0
+      return None
+    self.stale += 1
+    if spec.patience and self.stale >= spec.patience:
+      return f"no validation improvement in {self.stale} evaluations"
+    return None
+
+
 def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
          train: Optional[Scenarios] = None, val: Optional[Scenarios] = None) -> TuneResult:
   """Runs the optimisation described by ``spec``.
+
+  Gradient steps (Adam, AdamW, SGD) or, with ``optimizer.name = "cmaes"``,
+  CMA-ES generations (``asmc_jax.tuning.cma_es``) on the same loss.
 
   Args:
     spec: the problem (``load_spec`` reads one from TOML).
@@ -145,61 +254,48 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
   Returns:
     the tuned gains and the history.
   """
-  check_spec(spec)
-  model, reference, init, key, sampled_val, q0 = setup(spec)
-  val = sampled_val if val is None else val
-  fixed_train = train
-  if train is None:
-    key, sub = jax.random.split(key)
-    train = sample_scenarios(sub, model, spec.scenarios, spec.train_size)
-  shardings = device_shardings(train.fault.onset.shape[0], val.fault.onset.shape[0])
-  if shardings is None:
-    place_rows = place_shared = lambda tree: tree
-  else:  # committed from the start, so no step sees new input shardings (a recompile)
-    place_rows = lambda tree: jax.device_put(tree, shardings[0])
-    place_shared = lambda tree: jax.device_put(tree, shardings[1])
-  train, val = place_rows(train), place_rows(val)
-  model, reference, init, q0 = place_shared((model, reference, init, q0))
-  config, loss_spec, opt_spec, engine = spec.rollout, spec.loss, spec.optimizer, spec.engine
-  dtype = model.mass.dtype
+  run = prepare_run(spec, train, val)
+  if spec.optimizer.name == "cmaes":
+    from asmc_jax.tuning import cma_es  # pylint: disable=import-outside-toplevel
+    return cma_es.search(run, on_step, resample=train is None)
+  return _descend(run, on_step, resample=train is None)
 
+
+def _descend(run: Run, on_step, resample: bool) -> TuneResult:
+  spec, opt_spec, init = run.spec, run.spec.optimizer, run.init
   params = init_params(init, spec.params)
   optimizer = make_optimizer(opt_spec)
   opt_state = optimizer.init(params)
   update = make_step(optimizer, init, spec.params)
-
-  ones = place_shared(jnp.ones(len(Terms._fields), dtype))
-  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
-                                engine, q0)
-  normalizers = place_shared(normalizers_for(aux0))
-
-  def validate(gains):
-    return float(evaluate(gains, val, model, reference, normalizers, config, loss_spec,
-                          engine, q0)[0])
-
-  initial_val = validate(init)
-  best = dict(val=initial_val, params=params, step=0)
-  history, stale, rejections, stop = [], 0, 0, "max steps"
+  multipliers = jnp.zeros(len(BUDGETED), run.normalizers.dtype)
+  initial_val = run.validate(init)
+  best = _Best(initial_val, params)
+  history, rejections, stop, train = [], 0, "max steps", run.train
+  started = time.perf_counter()
   for i in range(opt_spec.steps):
     start = time.perf_counter()
-    if opt_spec.resample and fixed_train is None and i:
-      key, sub = jax.random.split(key)
-      train = place_rows(sample_scenarios(sub, model, spec.scenarios, spec.train_size))
+    if opt_spec.resample and resample and i:
+      train = run.sample_train()
     gains = gains_from_params(params, init, spec.params)
-    (loss, aux), grad = loss_and_grad(gains, train, model, reference, normalizers, config,
-                                      loss_spec, engine, q0)
+    (loss, aux), grad = run.train_grad(gains, train, multipliers)
     params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
     ok = bool(ok)
+    if ok:
+      multipliers = updated_multipliers(multipliers, aux.violation, spec.loss)
     step_time = time.perf_counter() - start
     val_loss = None
     if ok and (i + 1) % opt_spec.eval_every == 0:
-      val_loss = validate(gains_from_params(params, init, spec.params))
+      val_loss = run.validate(gains_from_params(params, init, spec.params))
     record = StepRecord(step=i + 1, loss=float(loss), val_loss=val_loss, accepted=ok,
                         grad_norm=float(grad_norm), step_time=step_time,
                         val_time=time.perf_counter() - start - step_time,
                         stability_penalty=float(jnp.mean(aux.stability_penalty)),
                         max_stability_ratio=float(jnp.max(aux.stability_ratio)),
-                        dropped=int(jnp.sum(aux.dropped)))
+                        dropped=int(jnp.sum(aux.dropped)),
+                        rollouts=(i + 1) * spec.train_size,
+                        elapsed=time.perf_counter() - started,
+                        violation=tuple(np.asarray(aux.violation).tolist()),
+                        multipliers=tuple(np.asarray(multipliers).tolist()))
     history.append(record)
     if on_step is not None:
       on_step(record)
@@ -207,19 +303,29 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
     if rejections >= opt_spec.max_rejections:
       stop = f"{rejections} consecutive non-finite steps"
       break
-    if val_loss is not None and np.isfinite(val_loss):
-      if val_loss < best["val"] * (1.0 - opt_spec.min_improvement):
-        best, stale = dict(val=val_loss, params=params, step=i + 1), 0
-      else:
-        stale += 1
-        if opt_spec.patience and stale >= opt_spec.patience:
-          stop = f"no validation improvement in {stale} evaluations"
-          break
-  gains = gains_from_params(best["params"], init, spec.params)
-  # Back to one device: later single-case work (paper cases, checks) is not replicated.
+    reason = best.offer(val_loss, params, i + 1, opt_spec) or out_of_time(record, opt_spec)
+    if reason:
+      stop = reason
+      break
+  gains = gains_from_params(best.params, init, spec.params)
+  return finish(run, gains, best, initial_val, history, stop, train, multipliers)
+
+
+def out_of_time(record: StepRecord, opt_spec) -> Optional[str]:
+  """A stop reason once ``optimizer.max_seconds`` have passed."""
+  if opt_spec.max_seconds and record.elapsed >= opt_spec.max_seconds:
+    return f"time limit of {opt_spec.max_seconds:g} s"
+  return None
+
+
+def finish(run: Run, gains, best: _Best, initial_val: float, history: list, stop: str,
+           train: Scenarios, multipliers) -> TuneResult:
+  """The ``TuneResult``, gathered back onto one device (later single-case work, the
+  paper cases and checks, is not replicated)."""
   local = lambda tree: jax.tree.map(jnp.asarray, jax.device_get(tree))
-  return TuneResult(gains=local(gains), initial_gains=local(init),
-                    params=local(best["params"]), history=history,
-                    best_val_loss=best["val"], initial_val_loss=initial_val,
-                    best_step=best["step"], normalizers=local(normalizers), stop_reason=stop,
-                    train=train, val=val)
+  return TuneResult(gains=local(gains), initial_gains=local(run.init),
+                    params=local(best.params), history=history,
+                    best_val_loss=best.val, initial_val_loss=initial_val,
+                    best_step=best.step, normalizers=local(run.normalizers),
+                    stop_reason=stop, train=train, val=run.val, engine=run.engine,
+                    multipliers=local(multipliers))

@@ -1,4 +1,8 @@
-"""The loss: per-rollout costs, the stability penalty, the risk over the batch.
+"""The loss: per-rollout costs, the stability penalty, the risk over the batch,
+and budgets on batch means.
+
+  loss = risk_b(cost_b) + sum_k (relu(lambda_k + rho g_k)^2 - lambda_k^2) / (2 rho),
+  g_k  = mean_b(X_kb) / budget_k - 1   (X: chattering, effort; budgets > 0 only)
 
 ``evaluate`` and ``loss_and_grad`` are the two jitted functions of the gains
 that run the rollouts (``rollout`` under ``vmap``, or the fused engine). The
@@ -20,7 +24,7 @@ from asmc_jax.metrics import Metrics
 from asmc_jax.plants import plant_params
 from asmc_jax.rollout import RolloutConfig, rollout, simulate
 from asmc_jax.tuning.scenarios import Scenarios
-from asmc_jax.tuning.spec import LossSpec
+from asmc_jax.tuning.spec import BUDGETED, WEIGHTS, LossSpec
 
 
 class Terms(NamedTuple):
@@ -31,12 +35,17 @@ class Terms(NamedTuple):
     soft_max: mean_j of the smooth max |e_j| for t >= transient [rad].
     effort: sum_j int tau_j^2 dt [N^2 m^2 s].
     chattering: sum_j total variation of tau_c,j [N m].
+    max_error: max_j max |e_j| for t >= transient [rad].
+    band: 1 - prod_j sigmoid((band - max |e_j|) / (temperature band)): a
+      smooth "outside the band" in [0, 1].
   """
 
   ise: jax.Array
   soft_max: jax.Array
   effort: jax.Array
   chattering: jax.Array
+  max_error: jax.Array
+  band: jax.Array
 
 
 class LossAux(NamedTuple):
@@ -53,6 +62,9 @@ class LossAux(NamedTuple):
     dropped: (B,) rollouts whose trajectory derivative was left out of the
       gradient: past ``trust_ratio``, or a finite cost with a non-finite
       gradient (``loss_and_grad``; all False from ``evaluate``).
+    violation: (2,) g_k = batch mean / budget - 1 of chattering and effort
+      (``spec.BUDGETED``; 0 where there is no budget).
+    constraint: () the budgets' term of the loss.
   """
 
   costs: jax.Array
@@ -62,14 +74,24 @@ class LossAux(NamedTuple):
   stability_penalty: jax.Array
   metrics: Metrics
   dropped: jax.Array
+  violation: jax.Array
+  constraint: jax.Array
 
 
-def cost_terms(metrics: Metrics) -> Terms:
-  """The raw tracking, effort and chattering terms of each rollout."""
+def in_band_indicator(max_abs_error: jax.Array, loss: LossSpec) -> jax.Array:
+  """prod_j sigmoid((band - max |e_j|) / (temperature band)): (...) from (..., n)."""
+  margin = (loss.band - max_abs_error) / (loss.band_temperature * loss.band)
+  return jnp.prod(jax.nn.sigmoid(margin), axis=-1)
+
+
+def cost_terms(metrics: Metrics, loss: LossSpec = LossSpec()) -> Terms:
+  """The raw tracking, effort, chattering and band terms of each rollout."""
   return Terms(ise=jnp.sum(metrics.ise, axis=-1),
                soft_max=jnp.mean(metrics.soft_max_error, axis=-1),
                effort=jnp.sum(metrics.tau_sq_integral, axis=-1),
-               chattering=jnp.sum(metrics.tau_variation, axis=-1))
+               chattering=jnp.sum(metrics.tau_variation, axis=-1),
+               max_error=jnp.max(metrics.max_abs_error, axis=-1),
+               band=1.0 - in_band_indicator(metrics.max_abs_error, loss))
 
 
 def stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: float) -> jax.Array:
@@ -98,12 +120,52 @@ def stability_penalty(ratio: jax.Array, loss: LossSpec) -> jax.Array:
   return loss.stability_weight * jnp.sum(excess**2, axis=-1)
 
 
-def risk_measure(costs: jax.Array, risk: str, fraction: float) -> jax.Array:
-  """Mean of ``costs`` (B,), or CVaR: the mean of the worst ceil(fraction B)."""
+def risk_measure(costs: jax.Array, risk: str, fraction: float,
+                 quantile: float = 0.95) -> jax.Array:
+  """Of ``costs`` (B,): the mean, CVaR (the mean of the worst ceil(fraction B)) or
+  the ``quantile``-quantile (linear interpolation between order statistics)."""
   if risk == "mean":
     return jnp.mean(costs)
+  if risk == "quantile":
+    return jnp.quantile(costs, quantile)
   worst = max(1, math.ceil(fraction * costs.shape[0]))
   return jnp.mean(jax.lax.top_k(costs, worst)[0])
+
+
+def _risk(costs: jax.Array, loss: LossSpec) -> jax.Array:
+  return risk_measure(costs, loss.risk, loss.cvar_fraction, loss.quantile)
+
+
+def budget_violation(budgeted: jax.Array, loss: LossSpec) -> jax.Array:
+  """(2,) g_k = mean_b X_kb / budget_k - 1 from ``budgeted`` (B, 2); 0 without a budget."""
+  budgets = jnp.asarray(loss.budgets, budgeted.dtype)
+  active = budgets > 0
+  means = jnp.mean(budgeted, axis=0)
+  return jnp.where(active, means / jnp.where(active, budgets, 1.0) - 1.0, 0.0)
+
+
+def constraint_term(violation: jax.Array, multipliers: jax.Array, loss: LossSpec) -> jax.Array:
+  """sum_k (relu(lambda_k + rho g_k)^2 - lambda_k^2) / (2 rho) over active budgets.
+
+  With lambda = 0 it is the quadratic penalty rho / 2 sum_k relu(g_k)^2.
+  """
+  rho = loss.constraint_weight
+  active = jnp.asarray(loss.budgets) > 0
+  term = (jax.nn.relu(multipliers + rho * violation) ** 2 - multipliers**2) / (2 * rho)
+  return jnp.sum(jnp.where(active, term, 0.0))
+
+
+def updated_multipliers(multipliers: jax.Array, violation: jax.Array,
+                        loss: LossSpec) -> jax.Array:
+  """lambda <- relu(lambda + rho g) (augmented Lagrangian); unchanged for ``"penalty"``."""
+  if loss.constraint != "augmented_lagrangian":
+    return multipliers
+  return jax.nn.relu(multipliers + loss.constraint_weight * violation)
+
+
+def _budgeted(parts) -> jax.Array:
+  """(B, 2) per-rollout chattering and effort, the order of ``BUDGETED``."""
+  return jnp.stack([getattr(cost_terms(parts.metrics), name) for name in BUDGETED], axis=-1)
 
 
 class RolloutCost(NamedTuple):
@@ -133,9 +195,12 @@ def rollout_cost(gains: controllers.Gains, plant, fault: Fault, model, reference
 def metrics_cost(gains: controllers.Gains, metrics: Metrics, normalizers: jax.Array,
                  config: RolloutConfig, loss: LossSpec) -> tuple[jax.Array, RolloutCost]:
   """``rollout_cost`` from one rollout's metrics (whichever engine ran it)."""
-  terms = cost_terms(metrics)
-  weights = (loss.ise_weight, loss.soft_max_weight, loss.effort_weight,
-             loss.chattering_weight)
+  if normalizers.shape != (len(Terms._fields),):
+    raise ValueError(f"normalizers has shape {normalizers.shape}; expected "
+                     f"({len(Terms._fields)},), one scale per term of {Terms._fields} "
+                     "(normalizers_for, or ones for raw terms)")
+  terms = cost_terms(metrics, loss)
+  weights = [getattr(loss, name) for name in WEIGHTS]
   cost = sum(w * term / norm for w, term, norm in zip(weights, terms, normalizers) if w)
   lost = (config.horizon - jnp.minimum(metrics.divergence_time, config.horizon)) / config.horizon
   diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
@@ -146,18 +211,26 @@ def metrics_cost(gains: controllers.Gains, metrics: Metrics, normalizers: jax.Ar
   return total, RolloutCost(total, performance, penalty, ratio, metrics)
 
 
-def _loss_from_parts(parts: RolloutCost, loss: LossSpec, dropped=None) -> tuple[jax.Array,
-                                                                               LossAux]:
-  value = risk_measure(parts.cost, loss.risk, loss.cvar_fraction)
-  performance = risk_measure(parts.performance, loss.risk, loss.cvar_fraction)
+def _multipliers(multipliers, dtype) -> jax.Array:
+  return (jnp.zeros(len(BUDGETED), dtype) if multipliers is None
+          else jnp.asarray(multipliers, dtype))
+
+
+def _loss_from_parts(parts: RolloutCost, loss: LossSpec, multipliers, dropped=None
+                     ) -> tuple[jax.Array, LossAux]:
+  violation = budget_violation(_budgeted(parts), loss)
+  constraint = constraint_term(violation, multipliers, loss)
+  value = _risk(parts.cost, loss) + constraint
+  performance = _risk(parts.performance, loss)
   dropped = jnp.zeros(parts.cost.shape, bool) if dropped is None else dropped
-  return value, LossAux(parts.cost, performance, cost_terms(parts.metrics), parts.ratio,
-                        parts.penalty, parts.metrics, dropped)
+  return value, LossAux(parts.cost, performance, cost_terms(parts.metrics, loss), parts.ratio,
+                        parts.penalty, parts.metrics, dropped, violation, constraint)
 
 
 def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model,
                reference, normalizers: jax.Array, config: RolloutConfig,
-               loss: LossSpec, engine: str = "xla", q0=None) -> tuple[jax.Array, LossAux]:
+               loss: LossSpec, engine: str = "xla", q0=None,
+               multipliers=None) -> tuple[jax.Array, LossAux]:
   """The risk of the per-rollout costs for ``gains`` (see the module docstring).
 
   Args:
@@ -165,22 +238,24 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model,
     scenarios: the batch.
     model: the controller's (nominal) model (a ``Robot`` or a ``SerialChain``).
     reference: desired trajectory.
-    normalizers: (4,) I_0, S_0, E_0, V_0 (ones for raw terms).
+    normalizers: (6,) the terms' scales (``normalizers_for``; ones for raw terms).
     config: static rollout options.
     loss: static loss options.
     engine: ``"xla"`` or ``"fused"`` (static; see ``rollout.simulate``).
     q0: (n,) initial angles shared by the batch; None: zeros (the paper's start).
+    multipliers: (2,) the budgets' lambda; None: zeros (the penalty).
 
   Returns:
     () loss and diagnostics.
   """
+  multipliers = _multipliers(multipliers, normalizers.dtype)
   if engine == "fused":
     tiled = _tile(gains, scenarios.fault.onset.shape[0])
     _, parts = _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0)
-    return _loss_from_parts(parts, loss)
+    return _loss_from_parts(parts, loss, multipliers)
   one = lambda plant, fault: rollout_cost(gains, plant, fault, model, reference, normalizers,
                                           config, loss, q0)[1]
-  return _loss_from_parts(jax.vmap(one)(scenarios.plant, scenarios.fault), loss)
+  return _loss_from_parts(jax.vmap(one)(scenarios.plant, scenarios.fault), loss, multipliers)
 
 
 def _tile(gains: controllers.Gains, batch: int) -> controllers.Gains:
@@ -194,29 +269,15 @@ def _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, 
   return jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(tiled, metrics)
 
 
-def _per_rollout_value_and_grad(gains, scenarios, model, reference, normalizers, config,
-                                loss, engine, q0=None):
-  """((costs, parts), d cost_b / d gains per rollout b): (B,) and (B, n) leaves.
+def _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config, loss, engine,
+                       q0=None):
+  """(costs (B,), parts) with rollout b run with gains ``tiled[b]`` ((B, n) leaves)."""
+  if engine == "fused":
+    return _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0)
 
-  ``"xla"``: ``vmap`` of ``value_and_grad`` through ``rollout``. ``"fused"``:
-  one reverse pass of the fused engine's adjoint, with every rollout given its
-  own copy of the gains, so d (sum_b cost_b) / d gains_b is rollout b's
-  gradient.
-  """
-  if engine == "xla":
-    def one(g, plant, fault):
-      return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
-    return jax.vmap(jax.value_and_grad(one, has_aux=True), in_axes=(None, 0, 0))(
-        gains, scenarios.plant, scenarios.fault)
-
-  def total(tiled):
-    costs, parts = _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss,
-                                q0)
-    return jnp.sum(costs), (costs, parts)
-
-  (_, (costs, parts)), per_rollout = jax.value_and_grad(total, has_aux=True)(
-      _tile(gains, scenarios.fault.onset.shape[0]))
-  return (costs, parts), per_rollout
+  def one(g, plant, fault):
+    return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
+  return jax.vmap(one)(tiled, scenarios.plant, scenarios.fault)
 
 
 def _all_finite_per_row(tree) -> jax.Array:
@@ -226,29 +287,43 @@ def _all_finite_per_row(tree) -> jax.Array:
 
 def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
                          reference, normalizers: jax.Array, config: RolloutConfig,
-                         loss: LossSpec, engine: str = "xla", q0=None):
+                         loss: LossSpec, engine: str = "xla", q0=None, multipliers=None):
   """``batch_loss`` and its gradient, assembled from per-rollout gradients.
 
-  d loss / d gains = sum_b (d risk / d c_b) (d c_b / d gains). A rollout past
-  ``loss.trust_ratio``, or whose cost is finite but whose gradient is not, is
-  "dropped" (``aux.dropped``): its d c_b / d gains is replaced by the
-  derivative of its stability penalty with the trajectory held fixed, which
-  still pushes its gains back from the limit. With nothing dropped this is
-  ``grad(batch_loss)``.
+  Every rollout is given its own copy of the gains, so one reverse pass (the
+  XLA engine's through ``vmap``, or the fused engine's adjoint) with the
+  cotangent (d loss / d cost_b, d loss / d X_b) gives rollout b's share of
+  d loss / d gains as row b: the risk's weight times d cost_b / d gains plus
+  the budgets' derivative through its chattering and effort X_b. A rollout
+  past ``loss.trust_ratio``, or whose cost is finite but whose row is not, is
+  "dropped" (``aux.dropped``): its row is replaced by the risk's weight times
+  the derivative of its stability penalty with the trajectory held fixed,
+  which still pushes its gains back from the limit. With nothing dropped this
+  is ``grad(batch_loss)``.
   """
-  (costs, parts), per_rollout = _per_rollout_value_and_grad(
-      gains, scenarios, model, reference, normalizers, config, loss, engine, q0)
-  weights = jax.grad(lambda c: risk_measure(c, loss.risk, loss.cvar_fraction))(costs)
+  multipliers = _multipliers(multipliers, normalizers.dtype)
+
+  def outputs(tiled):
+    costs, parts = _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config,
+                                      loss, engine, q0)
+    return (costs, _budgeted(parts)), parts
+
+  tiled = _tile(gains, scenarios.fault.onset.shape[0])
+  (costs, budgeted), pullback, parts = jax.vjp(outputs, tiled, has_aux=True)
+  weights = jax.grad(lambda c: _risk(c, loss))(costs)
+  budget_weights = jax.grad(
+      lambda x: constraint_term(budget_violation(x, loss), multipliers, loss))(budgeted)
+  rows, = pullback((weights, budget_weights))
   untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
-  dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(per_rollout))
+  dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(rows))
   metrics = jax.lax.stop_gradient(parts.metrics)
   direct = jax.vmap(jax.grad(lambda g, m: stability_penalty(
       _direct_stability_ratio(g, m, config.dt), loss)), in_axes=(None, 0))(gains, metrics)
   mask = lambda x: dropped.reshape((-1,) + (1,) * (x.ndim - 1))
-  grad = jax.tree.map(
-      lambda g, d: jnp.tensordot(weights, jnp.where(mask(g), d, g), axes=1),
-      per_rollout, direct)
-  return _loss_from_parts(parts, loss, dropped), grad
+  scale = lambda x: weights.reshape((-1,) + (1,) * (x.ndim - 1)).astype(x.dtype)
+  grad = jax.tree.map(lambda r, d: jnp.sum(jnp.where(mask(r), scale(d) * d, r), axis=0),
+                      rows, direct)
+  return _loss_from_parts(parts, loss, multipliers, dropped), grad
 
 
 evaluate = jax.jit(batch_loss, static_argnames=("config", "loss", "engine"))
@@ -265,7 +340,38 @@ loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
                          "``_batch_loss_and_grad``).")
 
 
+def _population_loss(population: controllers.Gains, scenarios: Scenarios, model, reference,
+                     normalizers: jax.Array, config: RolloutConfig, loss: LossSpec,
+                     engine: str = "xla", q0=None) -> tuple[jax.Array, LossAux]:
+  """``batch_loss`` of each of P gain sets on the same B scenarios, as one batch of P B
+  rollouts (one fused-engine call).
+
+  Args:
+    population: (P, n) leaves.
+    scenarios, model, reference, normalizers, config, loss, engine, q0: as for
+      ``batch_loss``; budgets enter as the penalty (lambda = 0).
+
+  Returns:
+    (P,) losses and their ``LossAux`` with a leading axis P.
+  """
+  size = population.alpha.shape[0]
+  batch = scenarios.fault.onset.shape[0]
+  tiled = jax.tree.map(lambda x: jnp.repeat(x, batch, axis=0), population)
+  repeated = jax.tree.map(lambda x: jnp.tile(x, (size,) + (1,) * (x.ndim - 1)), scenarios)
+  _, parts = _per_rollout_costs(tiled, repeated, model, reference, normalizers, config, loss,
+                                engine, q0)
+  parts = jax.tree.map(lambda x: x.reshape((size, batch) + x.shape[1:]), parts)
+  zeros = _multipliers(None, normalizers.dtype)
+  return jax.vmap(lambda p: _loss_from_parts(p, loss, zeros))(parts)
+
+
+population_loss = jax.jit(_population_loss, static_argnames=("config", "loss", "engine"))
+population_loss.__doc__ = _population_loss.__doc__
+
+
 def normalizers_for(aux: LossAux) -> jax.Array:
-  """(4,) I_0, S_0, E_0, V_0: batch means of the raw terms, floored away from zero."""
+  """(6,) the terms' scales: batch means of the raw terms, floored away from zero, and
+  1 for ``band`` (a share already)."""
   means = jnp.stack([jnp.mean(t) for t in aux.terms])
-  return jnp.maximum(means, jnp.finfo(means.dtype).tiny ** 0.5)
+  means = jnp.maximum(means, jnp.finfo(means.dtype).tiny ** 0.5)
+  return means.at[Terms._fields.index("band")].set(1.0)

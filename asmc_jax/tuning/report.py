@@ -66,12 +66,17 @@ def discrete_time_report(gains: controllers.Gains, aux: LossAux, dt: float,
       unstable_sampled=bool(ratio.max() >= 2.0))
 
 
-def summarize(aux: LossAux, loss: float) -> dict[str, Any]:
-  """Batch statistics of one evaluation, as plain floats."""
+def summarize(aux: LossAux, loss: float, band: float = paper.TRACKING_BAND) -> dict[str, Any]:
+  """Batch statistics of one evaluation, as plain floats: ``in_band`` is the true share
+  of rollouts with every joint's max |e| (t >= transient) within ``band`` (diverged ones
+  out), ``p95_max_abs_error`` the 95th percentile over rollouts of max_j max |e_j|."""
   m = aux.metrics
   live = ~np.asarray(m.diverged)
   mean = lambda x: float(np.mean(np.asarray(x)[live])) if live.any() else float("nan")
+  worst_joint = np.max(np.asarray(m.max_abs_error), axis=-1)
   return dict(
+      in_band=float(np.mean(live & (worst_joint <= band))),
+      p95_max_abs_error=float(np.percentile(np.where(live, worst_joint, np.inf), 95)),
       loss=float(loss), performance=float(aux.performance),
       ise=mean(aux.terms.ise), soft_max=mean(aux.terms.soft_max),
       effort=mean(aux.terms.effort),
@@ -176,7 +181,7 @@ def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
   for name, gains in candidates.items():
     loss, aux = evaluate(gains, result.val, model, reference, result.normalizers,
                          spec.rollout, spec.loss, "xla", q0)
-    validation[name] = summarize(aux, float(loss))
+    validation[name] = summarize(aux, float(loss), spec.loss.band)
     discrete[name] = discrete_time_report(gains, aux, spec.rollout.dt,
                                           spec.loss.stability_margin)
     half_dt[name] = half_dt_check(gains, result.val, model, reference, result.normalizers,

@@ -22,22 +22,29 @@ import numpy as np
 
 from asmc_jax import controllers, paper, schema, spec_robot, validation
 from asmc_jax.robot import INERTIAL_FIELDS
-from asmc_jax.rollout import RolloutConfig
+from asmc_jax.rollout import RolloutConfig, choose_engine
 from asmc_jax.spec_robot import RobotRef
 from asmc_jax.trajectory import Sinusoid
 
-ENGINES = ("xla", "fused")
+ENGINES = ("xla", "fused", "auto")
 CONTROLLERS = ("asmc", "smc")
 TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0"),
            "smc": ("alpha", "boundary", "psi0")}
 TRANSFORMS = ("log", "softplus")
-RISKS = ("mean", "cvar")
-OPTIMIZERS = ("adam", "adamw", "sgd")
+RISKS = ("mean", "cvar", "quantile")
+OPTIMIZERS = ("adam", "adamw", "sgd", "cmaes")
+CONSTRAINTS = ("penalty", "augmented_lagrangian")
+# Batch means with a budget (``LossSpec.chattering_budget``, ``effort_budget``), in
+# the order of ``LossAux.violation``.
+BUDGETED = ("chattering", "effort")
 PHI_DISTRIBUTIONS = ("uniform", "list")
 PAPER_PLANT_SCALE = paper.PLANT_SCALE
 # Scenarios per batch above which a spec is refused unless ``allow_large``
 # (``batch.allow_large = true``): each is a rollout per step, its reverse pass kept.
 MAX_SCENARIOS = 10**6
+# The loss's weighted per-rollout terms (``LossSpec`` fields), in the order of ``Terms``.
+WEIGHTS = ("ise_weight", "soft_max_weight", "effort_weight", "chattering_weight",
+           "max_error_weight", "band_weight")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +93,7 @@ class ScenarioSpec:
 
 @dataclasses.dataclass(frozen=True)
 class LossSpec:
-  """Per-rollout cost and the risk measure over the batch (static: recompiles).
+  """Per-rollout cost, the risk measure over the batch, and budgets (static: recompiles).
 
   Attributes:
     ise_weight: weight of sum_j int e_j^2 dt over the horizon.
@@ -94,8 +101,33 @@ class LossSpec:
       for t >= transient.
     effort_weight: weight of sum_j int tau_j^2 dt.
     chattering_weight: weight of the total variation of tau_c.
-    risk: ``"mean"`` or ``"cvar"`` (mean of the worst ``cvar_fraction``).
+    max_error_weight: weight of max_j max |e_j| for t >= transient (the
+      reported metric itself; its derivative is that of the sample attaining
+      the max). With ``risk = "quantile"`` this makes the loss a quantile of
+      max |e|.
+    band_weight: weight of 1 - (the smooth indicator that every joint stays
+      within ``band``): the batch mean of this term is 1 - a smooth share of
+      scenarios in the band. The indicator is prod_j sigmoid((band - max|e_j|)
+      / (band_temperature band)); not normalised (it is a share already).
+    band: the tracking band [rad] (the paper's 0.005).
+    band_temperature: width of the sigmoid, relative to ``band``.
+    risk: ``"mean"``, ``"cvar"`` (mean of the worst ``cvar_fraction``) or
+      ``"quantile"`` (the ``quantile``-quantile of the costs, linear
+      interpolation; its derivative is that of the neighbouring order
+      statistics; CVaR at the same level is its smooth upper bound).
     cvar_fraction: beta in (0, 1].
+    quantile: level in (0, 1) of ``risk = "quantile"``.
+    chattering_budget: a budget on the batch mean of sum_j TV(tau_c,j) [N m];
+      0: none.
+    effort_budget: a budget on the batch mean of sum_j int tau_j^2 dt
+      [N^2 m^2 s]; 0: none.
+    constraint: how budgets enter: ``"penalty"`` (rho / 2 relu(g)^2, with
+      g = mean / budget - 1) or ``"augmented_lagrangian"`` (the
+      Powell-Hestenes-Rockafellar term (relu(lambda + rho g)^2 - lambda^2) /
+      (2 rho), lambda <- relu(lambda + rho g) after every gradient step).
+      Validation and CMA-ES use the penalty (lambda = 0) as a fixed merit
+      function.
+    constraint_weight: rho.
     stability_margin: allowed dt max(psi / a, alpha).
     stability_weight: weight of the squared hinge past the margin.
     divergence_penalty: cost added to a diverged rollout (no gradient; it
@@ -111,28 +143,50 @@ class LossSpec:
   soft_max_weight: float = 0.0
   effort_weight: float = 0.0
   chattering_weight: float = 0.0
+  max_error_weight: float = 0.0
+  band_weight: float = 0.0
+  band: float = paper.TRACKING_BAND
+  band_temperature: float = 0.1
   risk: str = "mean"
   cvar_fraction: float = 0.25
+  quantile: float = 0.95
+  chattering_budget: float = 0.0
+  effort_budget: float = 0.0
+  constraint: str = "penalty"
+  constraint_weight: float = 10.0
   stability_margin: float = 0.5
   stability_weight: float = 100.0
   divergence_penalty: float = 10.0
   trust_ratio: float = 1.0
 
+  @property
+  def budgets(self) -> tuple[float, ...]:
+    """The budgets in the order of ``BUDGETED`` (0: none)."""
+    return (self.chattering_budget, self.effort_budget)
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerSpec:
-  """optax optimiser, clipping and stopping rules.
+  """The optimiser (optax, or CMA-ES), clipping and stopping rules.
 
   Attributes:
-    name: ``"adam"``, ``"adamw"`` or ``"sgd"``.
+    name: ``"adam"``, ``"adamw"``, ``"sgd"`` (gradient steps through the
+      rollouts) or ``"cmaes"`` (the gradient-free baseline: CMA-ES over the
+      same theta and the same loss, one generation per step,
+      ``asmc_jax.tuning.cma_es``).
     learning_rate: step size in theta (log-gains: relative change per step).
-    steps: maximum number of optimisation steps.
+    steps: maximum number of optimisation steps (CMA-ES: generations).
     clip_norm: ``optax.clip_by_global_norm`` threshold.
     patience: stop after this many validations without improvement; 0 never.
     min_improvement: relative decrease of the validation loss that counts.
     eval_every: validate every this many steps.
     max_rejections: stop after this many consecutive non-finite steps.
     resample: draw a fresh training batch every step (else one fixed batch).
+    max_seconds: stop once this much wall time has passed since the first
+      step started (0: no limit); for comparisons at equal device time.
+    population: CMA-ES candidates per generation (0: 4 + floor(3 ln d) for
+      d tuned parameters).
+    sigma: CMA-ES initial step size, in theta units (log-gains: ~relative).
   """
 
   name: str = "adam"
@@ -144,6 +198,9 @@ class OptimizerSpec:
   eval_every: int = 1
   max_rejections: int = 10
   resample: bool = False
+  max_seconds: float = 0.0
+  population: int = 0
+  sigma: float = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,9 +222,10 @@ class TuneSpec:
     paper_horizon: horizon of the paper-case evaluation [s].
     half_dt_tolerance: allowed relative change of the validation loss with dt halved.
     allow_large: allow batches above ``MAX_SCENARIOS``.
-    engine: ``"xla"`` (reverse mode through ``rollout``; any plant) or
+    engine: ``"xla"`` (reverse mode through ``rollout``; any plant),
       ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
-      pure-JAX plant).
+      pure-JAX plant) or ``"auto"`` (fused on a GPU for batches of at least
+      ``rollout.AUTO_FUSED_MIN_BATCH``, else XLA: ``resolve_engine``).
   """
 
   controller: str = "asmc"
@@ -187,6 +245,13 @@ class TuneSpec:
   half_dt_tolerance: float = 0.05
   allow_large: bool = False
   engine: str = "xla"
+
+
+def resolve_engine(spec: TuneSpec) -> str:
+  """``"xla"`` or ``"fused"``: ``spec.engine``, with ``"auto"`` decided for the
+  training batch on this process's default backend (``rollout.choose_engine``)."""
+  return choose_engine(spec.engine, spec.rollout, Sinusoid(*(jnp.zeros(1),) * len(Sinusoid._fields)),
+                       spec.train_size)
 
 
 def paper_gains(controller: str, dtype=None,
@@ -273,15 +338,20 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_choice("loss.risk", l.risk, RISKS)
   if not 0.0 < l.cvar_fraction <= 1.0:
     raise ValueError(f"loss.cvar_fraction={l.cvar_fraction} is not allowed; it must be in (0, 1]")
-  for name in ("ise_weight", "soft_max_weight", "effort_weight", "chattering_weight",
-               "stability_weight", "divergence_penalty"):
+  if not 0.0 < l.quantile < 1.0:
+    raise ValueError(f"loss.quantile={l.quantile} is not allowed; it must be in (0, 1)")
+  for name in WEIGHTS + ("stability_weight", "divergence_penalty", "chattering_budget",
+                         "effort_budget"):
     value = getattr(l, name)
     validation.check_finite_scalar(f"loss.{name}", value)
     if value < 0:
       raise ValueError(f"loss.{name}={value} is not allowed; it must be >= 0")
-  if l.ise_weight + l.soft_max_weight + l.effort_weight + l.chattering_weight <= 0:
-    raise ValueError("loss weights are all zero; give ise_weight, soft_max_weight, "
-                     "effort_weight or chattering_weight > 0")
+  if sum(getattr(l, name) for name in WEIGHTS) <= 0:
+    raise ValueError(f"loss weights are all zero; give one of {', '.join(WEIGHTS)} > 0")
+  validation.check_positive_scalar("loss.band", l.band)
+  validation.check_positive_scalar("loss.band_temperature", l.band_temperature)
+  validation.check_choice("loss.constraint", l.constraint, CONSTRAINTS)
+  validation.check_positive_scalar("loss.constraint_weight", l.constraint_weight)
   validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
   validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
   o = spec.optimizer
@@ -293,6 +363,15 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_finite_scalar("optimizer.min_improvement", o.min_improvement)
   validation.check_int("optimizer.eval_every", o.eval_every, minimum=1)
   validation.check_int("optimizer.max_rejections", o.max_rejections, minimum=1)
+  validation.check_finite_scalar("optimizer.max_seconds", o.max_seconds)
+  if o.max_seconds < 0:
+    raise ValueError(f"optimizer.max_seconds={o.max_seconds} is not allowed; it must be >= 0 "
+                     "(0: no limit)")
+  validation.check_int("optimizer.population", o.population, minimum=0)
+  if o.population == 1:
+    raise ValueError("optimizer.population=1 is not allowed; CMA-ES needs at least 2 "
+                     "candidates per generation (0: the default 4 + floor(3 ln d))")
+  validation.check_positive_scalar("optimizer.sigma", o.sigma)
   validation.check_int("train_size", spec.train_size, minimum=1)
   validation.check_int("validation_size", spec.validation_size, minimum=1)
   validation.check_int("seed", spec.seed, minimum=0)
@@ -348,7 +427,8 @@ def estimate_memory(spec: TuneSpec) -> int:
   steps = spec.rollout.num_steps
   scale = 2 if spec.dtype == "float64" else 1
   every = spec.rollout.checkpoint_every
-  if spec.engine == "fused":
+  engine = resolve_engine(spec)
+  if engine == "fused":
     every = every or math.isqrt(steps - 1) + 1
     per_rollout = (math.ceil(steps / every) + every) * FUSED_STATE_ROWS * 4 * scale
   elif every:
@@ -367,12 +447,13 @@ def check_memory(spec: TuneSpec) -> None:
   (``validation.memory_limit``), unless ``allow_large``."""
   need, limit = estimate_memory(spec), validation.memory_limit()
   if need > limit and not spec.allow_large:
+    engine = resolve_engine(spec)
     hint = ("set rollout.checkpoint_every (e.g. ceil(sqrt(steps))) to keep O(sqrt(steps)) "
-            "samples per rollout, " if not spec.rollout.checkpoint_every and spec.engine == "xla"
+            "samples per rollout, " if not spec.rollout.checkpoint_every and engine == "xla"
             else "")
     raise ValueError(
         f"batch.train={spec.train_size} x {spec.rollout.num_steps} samples needs about "
-        f"{need / 2**30:.3g} GiB for its reverse pass (engine={spec.engine!r}, "
+        f"{need / 2**30:.3g} GiB for its reverse pass (engine={engine!r}, "
         f"rollout.checkpoint_every={spec.rollout.checkpoint_every}); the limit is "
         f"{limit / 2**30:.3g} GiB (half this host's memory): {hint}shrink batch.train or "
         "the horizon, or set batch.allow_large = true to run it anyway")

@@ -1,0 +1,120 @@
+"""Gradient tuning against CMA-ES: best validation loss per tuning second and per rollout,
+and the held-out Monte-Carlo of each method's gains beside the paper's.
+
+Reads ``asmc tune`` output folders DIR/<method>/ (``log.jsonl``, ``report.json``), as
+``device_session.sh PART=tune`` writes them, and optionally the held-out sweep summaries
+``<heldout>/heldout_<method>.json`` (``PART=heldout``: ``sweeps/monte_carlo.toml`` with
+``--gains``; the sweep's ``asmc`` row is the tuned gains, its ``smc`` row the paper's SMC).
+Prints markdown tables and writes them to ``<out-dir>/tuning_curves.md``.
+
+  python benchmarks/tuning_curves.py runs/device_tune --heldout runs/device_tune
+"""
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+METHODS = ("adam", "cmaes")
+SECONDS = (10, 30, 60, 120, 150, 300)
+
+
+def load_run(folder: Path) -> dict:
+  """The step lines of ``log.jsonl`` and ``report.json`` of one ``asmc tune`` run."""
+  lines = [json.loads(line) for line in (folder / "log.jsonl").read_text().splitlines()
+           if line.strip()]
+  report = json.loads((folder / "report.json").read_text())
+  return dict(steps=lines, report=report)
+
+
+def best_until(steps: list, key: str, limit: float) -> float:
+  """The best validation loss among steps with ``key`` <= ``limit`` (nan if none)."""
+  values = [s["val_loss"] for s in steps
+            if s[key] <= limit and s.get("val_loss") is not None and math.isfinite(s["val_loss"])]
+  return min(values) if values else float("nan")
+
+
+def _fmt(x) -> str:
+  if x is None or (isinstance(x, float) and math.isnan(x)):
+    return "-"
+  return f"{x:.4g}" if isinstance(x, float) else str(x)
+
+
+def curves_table(runs: dict) -> str:
+  rows = ["| method | steps | rollouts | tuning s (no compile) | compile + checks s | initial "
+          "val loss | " + " | ".join(f"best val @ {t} s" for t in SECONDS) + " |",
+          "|---" * (6 + len(SECONDS)) + "|"]
+  for name, run in runs.items():
+    steps, report = run["steps"], run["report"]
+    elapsed = steps[-1]["elapsed"] if steps else 0.0
+    initial = report["metadata"]["initial_val_loss"]
+    rows.append(f"| {name} | {len(steps)} | {steps[-1]['rollouts'] if steps else 0} | "
+                f"{elapsed:.1f} | {report['wall_seconds'] - elapsed:.1f} | {_fmt(initial)} | "
+                + " | ".join(_fmt(best_until(steps, "elapsed", t)) for t in SECONDS) + " |")
+  budgets = sorted({10**k for k in range(4, 9)})
+  rows += ["", "| method | " + " | ".join(f"best val @ {b:.0e} rollouts" for b in budgets)
+           + " |", "|---" * (1 + len(budgets)) + "|"]
+  for name, run in runs.items():
+    rows.append(f"| {name} | " + " | ".join(_fmt(best_until(run["steps"], "rollouts", b))
+                                            for b in budgets) + " |")
+  return "\n".join(rows)
+
+
+def validation_table(runs: dict) -> str:
+  keys = ("in_band", "max_abs_error", "p95_max_abs_error", "worst_max_abs_error", "chattering",
+          "max_abs_tau", "max_stability_ratio")
+  rows = ["| validation batch | " + " | ".join(keys) + " |", "|---" * (1 + len(keys)) + "|"]
+  for name, run in runs.items():
+    for label, entry in run["report"]["validation"].items():
+      if label == "paper" and name != next(iter(runs)):
+        continue
+      rows.append(f"| {label if label == 'paper' else name} | "
+                  + " | ".join(_fmt(entry.get(k)) for k in keys) + " |")
+  return "\n".join(rows)
+
+
+def heldout_table(heldout: Path, runs: dict, paper_summary: Path = None) -> str:
+  keys = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
+          "mean_chattering", "mean_max_tau", "max_stability_ratio", "diverged")
+  rows = ["| held-out Monte-Carlo (10,000, float64) | " + " | ".join(keys) + " |",
+          "|---" * (1 + len(keys)) + "|"]
+  if paper_summary is not None and paper_summary.exists():
+    paper = json.loads(paper_summary.read_text())["summary"]["controllers"]["asmc"]
+    rows.append("| paper ASMC gains | " + " | ".join(_fmt(paper.get(k)) for k in keys) + " |")
+  for name in runs:
+    path = heldout / f"heldout_{name}.json"
+    if not path.exists():
+      continue
+    doc = json.loads(path.read_text())
+    row = doc["summary"]["controllers"]["asmc"]
+    rows.append(f"| {name} tuned | " + " | ".join(_fmt(row.get(k)) for k in keys) + " |")
+  return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("runs", help="folder holding <method>/log.jsonl and report.json")
+  parser.add_argument("--heldout", default=None, help="folder of heldout_<method>.json")
+  parser.add_argument("--paper-summary", default=None,
+                      help="a sweep summary JSON of monte_carlo.toml with the paper's gains")
+  parser.add_argument("--out-dir", default=None)
+  args = parser.parse_args(argv)
+  root = Path(args.runs)
+  runs = {m: load_run(root / m) for m in METHODS if (root / m / "log.jsonl").exists()}
+  if not runs:
+    parser.error(f"no <method>/log.jsonl under {root} (methods: {', '.join(METHODS)})")
+  parts = [curves_table(runs), validation_table(runs)]
+  if args.heldout:
+    parts.append(heldout_table(Path(args.heldout), runs,
+                               Path(args.paper_summary) if args.paper_summary else None))
+  text = "\n\n".join(parts)
+  print(text)
+  if args.out_dir:
+    Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+    (Path(args.out_dir) / "tuning_curves.md").write_text(text + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  raise SystemExit(main())
