@@ -30,6 +30,10 @@ metrics get JAX's subgradients: ``max_abs_error`` and ``max_abs_tau`` that of
 and ``divergence_time`` have zero derivative. A diverged rollout's frozen
 state passes no cotangent past its divergence.
 
+A call pads its batch up to a bucket (``bucket_size``: powers of two, then
+multiples of a chunk) and slices the results back, so callers whose B varies
+compile once per bucket rather than once per B.
+
 Limits: the pure-JAX plant, a ``Sinusoid`` reference, metrics only; the GPU
 backward needs ``plant_substeps == 1`` (JAX's transpose of the sub-step loop
 stacks residuals, which the Triton lowering rejects; ``"xla"`` takes any).
@@ -386,6 +390,50 @@ def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
   return metrics_lib.Metrics(**fields)
 
 
+# --- Batch buckets ----------------------------------------------------------------
+
+# Past this many rollouts a bucket grows by multiples of it (see ``bucket_size``).
+DEFAULT_BATCH_BUCKET = {"triton": 16384, "interpret": 16384, "xla": 1024}
+
+
+def bucket_size(batch: int, bucket: int, minimum: int = 1) -> int:
+  """The batch a call with ``batch`` rollouts runs at: the next power of two
+  (at least ``minimum``), or past ``bucket`` the next multiple of ``bucket``.
+
+  The jitted engine compiles once per input shape, so a caller whose B varies
+  from call to call pays a compile per B, 100-175 s for the GPU kernel.
+  Padding B up to a bucket caps that at one compile per bucket: at most
+  log2(bucket) + 1 buckets up to ``bucket``, each at most twice its smallest
+  B, then one per ``bucket`` rows, which waste fewer than ``bucket``
+  rollouts. On a GPU the kernel's time is nearly flat until the GPU is full
+  (an H100 runs 16 384 rollouts of 4 s in 0.083 s, 65 536 in 0.23 s), so the
+  GPU default bucket is 16 384 and ``minimum`` the block (a smaller batch is
+  padded to one block anyway); on a CPU time grows with B, so that default
+  is 1 024. ``bucket=0``: ``batch``, no padding.
+  """
+  if not bucket or not batch:
+    return batch
+  return max(min(_next_pow2(batch), -(-batch // bucket) * bucket), minimum)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _pad_batch(tree, size: int):
+  """Every leaf's leading axis B extended to ``size`` with copies of its last row
+  (finite, as real rows are). The copies carry no cotangent: a gradient comes
+  from the B real rows alone, whether a leaf was batched or broadcast."""
+
+  def pad(x):
+    tail = jnp.repeat(x[-1:], size - x.shape[0], axis=0)
+    return jnp.concatenate([x, jax.lax.stop_gradient(tail)])
+
+  return jax.tree.map(pad, tree)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _take_batch(tree, batch: int):
+  return jax.tree.map(lambda x: x[:batch], tree)
+
+
 def supported(config: RolloutConfig) -> bool:
   """Whether ``simulate_fused`` runs ``config``: the pure-JAX plant, metrics only."""
   return config.plant == "jax" and config.record_every == 0
@@ -397,7 +445,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    block: int = 32, num_warps: int = 1,
                    stage_form: str = "loop",
                    backend: Optional[str] = None, validate: bool = True,
-                   checkpoint_every: int = 0) -> RolloutResult:
+                   checkpoint_every: int = 0,
+                   batch_bucket: Optional[int] = None) -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
   Differentiable: ``jax.grad`` of any function of the metrics runs the
@@ -427,6 +476,11 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     checkpoint_every: K, the samples between the adjoint's checkpoints
       (reverse mode only); 0: ``config.checkpoint_every``, or ceil(sqrt(T))
       if that is 0.
+    batch_bucket: run the batch padded to ``bucket_size(B, batch_bucket)``
+      rollouts (copies of the last, which change neither the results nor the
+      gradients of the B real ones), so calls whose B varies compile once per
+      bucket; None: ``DEFAULT_BATCH_BUCKET[backend]``; 0: at B, a compile per
+      B (for a caller whose own jit fixes B, where padding only adds work).
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -445,6 +499,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
+  if batch_bucket is None:
+    batch_bucket = DEFAULT_BATCH_BUCKET[backend]
+  validation.check_int("batch_bucket", batch_bucket, minimum=0)
   batch = gains.alpha.shape[0]
   if type(plant) is not type(model):  # one prepared form for the kernel's columns
     plant, model = chain_lib.as_chain(plant), chain_lib.as_chain(model)
@@ -465,8 +522,13 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                        f"B={batch} (that of gains.alpha); {', '.join(unbatched)} are not")
   structure = (fused_step.chain_structure(plant, model)
                if isinstance(model, chain_lib.SerialChain) else None)
-  metrics = _fused_batch(plant, model, gains, fault, reference, q0, qd0, config=config,
-                         block=block, num_warps=num_warps, stage_form=stage_form,
-                         backend=backend, checkpoint_every=checkpoint_every,
-                         structure=structure)
+  inputs = (plant, model, gains, fault, reference, q0, qd0)
+  size = bucket_size(batch, batch_bucket, 1 if backend == "xla" else block)
+  if size > batch:
+    inputs = _pad_batch(inputs, size)
+  metrics = _fused_batch(*inputs, config=config, block=block, num_warps=num_warps,
+                         stage_form=stage_form, backend=backend,
+                         checkpoint_every=checkpoint_every, structure=structure)
+  if size > batch:
+    metrics = _take_batch(metrics, batch)
   return RolloutResult(metrics=metrics, series=None)

@@ -306,7 +306,8 @@ def choose_engine(engine: str, config: RolloutConfig, reference, batch: int) -> 
 
 def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
              fault: faults_lib.Fault, reference, config: RolloutConfig = RolloutConfig(),
-             q0=None, qd0=None, engine: str = "xla") -> RolloutResult:
+             q0=None, qd0=None, engine: str = "xla",
+             batch_bucket: Optional[int] = None) -> RolloutResult:
   """Validated, batched, jit-compiled rollouts on either engine; differentiable.
 
   Every argument may carry one leading batch axis on any of its leaves (e.g.
@@ -328,6 +329,9 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
     engine: ``"xla"``: ``jit(vmap(rollout))``; ``"fused"``: ``asmc_jax.fused``
       (one GPU thread per rollout; metrics only, pure-JAX plant, ``Sinusoid``
       reference); ``"auto"``: see ``choose_engine``.
+    batch_bucket: the fused engine's batch buckets (``fused.bucket_size``):
+      None, its default; 0, none (inside a jit of your own, whose shapes are
+      fixed anyway). The XLA engine compiles once per B.
 
   Returns:
     ``RolloutResult`` with a leading batch axis of size B (1 if nothing was
@@ -353,7 +357,7 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
   if choose_engine(engine, config, reference, batch) == "fused":
     from asmc_jax import fused  # pylint: disable=import-outside-toplevel (fused imports this module)
     return fused.simulate_fused(plant, model, gains, fault, reference, config, q0, qd0,
-                                validate=False)
+                                validate=False, batch_bucket=batch_bucket)
   if config.plant != "jax":
     from asmc_jax.plants import plant_params  # pylint: disable=import-outside-toplevel
     plant = jax.vmap(lambda r: plant_params(config.plant, r))(plant)

@@ -4,11 +4,14 @@ The adjoint (``asmc_jax.fused``'s ``custom_vjp``) runs here as XLA vector code
 and in Pallas' interpreter (the GPU kernel's plumbing); the Triton form is
 only lowered. Two links of the IRB 120, float64, 30 samples, K = 7 (so the
 last segment has identity steps), gains inside the boundary layer (so
-d/da is not zero) and one rollout that diverges.
+d/da is not zero) and one rollout that diverges. Last, the batch buckets: a
+batch of 5 run padded to 8 gives the unpadded metrics and gradients, and
+batches of one bucket compile once.
 """
 
 import dataclasses
 import functools
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -173,3 +176,104 @@ def test_xla_reverse_mode_with_rematerialised_blocks_equals_plain_reverse_mode()
   """``checkpoint_every > 0`` (blocks of ``jax.checkpoint``) changes memory, not the gradient."""
   plain = _xla_grad(dataclasses.replace(CONFIG, checkpoint_every=0))
   _assert_trees_close(_xla_grad(CONFIG), plain, 1e-12)
+
+
+# --- Batch buckets: B = 5 runs padded to 8 -----------------------------------------
+
+BUCKET_RTOL = 1e-12  # float64, padded vs unpadded: the same per-rollout arithmetic
+
+
+def _batch_of(batch):
+  """``_inputs`` grown to ``batch`` rollouts, each with its own plant and gains."""
+  inputs = _inputs()
+  rows = np.arange(batch) % 2
+  take = lambda tree: jax.tree.map(lambda x: x[rows], tree)
+  scale = 1.0 + 0.05 * jnp.arange(batch)[:, None]
+  nominal = _two_link(aj.irb120(jnp.float64))
+  return dict(plant=aj.random_parameter_errors(jax.random.key(6), nominal, 0.1, batch),
+              model=take(inputs["model"]),
+              gains=jax.tree.map(lambda x: x[rows] * scale, inputs["gains"]),
+              fault=take(inputs["fault"]), reference=take(inputs["reference"]))
+
+
+def test_bucket_size_is_a_power_of_two_then_a_multiple_of_the_bucket():
+  sizes = [fused.bucket_size(b, 1024) for b in (1, 5, 8, 9, 1000, 1025, 3000)]
+  assert sizes == [1, 8, 8, 16, 1024, 2048, 3072]
+  assert fused.bucket_size(5, 16384, minimum=32) == 32
+  assert fused.bucket_size(40000, 16384, minimum=32) == 49152
+  assert fused.bucket_size(5, 0) == 5
+
+
+def test_padded_batch_gives_the_unpadded_metrics():
+  inputs = _batch_of(5)
+  assert fused.bucket_size(5, fused.DEFAULT_BATCH_BUCKET["xla"]) == 8
+  padded = fused.simulate_fused(**inputs, config=CONFIG, backend="xla").metrics
+  exact = fused.simulate_fused(**inputs, config=CONFIG, backend="xla", batch_bucket=0).metrics
+  for name in aj.Metrics._fields:
+    a, b = np.asarray(getattr(padded, name)), np.asarray(getattr(exact, name))
+    assert a.shape == b.shape, name
+    np.testing.assert_allclose(a, b, rtol=BUCKET_RTOL, atol=0.0, err_msg=name)
+
+
+def test_padded_rows_pass_no_cotangent():
+  """The adjoint itself gives rows whose metrics are unused a zero cotangent
+  (here with nothing padded: B = 8 run as it is, loss of the first 5)."""
+  inputs = _batch_of(8)
+
+  def loss(wrt):
+    metrics = fused.simulate_fused(**dict(inputs, **wrt), config=CONFIG, backend="xla",
+                                   validate=False, batch_bucket=0).metrics
+    return _loss(jax.tree.map(lambda x: x[:5], metrics))
+
+  grads = jax.grad(loss)({k: inputs[k] for k in ("gains", "reference")})
+  for leaf in jax.tree.leaves(grads):
+    np.testing.assert_array_equal(np.asarray(leaf[5:]), 0.0)
+    assert np.all(np.abs(np.asarray(leaf[:5])) > 0)
+
+
+def test_gradients_through_padded_batch_match_unpadded():
+  """Per-rollout gains (alpha, psi0: (B, n)) and shared ones (boundary, delta:
+  (n,)) and a shared reference, broadcast by ``simulate``: the padding rows
+  add to none of them. (Fused against XLA: the tests above.)"""
+  inputs = _batch_of(5)
+  gains = inputs["gains"]
+  wrt = {"gains": gains._replace(boundary=gains.boundary[1], delta=gains.delta[1]),
+         "reference": jax.tree.map(lambda x: x[0], inputs["reference"])}
+
+  def loss(batch_bucket, wrt):
+    return _loss(aj.simulate(**dict(inputs, **wrt), config=CONFIG, engine="fused",
+                             batch_bucket=batch_bucket).metrics)
+
+  padded = jax.grad(functools.partial(loss, None))(wrt)
+  exact = jax.grad(functools.partial(loss, 0))(wrt)
+  assert padded["gains"].alpha.shape == (5, 2) and padded["gains"].delta.shape == (2,)
+  _assert_trees_close(padded, exact, BUCKET_RTOL)
+  for leaf in jax.tree.leaves(padded["gains"]):
+    assert np.all(np.abs(np.asarray(leaf)) > 0)
+
+
+def _fused_batch_compiles(caplog, fn) -> int:
+  """How many programs of the fused engine's jit ``fn()`` compiles."""
+  caplog.clear()
+  with jax.log_compiles(), caplog.at_level(logging.WARNING):
+    fn()
+  return sum(r.getMessage().startswith("Compiling jit(_fused_batch)") for r in caplog.records)
+
+
+def test_batches_of_one_bucket_compile_once(caplog):
+  """B = 5 then 7 (one bucket, 8): one compile, or two (the forward with
+  checkpoints, the backward) for an eager ``jax.grad``; without buckets, one per B."""
+  config = dataclasses.replace(CONFIG, horizon=0.02)  # a program no other test compiled
+
+  def forward(batch, bucket=None):
+    return lambda: fused.simulate_fused(**_batch_of(batch), config=config, backend="xla",
+                                        batch_bucket=bucket)
+
+  def gradient(batch):
+    inputs = _batch_of(batch)
+    loss = lambda gains: _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config,
+                                                    backend="xla").metrics)
+    return lambda: jax.grad(loss)(inputs["gains"])
+
+  calls = [forward(5), forward(7), gradient(5), gradient(7), forward(5, 0), forward(7, 0)]
+  assert [_fused_batch_compiles(caplog, call) for call in calls] == [1, 0, 2, 0, 1, 1]

@@ -142,7 +142,7 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
     tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (rows,) + x.shape), tree)
     return fused.simulate_fused(plant, tile(model), gains, fault, tile(reference), config,
                                 q0=None if q0 is None else tile(q0), backend=backend,
-                                validate=False)
+                                validate=False, batch_bucket=0)  # chunks are padded already
 
   sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch, P(), batch, batch, P(), P()),
                           out_specs=batch, check_vma=False)

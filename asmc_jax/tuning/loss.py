@@ -190,7 +190,7 @@ def _tile(gains: controllers.Gains, batch: int) -> controllers.Gains:
 def _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0=None):
   """(costs (B,), parts) of ``metrics_cost`` with per-rollout gains, on the fused engine."""
   metrics = simulate(scenarios.plant, model, tiled, scenarios.fault, reference, config,
-                     q0=q0, engine="fused").metrics
+                     q0=q0, engine="fused", batch_bucket=0).metrics  # B is fixed by the jit
   return jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(tiled, metrics)
 
 
