@@ -12,7 +12,8 @@
 #     the MuJoCo wheels in .whl/ to read the Panda's file);
 #   PART=gradient: the fused engine's value-and-grad, its agreement with the XLA path and
 #     its forward (fused_gradient.py), then the same value-and-grad in a second process
-#     with the same compilation cache (warm start).
+#     with the same compilation cache (warm start), then the MJX peer's value-and-grad
+#     (MJX_BATCH rollouts over 50 steps; needs the MuJoCo and MJX wheels in .whl/).
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
 # few files). Wheels for packages the GPU image lacks are expected in .whl/.
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
@@ -70,10 +71,13 @@ case "${PART:-fused}" in
     ;;
   gradient)
     cd benchmarks
-    step 470 fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
+    step 380 fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
       --steps grad check forward --out-dir "$RES" --cache-dir /tmp/asmc_cache
-    step 120 fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
+    step 90 fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
       --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir /tmp/asmc_cache
+    step 100 mjx_gradient python3 fused_gradient.py --batches ${MJX_BATCH:-1024} --steps mjx_grad \
+      --mjx-batch ${MJX_BATCH:-1024} --mjx-horizon 0.05 --repeats 3 --name mjx_gradient \
+      --out-dir "$RES"
     cd ..
     ;;
 esac

@@ -14,7 +14,11 @@ soon as it finishes (so a run cut short keeps what it measured):
   against the XLA path's (``vmap`` of ``value_and_grad`` through
   ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
 * ``forward``: the fused forward alone, for the ratio;
-* ``xla_grad``: the XLA path's value-and-grad at ``--xla-batch``.
+* ``xla_grad``: the XLA path's value-and-grad at ``--xla-batch``;
+* ``mjx_grad``: the peer an MJX user would write (``peers.mjx_tuning_rollout``:
+  MJX plant and controller model, RK4, ``lax.scan``), ``vmap`` of
+  ``value_and_grad`` of the same loss, at ``--mjx-batch`` and over
+  ``--mjx-horizon`` (MJX is slow to compile and to run).
 
 Robot-steps/s = batch x steps / run time. Run twice with the same
 ``--cache-dir`` to see what a warm persistent compilation cache saves.
@@ -68,6 +72,25 @@ def xla_value_and_grad(config):
   return jax.jit(jax.vmap(jax.value_and_grad(one)))
 
 
+def mjx_value_and_grad(config, inputs):
+  """(jitted function, its arguments): ``xla_value_and_grad`` through the MJX peer.
+
+  ``inputs`` as for ``xla_value_and_grad``; the plants become one batched
+  ``mjx.Model``, the controller's model that of the first rollout.
+  """
+  import peers  # pylint: disable=import-outside-toplevel
+  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  gains, plant, model, fault, reference = inputs
+  plant_models, axes = mjx_plant.put_robots(plant)
+  controller_model = mjx_plant.put_robot(jax.tree.map(lambda x: x[0], model))
+
+  def one(gains, plant, fault, reference):
+    return tuning_loss(peers.mjx_tuning_rollout(plant, controller_model, gains, fault,
+                                                reference, config))
+  fn = jax.jit(jax.vmap(jax.value_and_grad(one), in_axes=(0, axes, 0, 0)))
+  return fn, (gains, plant_models, fault, reference)
+
+
 def _timed(fn, args, repeats: int) -> dict:
   compiled, lower_s, compile_s = common.compile_timed(fn, *args)
   start = time.perf_counter()
@@ -91,9 +114,12 @@ def main():
   parser.add_argument("--checkpoint-every", type=int, default=0,
                       help="K of the adjoint; 0: ceil(sqrt(steps))")
   parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
-                      choices=["grad", "check", "forward", "xla_grad"])
+                      choices=["grad", "check", "forward", "xla_grad", "mjx_grad"])
   parser.add_argument("--check-batch", type=int, default=256)
   parser.add_argument("--xla-batch", type=int, default=1024)
+  parser.add_argument("--mjx-batch", type=int, default=1024)
+  parser.add_argument("--mjx-horizon", type=float, default=0.05,
+                      help="horizon of the mjx_grad step [s]")
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--cache-dir", default=None)
   parser.add_argument("--name", default="fused_gradient")
@@ -156,6 +182,19 @@ def main():
         record(dict(step="xla_grad", batch=m, num_steps=steps, checkpoint_every=every,
                     robot_steps_per_s=m * steps / timing["median_s"],
                     peak_bytes=common.device_peak_bytes(), **timing))
+    if "mjx_grad" in args.steps:
+      m = min(args.mjx_batch, batch)
+      mjx_config = common.paper_config(horizon=args.mjx_horizon)
+      fn, mjx_args = mjx_value_and_grad(mjx_config, jax.tree.map(lambda x: x[:m], inputs))
+      peak_before = common.device_peak_bytes()
+      compiled, timing = _timed(fn, mjx_args, args.repeats)
+      losses, mjx_grads = compiled(*mjx_args)
+      record(dict(step="mjx_grad", batch=m, num_steps=mjx_config.num_steps,
+                  robot_steps_per_s=m * mjx_config.num_steps / timing["median_s"],
+                  loss=float(jnp.sum(losses)), grad_finite=bool(all(
+                      np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(mjx_grads))),
+                  peak_bytes_before=peak_before, peak_bytes=common.device_peak_bytes(),
+                  memory=common.compiled_memory(compiled), **timing))
 
 
 if __name__ == "__main__":

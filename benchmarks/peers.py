@@ -8,10 +8,13 @@ robot-steps per second compare with ``asmc_jax.rollout``:
   MJX too (``controllers.step`` with ``inverse_dynamics=mjx_plant.inverse_dynamics``),
   and the plant is RK4 around
   ``mjx_plant.forward_dynamics``; ``lax.scan`` over time, ``vmap`` over the
-  batch, as in the MJX tutorials.
+  batch, as in the MJX tutorials. ``mjx_tuning_rollout`` is the same loop
+  keeping the sums of a tuning loss, for ``jax.grad`` through it.
 * ``pinocchio_loop``: a serial Python loop with Pinocchio (``pin.crba`` and
   ``pin.nonLinearEffects`` for the controller, ``pin.aba`` in RK4 for the plant).
 """
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +24,19 @@ import common  # pylint: disable=unused-import  (puts the repo on sys.path)
 import asmc_jax as aj
 from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
+
+
+def _mjx_control_step(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
+                      reference, config: aj.RolloutConfig, t, q, qd, psi_hat):
+  """One control sample at time ``t``: ((q, qd, psi_hat) at t + dt, the controller's output)."""
+  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  dt = jnp.asarray(config.dt, t.dtype)
+  out, controller = aj.controllers.step(
+      gains, aj.controllers.ControllerState(psi_hat), controller_model, q, qd,
+      reference.at(t), dt, config.switching, inverse_dynamics=mjx_plant.inverse_dynamics)
+  tau_a = aj.faults.actuator_torque(fault, t, out.tau)
+  q, qd = integrators.rk4(mjx_plant.forward_dynamics, plant_model, q, qd, tau_a, dt)
+  return (q, qd, controller.psi_hat), out
 
 
 def mjx_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
@@ -35,25 +51,71 @@ def mjx_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
   Returns:
     the per-joint IAE (n,) and the final psi_hat (n,).
   """
-  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
   dtype = gains.alpha.dtype
   n = gains.alpha.shape[-1]
   dt = jnp.asarray(config.dt, dtype)
 
   def step(carry, _):
     k, q, qd, psi_hat, iae = carry
-    t = k.astype(dtype) * dt
-    out, controller = aj.controllers.step(
-        gains, aj.controllers.ControllerState(psi_hat), controller_model, q, qd,
-        reference.at(t), dt, config.switching, inverse_dynamics=mjx_plant.inverse_dynamics)
-    tau_a = aj.faults.actuator_torque(fault, t, out.tau)
-    q, qd = integrators.rk4(mjx_plant.forward_dynamics, plant_model, q, qd, tau_a, dt)
-    return (k + 1, q, qd, controller.psi_hat, iae + dt * jnp.abs(out.error)), None
+    (q, qd, psi_hat), out = _mjx_control_step(plant_model, controller_model, gains, fault,
+                                              reference, config, k.astype(dtype) * dt, q, qd,
+                                              psi_hat)
+    return (k + 1, q, qd, psi_hat, iae + dt * jnp.abs(out.error)), None
 
   zeros = jnp.zeros(n, dtype)
   carry = (jnp.zeros((), jnp.int32), zeros, zeros, gains.psi0, zeros)
   carry, _ = jax.lax.scan(step, carry, None, length=config.num_steps)
   return carry[4], carry[3]
+
+
+class TuningSums(NamedTuple):
+  """The per-joint (n,) sums of a tuning loss, as ``asmc_jax.Metrics`` names them."""
+
+  ise: jax.Array
+  soft_max_error: jax.Array
+  tau_sq_integral: jax.Array
+  tau_variation: jax.Array
+
+
+def mjx_tuning_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
+                       reference, config: aj.RolloutConfig) -> TuningSums:
+  """``mjx_rollout``'s closed loop keeping what a tuning loss needs instead of the IAE.
+
+  The sums are those of ``asmc_jax.metrics``: ISE and int tau_c^2 dt over the
+  horizon, the total variation of tau_c, and the power mean of |e| (p = 16,
+  accumulated with ``logaddexp``) over t >= ``config.transient``. Written as
+  an MJX user would, without the library's divergence masking and overflow
+  saturation, so they equal its metrics for rollouts that stay bounded.
+
+  Returns:
+    ``TuningSums`` of (n,) leaves.
+  """
+  dtype = gains.alpha.dtype
+  n = gains.alpha.shape[-1]
+  dt = jnp.asarray(config.dt, dtype)
+  p, eps = metrics_lib.SOFT_MAX_POWER, metrics_lib.SOFT_MAX_EPS
+
+  def step(carry, _):
+    k, q, qd, psi_hat, tau_prev, ise, tau_sq, variation, log_pow, count = carry
+    t = k.astype(dtype) * dt
+    (q, qd, psi_hat), out = _mjx_control_step(plant_model, controller_model, gains, fault,
+                                              reference, config, t, q, qd, psi_hat)
+    window = t >= config.transient
+    log_pow = jnp.where(window, jnp.logaddexp(log_pow, 0.5 * p * jnp.log(out.error**2 + eps**2)),
+                        log_pow)
+    variation = variation + jnp.where(k > 0, jnp.abs(out.tau - tau_prev), 0.0)
+    return (k + 1, q, qd, psi_hat, out.tau, ise + dt * out.error**2,
+            tau_sq + dt * out.tau**2, variation, log_pow, count + window), None
+
+  zeros = jnp.zeros(n, dtype)
+  no_samples = jnp.full(n, jnp.finfo(dtype).min / 4, dtype)  # log(0), finite
+  carry = (jnp.zeros((), jnp.int32), zeros, zeros, gains.psi0, zeros, zeros, zeros, zeros,
+           no_samples, jnp.zeros((), dtype))
+  carry, _ = jax.lax.scan(step, carry, None, length=config.num_steps)
+  _, _, _, _, _, ise, tau_sq, variation, log_pow, count = carry
+  soft_max = jnp.exp((log_pow - jnp.log(jnp.maximum(count, 1))) / p)
+  return TuningSums(ise=ise, soft_max_error=soft_max, tau_sq_integral=tau_sq,
+                    tau_variation=variation)
 
 
 def pinocchio_loop(plant: aj.Robot, model: aj.Robot, gains: aj.Gains,
