@@ -13,6 +13,7 @@ dataclasses (static arguments of ``jit``), checked field by field by
 
 import copy
 import dataclasses
+import json
 import math
 import numbers
 import os
@@ -128,6 +129,25 @@ def merge(base: Mapping, override: Mapping, replaces: Callable = lambda old, new
     else:
       out[key] = copy.deepcopy(value)
   return out
+
+
+def parse_assignment(text: str) -> dict:
+  """``"section.key=value"`` as the nested table TOML gives it (``{"section": {"key":
+  value}}``); a value that is not a TOML value is taken as a string.
+
+  Raises:
+    ValueError: no ``=``, or a key that is not a TOML key.
+  """
+  key, sep, value = text.partition("=")
+  if not sep or not key.strip():
+    raise ValueError(f"--set {text!r} is not allowed; write SECTION.KEY=VALUE "
+                     "(e.g. batch.train=32 or optimizer.name=cmaes)")
+  for candidate in (value.strip(), json.dumps(value.strip())):
+    try:
+      return tomllib.loads(f"{key.strip()} = {candidate}")
+    except tomllib.TOMLDecodeError:
+      continue
+  raise ValueError(f"--set {text!r} is not allowed: {key.strip()!r} is not a TOML key")
 
 
 def load_toml(path) -> tuple[dict, str]:

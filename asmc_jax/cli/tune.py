@@ -28,6 +28,9 @@ def add_parser(subparsers) -> None:
                       help="apply the config's [quick] table: a size that runs in CPU minutes")
   parser.add_argument("--steps", type=int, default=None,
                       help="number of optimisation steps (default: optimizer.steps)")
+  parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                      help="override a config entry, after --quick (repeatable; e.g. "
+                           "--set batch.train=32 --set rollout.horizon=2.0)")
   parser.add_argument("--optimizer", default=None,
                       choices=("adam", "adamw", "sgd", "cmaes"),
                       help="replaces optimizer.name (cmaes: the gradient-free baseline on the "
@@ -50,13 +53,13 @@ def _step_noun(spec) -> str:
   return "CMA-ES generations" if spec.optimizer.name == "cmaes" else "steps"
 
 
-def _peek_dtype(path: str, quick: bool) -> str:
+def _peek_dtype(path: str, quick: bool, entries: dict) -> str:
   """The spec's dtype, read before JAX starts (``set_dtype`` must come first)."""
   config, _ = schema.load_toml(path)
   dtype = config.get("dtype", "float32")
   if quick and isinstance(config.get("quick"), dict):
     dtype = config["quick"].get("dtype", dtype)
-  return dtype
+  return entries.get("dtype", dtype)
 
 
 def _fmt(value) -> str:
@@ -89,16 +92,20 @@ def run(args) -> int:
     raise FileNotFoundError(f"no such config file: {args.config}")
   if args.steps is not None and args.steps < 0:
     raise ValueError(f"--steps={args.steps} is not allowed; it must be an integer >= 0")
-  set_dtype(_peek_dtype(args.config, args.quick))
+  entries = {}
+  for assignment in args.set:
+    entries = schema.merge(entries, schema.parse_assignment(assignment))
+  set_dtype(_peek_dtype(args.config, args.quick, entries))
   configure_runtime(args.cpu_devices)
   from tqdm import tqdm
   from asmc_jax import gains_io, plotting, tuning
 
-  spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps, robot=args.robot)
-  overrides = {k: v for k, v in (("name", args.optimizer), ("max_seconds", args.max_seconds))
+  spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps, robot=args.robot,
+                          overrides=entries)
+  optimizer = {k: v for k, v in (("name", args.optimizer), ("max_seconds", args.max_seconds))
                if v is not None}
-  if overrides:
-    spec = dataclasses.replace(spec, optimizer=dataclasses.replace(spec.optimizer, **overrides))
+  if optimizer:
+    spec = dataclasses.replace(spec, optimizer=dataclasses.replace(spec.optimizer, **optimizer))
     tuning.check_spec(spec)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)

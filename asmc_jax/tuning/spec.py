@@ -482,7 +482,8 @@ def _fields_of(cls) -> tuple[str, ...]:
 
 def spec_from_dict(config: Mapping, quick: bool = False,
                    steps: Optional[int] = None, base_dir: Optional[str] = None,
-                   robot: Optional[str] = None) -> TuneSpec:
+                   robot: Optional[str] = None,
+                   overrides: Optional[Mapping] = None) -> TuneSpec:
   """A ``TuneSpec`` from a parsed TOML document (see ``tuning/*.toml``).
 
   Args:
@@ -497,16 +498,21 @@ def spec_from_dict(config: Mapping, quick: bool = False,
       config's; default the working directory).
     robot: a shipped name or model file (relative to the working directory)
       replacing ``robot``.
+    overrides: a document merged over ``config`` after ``[quick]`` (``asmc tune
+      --set``; ``schema.parse_assignment``).
 
   Raises:
     ValueError: unknown keys or values out of range.
   """
   schema.check_keys("", config, _TOP + _SECTIONS)
-  config = dict(config)
+  config, extra = dict(config), overrides
   overrides = config.pop("quick", {})
   if quick:
     schema.check_keys("quick", schema.table("quick", overrides), _SECTIONS[:-1] + _TOP)
     config = schema.merge(config, overrides)
+  if extra:
+    schema.check_keys("--set", extra, _SECTIONS[:-1] + _TOP)
+    config = schema.merge(config, extra)
   controller = config.get("controller", "asmc")
   validation.check_choice("controller", controller, CONTROLLERS)
   if robot is not None:
@@ -583,9 +589,10 @@ def spec_to_dict(spec: TuneSpec) -> dict[str, Any]:
 
 
 def load_spec(path, quick: bool = False, steps: Optional[int] = None,
-              robot: Optional[str] = None) -> TuneSpec:
+              robot: Optional[str] = None, overrides: Optional[Mapping] = None) -> TuneSpec:
   """Reads a tuning config (TOML); see ``spec_from_dict`` (a relative ``robot`` path is
   relative to the config's folder, a ``robot`` override to the working directory)."""
   config, _ = schema.load_toml(path)
   return spec_from_dict(config, quick=quick, steps=steps,
-                        base_dir=os.path.dirname(os.path.abspath(path)), robot=robot)
+                        base_dir=os.path.dirname(os.path.abspath(path)), robot=robot,
+                        overrides=overrides)
