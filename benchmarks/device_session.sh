@@ -18,8 +18,9 @@
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
 #   PART=heldout: the held-out Monte-Carlo (sweeps/monte_carlo.toml, 10,000, float64,
-#     fused) with the gains of a PART=tune run carried back in runs/device_tune/
-#     (adam/gains.json, cmaes/gains.json), then tuning_curves.py's table.
+#     fused) with the paper's gains and with those of a PART=tune run carried back in
+#     runs/device_tune/ (adam/, cmaes/: gains.json, log.jsonl, report.json), then
+#     tuning_curves.py's tables.
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
 # few files). Wheels for packages the GPU image lacks are expected in .whl/.
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
@@ -94,12 +95,14 @@ case "${PART:-fused}" in
       --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
     ;;
   heldout)
-    for m in adam cmaes; do
-      step 250 heldout_$m python3 -m asmc_jax.cli.main sweep sweeps/monte_carlo.toml \
-        --engine fused --batch-size 10000 --gains runs/device_tune/$m/gains.json \
-        --out /tmp/mc_$m.zarr --no-progress --summary-json "$RES/heldout_$m.json"
+    for m in paper adam cmaes; do
+      gains=""
+      [ "$m" != paper ] && gains="--gains runs/device_tune/$m/gains.json"
+      step 200 heldout_$m python3 -m asmc_jax.cli.main sweep sweeps/monte_carlo.toml \
+        --engine fused --batch-size 10000 $gains --out /tmp/mc_$m.zarr --no-progress \
+        --summary-json "$RES/heldout_$m.json"
     done
     step 30 tuning_curves python3 benchmarks/tuning_curves.py runs/device_tune \
-      --heldout "$RES" --out-dir "$RES"
+      --heldout "$RES" --paper-summary "$RES/heldout_paper.json" --out-dir "$RES"
     ;;
 esac

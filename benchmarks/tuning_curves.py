@@ -1,9 +1,9 @@
 """Gradient tuning against CMA-ES: best validation loss per tuning second and per rollout,
 and the held-out Monte-Carlo of each method's gains beside the paper's.
 
-Reads ``asmc tune`` output folders DIR/<method>/ (``log.jsonl``, ``report.json``), as
-``device_session.sh PART=tune`` writes them, and optionally the held-out sweep summaries
-``<heldout>/heldout_<method>.json`` (``PART=heldout``: ``sweeps/monte_carlo.toml`` with
+Reads every ``asmc tune`` output folder DIR/<run>/ (``log.jsonl``, ``report.json``), as
+``device_session.sh PART=tune`` writes them (runs ``adam`` and ``cmaes``), and optionally
+the held-out sweep summaries ``<heldout>/heldout_<run>.json`` (``PART=heldout``: ``sweeps/monte_carlo.toml`` with
 ``--gains``; the sweep's ``asmc`` row is the tuned gains, its ``smc`` row the paper's SMC).
 Prints markdown tables and writes them to ``<out-dir>/tuning_curves.md``.
 
@@ -15,7 +15,6 @@ import json
 import math
 from pathlib import Path
 
-METHODS = ("adam", "cmaes")
 SECONDS = (10, 30, 60, 120, 150, 300)
 
 
@@ -76,34 +75,38 @@ def validation_table(runs: dict) -> str:
 def heldout_table(heldout: Path, runs: dict, paper_summary: Path = None) -> str:
   keys = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
           "mean_chattering", "mean_max_tau", "max_stability_ratio", "diverged")
-  rows = ["| held-out Monte-Carlo (10,000, float64) | " + " | ".join(keys) + " |",
-          "|---" * (1 + len(keys)) + "|"]
+  docs = {}
   if paper_summary is not None and paper_summary.exists():
-    paper = json.loads(paper_summary.read_text())["summary"]["controllers"]["asmc"]
-    rows.append("| paper ASMC gains | " + " | ".join(_fmt(paper.get(k)) for k in keys) + " |")
+    docs["paper ASMC gains"] = json.loads(paper_summary.read_text())
   for name in runs:
     path = heldout / f"heldout_{name}.json"
-    if not path.exists():
-      continue
-    doc = json.loads(path.read_text())
+    if path.exists():
+      docs[f"{name} tuned"] = json.loads(path.read_text())
+  if not docs:
+    return "(no held-out summaries)"
+  first = next(iter(docs.values()))
+  title = (f"held-out Monte-Carlo ({first['dims'].get('sample', '?')} samples, "
+           f"{first['dtype']}, {first['num_steps']} steps)")
+  rows = [f"| {title} | " + " | ".join(keys) + " |", "|---" * (1 + len(keys)) + "|"]
+  for label, doc in docs.items():
     row = doc["summary"]["controllers"]["asmc"]
-    rows.append(f"| {name} tuned | " + " | ".join(_fmt(row.get(k)) for k in keys) + " |")
+    rows.append(f"| {label} | " + " | ".join(_fmt(row.get(k)) for k in keys) + " |")
   return "\n".join(rows)
 
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("runs", help="folder holding <method>/log.jsonl and report.json")
-  parser.add_argument("--heldout", default=None, help="folder of heldout_<method>.json")
+  parser.add_argument("runs", help="folder holding <run>/log.jsonl and report.json")
+  parser.add_argument("--heldout", default=None, help="folder of heldout_<run>.json")
   parser.add_argument("--paper-summary", default=None,
                       help="a sweep summary JSON of monte_carlo.toml with the paper's gains")
   parser.add_argument("--out-dir", default=None)
   args = parser.parse_args(argv)
   root = Path(args.runs)
-  runs = {m: load_run(root / m) for m in METHODS if (root / m / "log.jsonl").exists()}
+  runs = {p.parent.name: load_run(p.parent) for p in sorted(root.glob("*/log.jsonl"))}
   if not runs:
-    parser.error(f"no <method>/log.jsonl under {root} (methods: {', '.join(METHODS)})")
+    parser.error(f"no <run>/log.jsonl under {root}")
   parts = [curves_table(runs), validation_table(runs)]
   if args.heldout:
     parts.append(heldout_table(Path(args.heldout), runs,

@@ -279,6 +279,12 @@ def test_tune_runs_the_shipped_band_config_with_cma_es(tmp_path, cache_dir):
                                                         for k in (1, 2)]
   assert 0.0 <= report["validation"]["tuned"]["in_band"] <= 1.0
   assert "in_band" in proc.stdout
+  assert set(report["stress"]) == {"paper", "tuned"} and "+-25%" in proc.stdout
+  metadata = json.loads((out / "gains.json").read_text())["metadata"]
+  assert metadata["optimizer"] == "cmaes" and metadata["engine"] == "xla"
+  assert metadata["seed"] == 0 and "jax" in metadata["versions"]
+  assert metadata["rollouts_run"] == report["history"][-1]["rollouts"]
+  assert metadata["spec"]["loss"]["band_weight"] == 1.0
 
 
 def test_tune_refuses_a_bad_optimizer_override_without_a_traceback(tmp_path, cache_dir):

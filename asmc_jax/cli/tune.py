@@ -192,6 +192,14 @@ def _print_comparison(spec, comparison) -> None:
           "diverged", "max_stability_ratio"]
   print(_table(["metric"] + names, [[k] + [validation_rows[n][k] for n in names]
                                     for k in keys]))
+  if comparison.stress:
+    print(f"\nstress: {spec.validation_size} fresh scenarios with plant errors of "
+          f"+-{spec.stress_parameter_error:.0%} (training: "
+          f"+-{spec.scenarios.parameter_error:.0%})")
+    stress_keys = ["loss", "in_band", "max_abs_error", "p95_max_abs_error",
+                   "worst_max_abs_error", "chattering", "diverged"]
+    print(_table(["metric"] + names, [[k] + [comparison.stress[n][k] for n in names]
+                                      for k in stress_keys]))
   rows = [["performance at dt"] + [half_dt[n]["performance"] for n in names],
           ["performance at dt/2"] + [half_dt[n]["performance_half_dt"] for n in names],
           ["relative change"] + [half_dt[n]["relative_change"] for n in names]]

@@ -34,10 +34,11 @@ gradient is assembled per rollout: one with r above ``trust_ratio`` (1 by
 default) or with a non-finite gradient contributes only its penalty's
 derivative at a fixed trajectory (``_batch_loss_and_grad``).
 
-Everything heavy is one of two jitted functions of the gains,
-``loss_and_grad`` and ``evaluate``; both call the one ``rollout`` under
-``vmap``. The optimiser step (chain rule through the reparameterisation,
-clipping, Adam, the finite guard) is a third, small jitted function.
+Everything heavy is one of three jitted functions of the gains,
+``loss_and_grad``, ``evaluate`` and (CMA-ES) ``population_loss``; each runs
+the one ``rollout`` under ``vmap`` or the fused engine. The optimiser step
+(chain rule through the reparameterisation, clipping, Adam, the finite guard)
+is a fourth, small jitted function.
 
 Objectives a researcher states directly are terms and options of the same
 loss: the true max |e| (``max_error_weight``; with ``risk = "quantile"`` a
@@ -76,19 +77,8 @@ from asmc_jax.tuning.report import (Comparison, candidate_gains, compare,
                                     step_log_line, summarize, tuned_gains_warnings)
 
 __all__ = (
-    "prepare_run",
-    "Run",
-    "updated_multipliers",
-    "population_loss",
-    "in_band_indicator",
-    "constraint_term",
-    "budget_violation",
-    "resolve_engine",
-    "WEIGHTS",
-    "CONSTRAINTS",
     "BUDGETED",
-    "check_memory",
-    "estimate_memory",
+    "CONSTRAINTS",
     "CONTROLLERS",
     "ENGINES",
     "MAX_SCENARIOS",
@@ -98,6 +88,7 @@ __all__ = (
     "RISKS",
     "TRANSFORMS",
     "TUNABLE",
+    "WEIGHTS",
     "Comparison",
     "LossAux",
     "LossSpec",
@@ -105,6 +96,7 @@ __all__ = (
     "ParamSpec",
     "Params",
     "RolloutCost",
+    "Run",
     "ScenarioSpec",
     "Scenarios",
     "Setup",
@@ -113,18 +105,23 @@ __all__ = (
     "TuneResult",
     "TuneSpec",
     "batch_loss",
+    "budget_violation",
     "candidate_gains",
+    "check_memory",
     "check_spec",
     "compare",
+    "constraint_term",
     "cost_terms",
     "device_shardings",
     "discrete_time_report",
+    "estimate_memory",
     "evaluate",
     "evaluate_paper_cases",
     "gains_from_params",
     "guarded_update",
     "half_dt_check",
     "half_dt_config",
+    "in_band_indicator",
     "init_params",
     "load_spec",
     "loss_and_grad",
@@ -134,6 +131,9 @@ __all__ = (
     "normalizers_for",
     "paper_gains",
     "paper_scenarios",
+    "population_loss",
+    "prepare_run",
+    "resolve_engine",
     "risk_measure",
     "rollout_cost",
     "run_metadata",
@@ -148,4 +148,5 @@ __all__ = (
     "summarize",
     "tune",
     "tuned_gains_warnings",
+    "updated_multipliers",
 )

@@ -4,8 +4,9 @@ paper's cases, and the record of a run (``report.json``, ``log.jsonl``).
 
 import dataclasses
 import os
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -13,7 +14,7 @@ from asmc_jax import controllers, gains_io, paper
 from asmc_jax.rollout import RolloutConfig
 from asmc_jax.tuning.loop import StepRecord, TuneResult, setup
 from asmc_jax.tuning.loss import LossAux, Terms, evaluate
-from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios
+from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
 from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict
 
 
@@ -135,6 +136,8 @@ class Comparison(NamedTuple):
     half_dt: ``half_dt_check`` on that batch.
     paper_cases: ``evaluate_paper_cases``.
     warnings: what the checks found wrong with the tuned gains, one sentence each.
+    stress: ``summarize`` of fresh scenarios with plant errors of
+      ``spec.stress_parameter_error`` ({} when 0).
   """
 
   gains: dict[str, controllers.Gains]
@@ -143,6 +146,7 @@ class Comparison(NamedTuple):
   half_dt: dict[str, dict]
   paper_cases: dict[str, dict]
   warnings: list[str]
+  stress: dict[str, dict] = {}
 
 
 def candidate_gains(spec: TuneSpec, result: TuneResult, dtype) -> dict[str, controllers.Gains]:
@@ -175,9 +179,10 @@ def tuned_gains_warnings(spec: TuneSpec, discrete_time: dict, half_dt: dict) -> 
 def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
   """The paper's, the initial and the tuned gains on ``result``'s held-out batch, with
   dt halved, and in the paper's cases."""
-  model, reference, _, _, _, q0 = setup(spec)
+  model, reference, _, key, _, q0 = setup(spec)
   candidates = candidate_gains(spec, result, model.mass.dtype)
-  validation, discrete, half_dt, cases = {}, {}, {}, {}
+  validation, discrete, half_dt, cases, stress = {}, {}, {}, {}, {}
+  stressed = stress_scenarios(spec, model, key)
   for name, gains in candidates.items():
     loss, aux = evaluate(gains, result.val, model, reference, result.normalizers,
                          spec.rollout, spec.loss, "xla", q0)
@@ -187,8 +192,21 @@ def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
     half_dt[name] = half_dt_check(gains, result.val, model, reference, result.normalizers,
                                   spec, q0)
     cases[name] = evaluate_paper_cases(gains, model, reference, spec, q0)
+    if stressed is not None:
+      loss, aux = evaluate(gains, stressed, model, reference, result.normalizers, spec.rollout,
+                           spec.loss, "xla", q0)
+      stress[name] = summarize(aux, float(loss), spec.loss.band)
   warnings = tuned_gains_warnings(spec, discrete["tuned"], half_dt["tuned"])
-  return Comparison(candidates, validation, discrete, half_dt, cases, warnings)
+  return Comparison(candidates, validation, discrete, half_dt, cases, warnings, stress)
+
+
+def stress_scenarios(spec: TuneSpec, model, key) -> Optional[Scenarios]:
+  """``spec.validation_size`` scenarios as the training ones but with plant errors of
+  ``spec.stress_parameter_error``, from a key neither batch used; None when it is 0."""
+  if not spec.stress_parameter_error:
+    return None
+  scenarios = dataclasses.replace(spec.scenarios, parameter_error=spec.stress_parameter_error)
+  return sample_scenarios(jax.random.fold_in(key, 1), model, scenarios, spec.validation_size)
 
 
 def run_metadata(spec: TuneSpec, result: TuneResult, config_path: str,
@@ -200,13 +218,46 @@ def run_metadata(spec: TuneSpec, result: TuneResult, config_path: str,
     robot["sha256"] = spec.robot.sha256
   if not spec.robot.shipped:
     robot["path"] = spec.robot.path
+  history = result.history
+  # The training loss at the kept gains: the loss of the step after the one that made them.
+  best_train = next((r.loss for r in history if r.step == result.best_step + 1), None)
   return dict(
       config=os.path.abspath(config_path), quick=quick, robot=robot,
       controller=spec.controller,
       tuned=list(spec.params.tune), shared=list(spec.params.shared),
+      optimizer=spec.optimizer.name, engine=result.engine, seed=spec.seed,
+      dtype=spec.dtype, train_size=spec.train_size, validation_size=spec.validation_size,
       initial_val_loss=result.initial_val_loss, best_val_loss=result.best_val_loss,
-      best_step=result.best_step, steps_run=len(result.history),
-      horizon=spec.rollout.horizon, dt=spec.rollout.dt, switching=spec.rollout.switching)
+      best_train_loss=best_train,
+      best_step=result.best_step, steps_run=len(history),
+      rollouts_run=history[-1].rollouts if history else 0,
+      horizon=spec.rollout.horizon, dt=spec.rollout.dt, switching=spec.rollout.switching,
+      versions=versions(), spec=_json_ready(spec_to_dict(spec)))
+
+
+def _json_ready(value):
+  """``value`` with what strict JSON cannot hold (objects, non-finite floats) as strings."""
+  if isinstance(value, dict):
+    return {str(k): _json_ready(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_json_ready(v) for v in value]
+  if isinstance(value, float) and not np.isfinite(value):
+    return str(value)
+  if value is None or isinstance(value, (bool, int, float, str)):
+    return value
+  return str(value)
+
+
+def versions() -> dict[str, str]:
+  """The versions of asmc_jax, JAX, optax and cmaes (where installed)."""
+  from importlib import metadata  # pylint: disable=import-outside-toplevel
+  out = {}
+  for name in ("asmc-jax", "jax", "jaxlib", "optax", "cmaes"):
+    try:
+      out[name] = metadata.version(name)
+    except metadata.PackageNotFoundError:
+      continue
+  return out
 
 
 def run_report(spec: TuneSpec, result: TuneResult, comparison: Comparison,
@@ -232,6 +283,6 @@ def run_report(spec: TuneSpec, result: TuneResult, comparison: Comparison,
       normalizers=np.asarray(result.normalizers).tolist(),
       history=[r._asdict() for r in history],
       gains={n: gains_io.gains_to_dict(g) for n, g in comparison.gains.items()},
-      validation=comparison.validation, half_dt=comparison.half_dt,
+      validation=comparison.validation, stress=comparison.stress, half_dt=comparison.half_dt,
       discrete_time=comparison.discrete_time, paper_cases=comparison.paper_cases,
       warnings=comparison.warnings)

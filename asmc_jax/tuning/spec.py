@@ -221,6 +221,10 @@ class TuneSpec:
     dtype: ``"float32"`` or ``"float64"``.
     paper_horizon: horizon of the paper-case evaluation [s].
     half_dt_tolerance: allowed relative change of the validation loss with dt halved.
+    stress_parameter_error: the tuned gains are also evaluated on
+      ``validation_size`` fresh scenarios whose plants carry U[-e, e] errors with
+      this e (outside the training range when larger than
+      ``scenarios.parameter_error``); 0 skips it.
     allow_large: allow batches above ``MAX_SCENARIOS``.
     engine: ``"xla"`` (reverse mode through ``rollout``; any plant),
       ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
@@ -243,6 +247,7 @@ class TuneSpec:
   dtype: str = "float32"
   paper_horizon: float = 4.0
   half_dt_tolerance: float = 0.05
+  stress_parameter_error: float = 0.0
   allow_large: bool = False
   engine: str = "xla"
 
@@ -389,6 +394,7 @@ def check_spec(spec: TuneSpec) -> None:
                      f"report max |e| for t >= {paper.TRANSIENT:g} s, so it must exceed "
                      f"{paper.TRANSIENT:g}")
   validation.check_positive_scalar("half_dt_tolerance", spec.half_dt_tolerance)
+  validation.check_in_range("stress_parameter_error", spec.stress_parameter_error, 0.0, 0.9)
   if spec.rollout.record_every:
     raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
   init = spec.init if spec.init is not None else paper_gains(spec.controller, num_joints=n)
@@ -557,7 +563,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   if steps is not None:
     opt_kw["steps"] = steps
   batch_kw = _section(config, "batch", ("train", "validation", "allow_large"))
-  eval_kw = _section(config, "evaluation", ("paper_horizon", "half_dt_tolerance"))
+  eval_kw = _section(config, "evaluation", ("paper_horizon", "half_dt_tolerance",
+                                            "stress_parameter_error"))
   try:
     spec = TuneSpec(
         controller=controller, robot=robot_ref, init=init, reference=reference,
