@@ -3,9 +3,9 @@ and the held-out Monte-Carlo of each method's gains beside the paper's.
 
 Reads every ``asmc tune`` output folder DIR/<run>/ (``log.jsonl``, ``report.json``), as
 ``device_session.sh PART=tune`` writes them (runs ``adam`` and ``cmaes``), and optionally
-the held-out sweep summaries ``<heldout>/heldout_<run>.json`` (``PART=heldout``: ``sweeps/monte_carlo.toml`` with
-``--gains``; the sweep's ``asmc`` row is the tuned gains, its ``smc`` row the paper's SMC).
-Prints markdown tables and writes them to ``<out-dir>/tuning_curves.md``.
+the held-out sweep summaries ``<heldout>/heldout_<run>.json`` (``PART=heldout``:
+``sweeps/monte_carlo.toml`` with ``--gains``; the sweep's ``asmc`` row is the tuned
+gains). Prints markdown tables and writes them to ``<out-dir>/tuning_curves.md``.
 
   python benchmarks/tuning_curves.py runs/device_tune --heldout runs/device_tune
 """

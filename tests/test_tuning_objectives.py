@@ -17,8 +17,8 @@ from asmc_jax import tuning
 
 CONFIG = aj.RolloutConfig(horizon=0.1, transient=0.05, switching="sat", record_every=0)
 # Budgets the paper's gains break (their batch-mean chattering and effort over 0.1 s are
-# about 280 N m and 1,000 N^2 m^2 s), so the constraint term is active; trust_ratio = 2 keeps every trajectory
-# derivative, so the assembled gradient is the exact one.
+# about 280 N m and 1,000 N^2 m^2 s), so the constraint term is active; trust_ratio = 2
+# keeps every trajectory derivative, so the assembled gradient is the exact one.
 LOSS = tuning.LossSpec(ise_weight=1.0, max_error_weight=0.5, band_weight=1.0, band=0.002,
                        risk="quantile", quantile=0.6, chattering_budget=150.0,
                        effort_budget=500.0, constraint="augmented_lagrangian",

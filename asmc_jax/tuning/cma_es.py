@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from asmc_jax.tuning.loop import (Run, StepRecord, TuneResult, _Best, finish, out_of_time)
+from asmc_jax.tuning.loop import BestSoFar, Run, StepRecord, TuneResult, finish, out_of_time
 from asmc_jax.tuning.params import gains_from_params, init_params
 from asmc_jax.tuning.spec import BUDGETED
 
@@ -70,7 +70,7 @@ def search(run: Run, on_step: Optional[Callable[[StepRecord], None]] = None,
   to_gains = jax.jit(jax.vmap(lambda theta: gains_from_params(unravel(theta), run.init,
                                                               spec.params)))
   initial_val = run.validate(run.init)
-  best = _Best(initial_val, params0)
+  best = BestSoFar(initial_val, params0)
   history, stop, train = [], "max steps", run.train
   zeros = tuple([0.0] * len(BUDGETED))
   started = time.perf_counter()

@@ -220,7 +220,7 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
              population, validate, lambda: place_rows(draw()), place_rows)
 
 
-class _Best:
+class BestSoFar:
   """The best validation loss so far, its parameters, and the patience count."""
 
   def __init__(self, val: float, params):
@@ -269,7 +269,7 @@ def _descend(run: Run, on_step, resample: bool) -> TuneResult:
   update = make_step(optimizer, init, spec.params)
   multipliers = jnp.zeros(len(BUDGETED), run.normalizers.dtype)
   initial_val = run.validate(init)
-  best = _Best(initial_val, params)
+  best = BestSoFar(initial_val, params)
   history, rejections, stop, train = [], 0, "max steps", run.train
   started = time.perf_counter()
   for i in range(opt_spec.steps):
@@ -318,7 +318,7 @@ def out_of_time(record: StepRecord, opt_spec) -> Optional[str]:
   return None
 
 
-def finish(run: Run, gains, best: _Best, initial_val: float, history: list, stop: str,
+def finish(run: Run, gains, best: BestSoFar, initial_val: float, history: list, stop: str,
            train: Scenarios, multipliers) -> TuneResult:
   """The ``TuneResult``, gathered back onto one device (later single-case work, the
   paper cases and checks, is not replicated)."""

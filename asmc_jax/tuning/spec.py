@@ -255,8 +255,8 @@ class TuneSpec:
 def resolve_engine(spec: TuneSpec) -> str:
   """``"xla"`` or ``"fused"``: ``spec.engine``, with ``"auto"`` decided for the
   training batch on this process's default backend (``rollout.choose_engine``)."""
-  return choose_engine(spec.engine, spec.rollout, Sinusoid(*(jnp.zeros(1),) * len(Sinusoid._fields)),
-                       spec.train_size)
+  any_sinusoid = Sinusoid(*(jnp.zeros(1),) * len(Sinusoid._fields))
+  return choose_engine(spec.engine, spec.rollout, any_sinusoid, spec.train_size)
 
 
 def paper_gains(controller: str, dtype=None,
