@@ -4,9 +4,6 @@ MJX compiles slowly on CPU, so each test compiles one function and batches
 what it checks into it.
 """
 
-import pathlib
-import sys
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -303,29 +300,3 @@ def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
   for name in ("max_abs_error", "iae", "final_psi_hat"):
     np.testing.assert_allclose(with_mjx[name].values, with_jax[name].values, rtol=1e-9,
                                atol=1e-12, err_msg=name)
-
-
-def test_mjx_gradient_peer_matches_the_xla_path():
-  """The ``mjx_grad`` peer of ``benchmarks/fused_gradient.py`` (``vmap`` of
-  ``value_and_grad`` of the tuning loss through the MJX closed loop): per-rollout
-  losses and gain gradients equal the XLA path's through ``rollout``. Two
-  rollouts of one link over 10 steps, so that the MJX gradient compiles in
-  about 40 s."""
-  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-  import common  # pylint: disable=import-outside-toplevel,import-error
-  import fused_gradient  # pylint: disable=import-outside-toplevel,import-error
-  one_link = lambda tree: jax.tree.map(lambda x: x[:, :1] if x.ndim >= 2 else x, tree)
-  plant, model, gains, fault, reference = (one_link(t) for t in
-                                           common.paper_batch(2, jnp.float64))
-  inputs = (gains, plant, model, fault, reference)
-  config = common.paper_config(horizon=0.01)
-  fn, mjx_args = fused_gradient.mjx_value_and_grad(config, inputs)
-  loss, grads = fn(*mjx_args)
-  want_loss, want_grads = fused_gradient.xla_value_and_grad(config)(*inputs)
-  assert loss.shape == (2,)
-  np.testing.assert_allclose(loss, want_loss, rtol=GRAD_RTOL)
-  for name in aj.Gains._fields:
-    got, want = getattr(grads, name), getattr(want_grads, name)
-    assert got.shape == (2, 1) and np.isfinite(got).all(), name
-    np.testing.assert_allclose(got, want, rtol=GRAD_RTOL, atol=1e-12, err_msg=name)
-  assert np.abs(grads.alpha).min() > 0

@@ -155,7 +155,8 @@ class Run(NamedTuple):
   batch, ``population_loss(gains, batch)`` the loss of each of P gain sets
   ((P, n) leaves), ``validate(gains)`` the validation loss (budgets as the penalty,
   lambda = 0), ``sample_train()`` a fresh placed training batch,
-  ``place_rows`` places a batch as the training batch is.
+  ``place_rows`` places a batch as the training batch is, ``place_shared`` what
+  every device holds whole.
   """
 
   spec: TuneSpec
@@ -172,6 +173,7 @@ class Run(NamedTuple):
   validate: Callable
   sample_train: Callable
   place_rows: Callable
+  place_shared: Callable
 
 
 def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
@@ -200,8 +202,10 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
   config, loss_spec = spec.rollout, spec.loss
   dtype = model.mass.dtype
   ones = place_shared(jnp.ones(len(Terms._fields), dtype))
+  # The multipliers are passed as the steps pass them, so this call compiles their program.
+  zeros = place_shared(jnp.zeros(len(BUDGETED), dtype))
   (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
-                                engine, q0)
+                                engine, q0, zeros)
   normalizers = place_shared(normalizers_for(aux0))
 
   def train_grad(gains, batch, multipliers):
@@ -217,7 +221,7 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
                           engine, q0)[0])
 
   return Run(spec, engine, model, reference, init, q0, train, val, normalizers, train_grad,
-             population, validate, lambda: place_rows(draw()), place_rows)
+             population, validate, lambda: place_rows(draw()), place_rows, place_shared)
 
 
 class BestSoFar:
@@ -267,7 +271,7 @@ def _descend(run: Run, on_step, resample: bool) -> TuneResult:
   optimizer = make_optimizer(opt_spec)
   opt_state = optimizer.init(params)
   update = make_step(optimizer, init, spec.params)
-  multipliers = jnp.zeros(len(BUDGETED), run.normalizers.dtype)
+  multipliers = run.place_shared(jnp.zeros(len(BUDGETED), run.normalizers.dtype))
   initial_val = run.validate(init)
   best = BestSoFar(initial_val, params)
   history, rejections, stop, train = [], 0, "max steps", run.train
@@ -281,7 +285,7 @@ def _descend(run: Run, on_step, resample: bool) -> TuneResult:
     params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
     ok = bool(ok)
     if ok:
-      multipliers = updated_multipliers(multipliers, aux.violation, spec.loss)
+      multipliers = run.place_shared(updated_multipliers(multipliers, aux.violation, spec.loss))
     step_time = time.perf_counter() - start
     val_loss = None
     if ok and (i + 1) % opt_spec.eval_every == 0:

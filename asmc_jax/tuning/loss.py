@@ -302,18 +302,35 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
   is ``grad(batch_loss)``.
   """
   multipliers = _multipliers(multipliers, normalizers.dtype)
+  budgeted_too = any(budget > 0 for budget in loss.budgets)  # else no reverse pass through X
 
   def outputs(tiled):
     costs, parts = _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config,
                                       loss, engine, q0)
-    return (costs, _budgeted(parts)), parts
+    return ((costs, _budgeted(parts)) if budgeted_too else costs), parts
 
-  tiled = _tile(gains, scenarios.fault.onset.shape[0])
-  (costs, budgeted), pullback, parts = jax.vjp(outputs, tiled, has_aux=True)
-  weights = jax.grad(lambda c: _risk(c, loss))(costs)
-  budget_weights = jax.grad(
-      lambda x: constraint_term(budget_violation(x, loss), multipliers, loss))(budgeted)
-  rows, = pullback((weights, budget_weights))
+  if engine == "xla" and not budgeted_too:
+    # The same rows as below, weighted after: vmap of value_and_grad compiles faster on a
+    # CPU than the reverse pass through the tiled batch (40 s against 47 s for a tuning
+    # run of asmc tune's tests).
+    def one(g, plant, fault):
+      return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
+    (costs, parts), grads = jax.vmap(jax.value_and_grad(one, has_aux=True),
+                                     in_axes=(None, 0, 0))(gains, scenarios.plant,
+                                                           scenarios.fault)
+    weights = jax.grad(lambda c: _risk(c, loss))(costs)
+    rows = jax.tree.map(lambda g: weights.reshape((-1,) + (1,) * (g.ndim - 1)) * g, grads)
+  else:
+    tiled = _tile(gains, scenarios.fault.onset.shape[0])
+    out, pullback, parts = jax.vjp(outputs, tiled, has_aux=True)
+    costs = out[0] if budgeted_too else out
+    weights = jax.grad(lambda c: _risk(c, loss))(costs)
+    if budgeted_too:
+      budget_weights = jax.grad(
+          lambda x: constraint_term(budget_violation(x, loss), multipliers, loss))(out[1])
+      rows, = pullback((weights, budget_weights))
+    else:
+      rows, = pullback(weights)
   untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
   dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(rows))
   metrics = jax.lax.stop_gradient(parts.metrics)
