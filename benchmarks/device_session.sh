@@ -22,7 +22,10 @@
 #     runs/device_tune/ (adam/, cmaes/: gains.json, log.jsonl, report.json), then
 #     tuning_curves.py's tables.
 # Results are packed into $OUT/results.tgz after every step (the device tool brings back
-# few files). Wheels for packages the GPU image lacks are expected in .whl/.
+# few files). Wheels for packages the GPU image lacks are expected in .whl/ (cp312,
+# manylinux): mujoco 4.0.1, mujoco-core, mujoco-studio, glfw, pyopengl, mujoco-mjx 3.17.0,
+# absl-py, etils, trimesh (PART=robots, gradient); zarr 3.1.6, numcodecs, donfig,
+# google-crc32c, xarray 2026.9.0 (sweeps: PART=fused, heldout); cmaes 0.13.1 (PART=tune).
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
 set -uo pipefail
 OUT=${OUT:-benchmarks/results/device}
