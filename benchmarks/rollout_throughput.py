@@ -12,7 +12,11 @@ compile time, the median run time of ``--repeats`` runs (after a warm-up,
 * ``fused``: ``asmc_jax.fused.simulate_fused``, the whole rollout as one GPU
   kernel (Pallas/Triton), when the platform supports it;
 * ``mjx``: the peer a user would otherwise write: MJX for the plant and for
-  the controller's model (``peers.mjx_rollout``), same loop, same device.
+  the controller's model (``peers.mjx_rollout``), same loop, same device;
+* ``mjwarp``: the same peer in MuJoCo Warp (``mjwarp_peer.MjwarpLoop``: one
+  control sample captured in a CUDA graph; float32 only), run after its check
+  against the case study's case 2 (``mjwarp_peer.check_case2``; the run stops
+  if it disagrees by more than ``--mjwarp-check-rtol``).
 
 Usage:
   python benchmarks/rollout_throughput.py --impls rollout --batches 1 256 --dtypes float64
@@ -79,8 +83,24 @@ def _max_rel_diff(metrics, reference) -> float:
   return worst
 
 
+def run_mjwarp(batch: int, horizon: float, repeats: int, references: dict) -> dict:
+  """The MJWarp peer's row (float32 only; its own timing loop around CUDA graph replays)."""
+  import mjwarp_peer  # pylint: disable=import-outside-toplevel
+  row, result = mjwarp_peer.time_loop(batch, horizon, repeats)
+  row.update(robot="irb120", status="ok")
+  reference = references.get(("irb120", "rollout", "float32", batch, row["steps"]))
+  if reference is not None:
+    row["rel_diff_vs_rollout"] = _max_rel_diff(result, reference)
+  return row
+
+
 def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
              references: dict, robot: str = "irb120") -> dict:
+  if impl == "mjwarp":
+    if dtype != "float32" or robot != "irb120":
+      return dict(robot=robot, impl=impl, dtype=dtype, batch=batch,
+                  status="skipped: the MJWarp peer is float32, IRB 120")
+    return run_mjwarp(batch, horizon, repeats, references)
   config = common.paper_config(horizon=horizon)
   row = dict(robot=robot, impl=impl, dtype=dtype, batch=batch, steps=config.num_steps)
   if impl == "fused":
@@ -121,11 +141,26 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
   return row
 
 
+def check_mjwarp(rtol: float, out_dir) -> dict:
+  """The MJWarp peer against the case study's case 2 (4 s); raises if it disagrees."""
+  import mjwarp_peer  # pylint: disable=import-outside-toplevel
+  import warp as wp  # pylint: disable=import-outside-toplevel
+  wp.config.log_level = wp.LOG_WARNING
+  wp.init()
+  check = mjwarp_peer.check_case2(4.0)
+  mjwarp_peer.write_check(check, out_dir)
+  worst = max(check["rel_diff_max_abs_error_vs_float32"], check["rel_diff_iae_vs_float32"])
+  if not worst <= rtol:
+    raise SystemExit(f"the MJWarp peer differs from the case study by {worst:.3g} > {rtol}")
+  return dict(robot="irb120", impl="mjwarp (case-2 check)", dtype="float32", batch=1,
+              steps=4000, status="ok", rel_diff_vs_rollout=worst)
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--impls", nargs="+", default=["rollout"],
-                      choices=("rollout", "fused", "mjx"))
+                      choices=("rollout", "fused", "mjx", "mjwarp"))
   parser.add_argument("--batches", type=int, nargs="+", default=[1, 256])
   parser.add_argument("--rollout-batches", type=int, nargs="+", default=None,
                       help="batches of the XLA rollout (default: --batches)")
@@ -137,6 +172,13 @@ def main(argv=None) -> int:
   parser.add_argument("--mjx-horizon", type=float, default=None,
                       help="shorter horizon for the MJX peer (robot-steps/s is per step)")
   parser.add_argument("--mjx-max-batch", type=int, default=16384)
+  parser.add_argument("--mjwarp-batches", type=int, nargs="+", default=None,
+                      help="batches of the MJWarp peer (default: those of MJX)")
+  parser.add_argument("--mjwarp-horizon", type=float, default=None,
+                      help="horizon of the MJWarp peer (default: --mjx-horizon, else --horizon)")
+  parser.add_argument("--mjwarp-check-rtol", type=float, default=1e-3,
+                      help="largest relative difference of the MJWarp peer's case-2 max |e| "
+                           "and IAE from the float32 case study before it is timed")
   parser.add_argument("--repeats", type=int, default=3)
   parser.add_argument("--rollout-repeats", type=int, default=None,
                       help="timed runs of the XLA rollout and MJX (default: --repeats)")
@@ -160,11 +202,16 @@ def main(argv=None) -> int:
   rows, references = [], {}
   batches = dict(rollout=args.rollout_batches or args.batches, fused=args.batches,
                  mjx=args.mjx_batches or [b for b in args.batches if b <= args.mjx_max_batch])
+  batches["mjwarp"] = args.mjwarp_batches or batches["mjx"]
+  if "mjwarp" in args.impls:
+    rows.append(check_mjwarp(args.mjwarp_check_rtol, args.out_dir))
   for robot in args.robots:
     for dtype in args.dtypes:
       for impl in args.impls:
         for batch in batches[impl]:
           horizon = args.mjx_horizon if impl == "mjx" and args.mjx_horizon else args.horizon
+          if impl == "mjwarp":
+            horizon = args.mjwarp_horizon or args.mjx_horizon or args.horizon
           start = time.perf_counter()
           try:
             repeats = args.repeats if impl == "fused" else (args.rollout_repeats or args.repeats)
@@ -178,13 +225,15 @@ def main(argv=None) -> int:
           rows.append(row)
   # Ratios against the MJX peer and the library path at the same robot, dtype and batch.
   by_key = {(r["robot"], r["impl"].split(" ")[0], r["dtype"], r["batch"]): r for r in rows
-            if r.get("status") == "ok"}
+            if r.get("status") == "ok" and "robot_steps_per_s" in r}
   for row in rows:
     key = (row["robot"], row["dtype"], row["batch"], row.get("steps"))
     result = references.get((key[0], "fused") + key[1:])
     reference = references.get((key[0], "rollout") + key[1:])
     if row["impl"].startswith("fused") and result is not None and reference is not None:
       row["rel_diff_vs_rollout"] = _max_rel_diff(result, reference)
+    if "robot_steps_per_s" not in row:
+      continue
     mjx = by_key.get((row["robot"], "mjx", row["dtype"], row["batch"]))
     if mjx and row.get("status") == "ok":
       row["x_mjx"] = row["robot_steps_per_s"] / mjx["robot_steps_per_s"]

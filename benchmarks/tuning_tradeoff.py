@@ -1,0 +1,152 @@
+"""The trade-off between the tracking band and the tail, over a family of tuned ASMC gains.
+
+Each member of the family is one ``asmc tune`` run of the same spec with a different
+discrete-time stability margin (``loss.stability_margin``: the allowed dt max(psi / a, alpha);
+the sampled loop inside the boundary layer is unstable near 2, the paper's gains run near 9),
+followed by the held-out Monte-Carlo (``sweeps/monte_carlo.toml --gains``, float64) of its
+gains. The paper's gains are the reference point. Prints one table (in-band share, median,
+p95 and worst max |e|, chattering, max |tau|, the largest dt max(psi / a, alpha)) and draws
+in-band share against p95 max |e|, writing ``<out>/tradeoff.md`` and ``<out>/tradeoff.png``.
+
+Resumable: a member whose ``gains.json`` or held-out summary exists is not rerun, so an
+interrupted family continues where it stopped. Every tune and sweep is a subprocess of the
+``asmc`` command line, as a user would run it.
+
+  # 2-core CPU (minutes per member): CMA-ES, small batches, 2 s
+  python benchmarks/tuning_tradeoff.py --out runs/tradeoff --margins 0.5 1 2 4 8 \
+      --optimizer cmaes --max-seconds 240 --heldout-size 1000 \
+      --set batch.train=32 --set batch.validation=64 --set rollout.horizon=2.0
+  # a GPU: the spec's own size (4,096 scenarios x 4 s) and the 10,000 held-out samples
+  python benchmarks/tuning_tradeoff.py --out runs/tradeoff_gpu --engine fused \
+      --margins 0.5 1 2 4 8 --optimizer cmaes --max-seconds 120
+"""
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+KEYS = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
+        "mean_chattering", "max_max_tau", "max_stability_ratio", "diverged")
+
+
+def member_name(margin: float) -> str:
+  return f"margin_{margin:g}"
+
+
+def run(command: list, log: Path) -> None:
+  """Runs one ``asmc`` command, its output appended to ``log``; raises on failure."""
+  print("$", " ".join(command), flush=True)
+  t0 = time.perf_counter()
+  with open(log, "a") as f:
+    result = subprocess.run(command, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+  print(f"  rc {result.returncode}, {time.perf_counter() - t0:.0f} s", flush=True)
+  if result.returncode != 0:
+    raise RuntimeError(f"{command[2]} failed (rc {result.returncode}); see {log}")
+
+
+def tune(args, margin: float, folder: Path) -> None:
+  if (folder / "gains.json").exists():
+    return
+  overrides = [f"loss.stability_margin={margin:g}",
+               f"loss.trust_ratio={max(args.trust_ratio, 2.0 * margin):g}"] + args.set
+  command = [sys.executable, "-m", "asmc_jax.cli.main", "tune", str(args.spec),
+             "--out", str(folder), "--no-progress", "--optimizer", args.optimizer]
+  if args.max_seconds > 0:
+    command += ["--max-seconds", f"{args.max_seconds:g}"]
+  for item in overrides:
+    command += ["--set", item]
+  run(command, args.out / "commands.log")
+
+
+def heldout(args, gains: Path, summary: Path) -> dict:
+  if not summary.exists():
+    store = args.out / "stores" / (summary.stem + ".zarr")
+    command = [sys.executable, "-m", "asmc_jax.cli.main", "sweep", str(args.heldout_spec),
+               "--out", str(store), "--no-progress", "--summary-json", str(summary)]
+    if args.heldout_size:
+      command += ["--size", str(args.heldout_size)]
+    if args.engine:
+      command += ["--engine", args.engine]
+    if gains is not None:
+      command += ["--gains", str(gains)]
+    run(command, args.out / "commands.log")
+  return json.loads(summary.read_text())["summary"]["controllers"]["asmc"]
+
+
+def _fmt(x) -> str:
+  if x is None or (isinstance(x, float) and math.isnan(x)):
+    return "-"
+  return f"{x:.4g}" if isinstance(x, float) else str(x)
+
+
+def table(rows: dict, size) -> str:
+  lines = [f"| gains (held-out Monte-Carlo, {size} samples) | " + " | ".join(KEYS) + " |",
+           "|---" * (1 + len(KEYS)) + "|"]
+  for name, entry in rows.items():
+    lines.append(f"| {name} | " + " | ".join(_fmt(entry.get(k)) for k in KEYS) + " |")
+  return "\n".join(lines)
+
+
+def plot(rows: dict, path: Path) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  fig, ax = plt.subplots(figsize=(6.0, 4.2))
+  for name, entry in rows.items():
+    paper = name == "paper"
+    ax.scatter(entry["p95_max_error"], 100 * entry["share_within"], s=60,
+               marker="*" if paper else "o", color="C3" if paper else "C0", zorder=3)
+    ax.annotate(f"{name}\n{entry['mean_chattering']:.3g} N m", (entry["p95_max_error"],
+                100 * entry["share_within"]), textcoords="offset points", xytext=(6, 4),
+                fontsize=7)
+  ax.set_xscale("log")
+  ax.set_xlabel("p95 of max |e| over joints [rad] (held-out)")
+  ax.set_ylabel("share within ±0.005 rad on every joint [%]")
+  ax.set_title("tuned ASMC gains per stability margin (labels: mean chattering)", fontsize=9)
+  ax.grid(alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(path, dpi=130)
+  plt.close(fig)
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--out", type=Path, required=True, help="folder of the family (resumed)")
+  parser.add_argument("--spec", type=Path, default=ROOT / "tuning" / "asmc_band.toml")
+  parser.add_argument("--heldout-spec", type=Path, default=ROOT / "sweeps" / "monte_carlo.toml")
+  parser.add_argument("--margins", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 8.0])
+  parser.add_argument("--optimizer", default="cmaes", choices=("adam", "adamw", "sgd", "cmaes"))
+  parser.add_argument("--max-seconds", type=float, default=240.0,
+                      help="tuning wall time per member (0: the spec's steps)")
+  parser.add_argument("--trust-ratio", type=float, default=1.0,
+                      help="loss.trust_ratio is the larger of this and 2 x the margin")
+  parser.add_argument("--heldout-size", type=int, default=0,
+                      help="held-out samples (0: the sweep spec's 10,000)")
+  parser.add_argument("--engine", choices=("xla", "fused"), default=None,
+                      help="engine of the held-out sweeps (default: the spec's)")
+  parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                      help="override of the tuning spec for every member (repeatable)")
+  args = parser.parse_args(argv)
+  for margin in args.margins:
+    if not margin > 0:
+      parser.error(f"--margins: {margin} is not > 0")
+  args.out.mkdir(parents=True, exist_ok=True)
+  rows = {"paper": heldout(args, None, args.out / "heldout_paper.json")}
+  for margin in args.margins:
+    name = member_name(margin)
+    tune(args, margin, args.out / name)
+    rows[name] = heldout(args, args.out / name / "gains.json",
+                         args.out / f"heldout_{name}.json")
+    text = table(rows, args.heldout_size or "spec's")
+    (args.out / "tradeoff.md").write_text(text + "\n")
+    print(text, flush=True)
+  plot(rows, args.out / "tradeoff.png")
+
+
+if __name__ == "__main__":
+  main()
