@@ -120,14 +120,16 @@ case "${PART:-fused}" in
       --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
     ;;
   heldout)
+    TUNED=${TUNED:-runs/device_tune}  # or this machine's own PART=tune results, if warm
+    [ -f "$TUNED/adam/gains.json" ] || [ ! -f "$RES/adam/gains.json" ] || TUNED=$RES
     for m in paper adam cmaes; do
       gains=""
-      [ "$m" != paper ] && gains="--gains runs/device_tune/$m/gains.json"
+      [ "$m" != paper ] && gains="--gains $TUNED/$m/gains.json"
       step 200 heldout_$m python3 -m asmc_jax.cli.main sweep sweeps/monte_carlo.toml \
         --engine fused --batch-size 10000 $gains --out /tmp/mc_$m.zarr --no-progress \
         --summary-json "$RES/heldout_$m.json"
     done
-    step 30 tuning_curves python3 benchmarks/tuning_curves.py runs/device_tune \
+    step 30 tuning_curves python3 benchmarks/tuning_curves.py "$TUNED" \
       --heldout "$RES" --paper-summary "$RES/heldout_paper.json" --out-dir "$RES"
     ;;
 esac
