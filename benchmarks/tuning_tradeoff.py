@@ -5,7 +5,9 @@ discrete-time stability margin (``loss.stability_margin``: the allowed dt max(ps
 the sampled loop inside the boundary layer is unstable near 2, the paper's gains run near 9),
 followed by the held-out Monte-Carlo (``sweeps/monte_carlo.toml --gains``, float64) of its
 gains. The paper's gains are the reference point. Prints one table (in-band share, median,
-p95 and worst max |e|, chattering, max |tau|, the largest dt max(psi / a, alpha)) and draws
+p95 and worst max |e|, chattering, max |tau|, the largest dt max(psi / a, alpha); then, from
+each tuning report, the validation batch's in-band share, p95 and chattering at the tuning
+horizon, the paper's cases and the dt-halved change) and draws
 in-band share against p95 max |e|, writing ``<out>/tradeoff.md`` and ``<out>/tradeoff.png``.
 
 Resumable: a member whose ``gains.json`` or held-out summary exists is not rerun, so an
@@ -32,6 +34,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
         "mean_chattering", "max_max_tau", "max_stability_ratio", "diverged")
+# From the member's ``report.json`` (the tuning horizon's validation batch, the paper's
+# cases at ``evaluation.paper_horizon``, the dt-halved re-evaluation).
+REPORT_KEYS = ("val_in_band", "val_p95", "val_chattering", "case2_worst_mrad",
+               "cases_in_band", "half_dt_change")
 
 
 def member_name(margin: float) -> str:
@@ -78,6 +84,18 @@ def heldout(args, gains: Path, summary: Path) -> dict:
   return json.loads(summary.read_text())["summary"]["controllers"]["asmc"]
 
 
+def report_columns(report: dict, label: str) -> dict:
+  """``REPORT_KEYS`` of the ``label`` gains ("paper" or "tuned") in a tuning report."""
+  val = report["validation"][label]
+  cases = report["paper_cases"][label]
+  names = [k for k in cases if not k.endswith("_diverged")]
+  in_band = all(max(cases[c]) <= 0.005 and not cases[f"{c}_diverged"] for c in names)
+  return dict(val_in_band=val["in_band"], val_p95=val["p95_max_abs_error"],
+              val_chattering=val["chattering"], case2_worst_mrad=1e3 * max(cases["case2"]),
+              cases_in_band="yes" if in_band else "no",
+              half_dt_change=report["half_dt"][label]["relative_change"])
+
+
 def _fmt(x) -> str:
   if x is None or (isinstance(x, float) and math.isnan(x)):
     return "-"
@@ -85,10 +103,11 @@ def _fmt(x) -> str:
 
 
 def table(rows: dict, size) -> str:
-  lines = [f"| gains (held-out Monte-Carlo, {size} samples) | " + " | ".join(KEYS) + " |",
-           "|---" * (1 + len(KEYS)) + "|"]
+  keys = KEYS + REPORT_KEYS
+  lines = [f"| gains (held-out Monte-Carlo, {size} samples; then the tuning report) | "
+           + " | ".join(keys) + " |", "|---" * (1 + len(keys)) + "|"]
   for name, entry in rows.items():
-    lines.append(f"| {name} | " + " | ".join(_fmt(entry.get(k)) for k in KEYS) + " |")
+    lines.append(f"| {name} | " + " | ".join(_fmt(entry.get(k)) for k in keys) + " |")
   return "\n".join(lines)
 
 
@@ -136,12 +155,15 @@ def main(argv=None) -> None:
     if not margin > 0:
       parser.error(f"--margins: {margin} is not > 0")
   args.out.mkdir(parents=True, exist_ok=True)
-  rows = {"paper": heldout(args, None, args.out / "heldout_paper.json")}
+  rows = {"paper": dict(heldout(args, None, args.out / "heldout_paper.json"))}
   for margin in args.margins:
     name = member_name(margin)
     tune(args, margin, args.out / name)
-    rows[name] = heldout(args, args.out / name / "gains.json",
-                         args.out / f"heldout_{name}.json")
+    report = json.loads((args.out / name / "report.json").read_text())
+    rows["paper"].update(report_columns(report, "paper"))
+    rows[name] = dict(heldout(args, args.out / name / "gains.json",
+                              args.out / f"heldout_{name}.json"),
+                      **report_columns(report, "tuned"))
     text = table(rows, args.heldout_size or "spec's")
     (args.out / "tradeoff.md").write_text(text + "\n")
     print(text, flush=True)
