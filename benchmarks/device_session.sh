@@ -14,6 +14,7 @@
 #     its forward (fused_gradient.py), then the same value-and-grad in a second process
 #     with the same compilation cache (warm start), then the MJX peer's value-and-grad
 #     (MJX_BATCH rollouts over 50 steps; needs the MuJoCo and MJX wheels in .whl/);
+#     GRAD_LIMIT, WARM_LIMIT, MJX_LIMIT (0: skip) and GRAD_STEPS shorten it;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
@@ -103,11 +104,12 @@ case "${PART:-fused}" in
     ;;
   gradient)
     cd benchmarks
-    step 380 fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
-      --steps grad check forward --out-dir "$RES" --cache-dir /tmp/asmc_cache
-    step 90 fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
-      --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir /tmp/asmc_cache
-    step 100 mjx_gradient python3 fused_gradient.py --batches ${MJX_BATCH:-1024} --steps mjx_grad \
+    step ${GRAD_LIMIT:-380} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
+      --steps ${GRAD_STEPS:-grad check forward} --out-dir "$RES" --cache-dir /tmp/asmc_cache
+    step ${WARM_LIMIT:-90} fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} \
+      --steps grad --repeats 1 --name fused_gradient_warm --out-dir "$RES" \
+      --cache-dir /tmp/asmc_cache
+    [ "${MJX_LIMIT:-100}" -gt 0 ] && step ${MJX_LIMIT:-100} mjx_gradient python3 fused_gradient.py --batches ${MJX_BATCH:-1024} --steps mjx_grad \
       --mjx-batch ${MJX_BATCH:-1024} --mjx-horizon 0.05 --repeats 3 --name mjx_gradient \
       --out-dir "$RES"
     cd ..
