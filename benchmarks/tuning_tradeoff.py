@@ -21,6 +21,8 @@ interrupted family continues where it stopped. Every tune and sweep is a subproc
   # a GPU: the spec's own size (4,096 scenarios x 4 s) and the 10,000 held-out samples
   python benchmarks/tuning_tradeoff.py --out runs/tradeoff_gpu --engine fused \
       --margins 0.5 1 2 4 8 --optimizer cmaes --max-seconds 120
+  # a finished family beside this one in the figure
+  python benchmarks/tuning_tradeoff.py --out runs/tradeoff4 ... --compare runs/tradeoff "2 s"
 """
 
 import argparse
@@ -111,23 +113,53 @@ def table(rows: dict, size) -> str:
   return "\n".join(lines)
 
 
-def plot(rows: dict, path: Path) -> None:
-  import matplotlib
+def collected_rows(folder: Path) -> dict:
+  """The rows of a finished family, from its files only (``--compare``)."""
+  rows = {}
+  paper = folder / "heldout_paper.json"
+  if paper.exists():
+    rows["paper"] = dict(json.loads(paper.read_text())["summary"]["controllers"]["asmc"])
+  for summary in sorted(folder.glob("heldout_margin_*.json"),
+                        key=lambda p: float(p.stem.split("_")[-1])):
+    name = summary.stem[len("heldout_"):]
+    if (folder / name / "report.json").exists():
+      report = json.loads((folder / name / "report.json").read_text())
+      rows[name] = dict(json.loads(summary.read_text())["summary"]["controllers"]["asmc"],
+                        **report_columns(report, "tuned"))
+  return rows
+
+
+def plot(families: dict, path: Path) -> None:
+  """In-band share and p95 max |e| against mean chattering; one colour per family."""
+  import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-  fig, ax = plt.subplots(figsize=(6.0, 4.2))
-  for name, entry in rows.items():
-    paper = name == "paper"
-    ax.scatter(entry["p95_max_error"], 100 * entry["share_within"], s=60,
-               marker="*" if paper else "o", color="C3" if paper else "C0", zorder=3)
-    ax.annotate(f"{name}\n{entry['mean_chattering']:.3g} N m", (entry["p95_max_error"],
-                100 * entry["share_within"]), textcoords="offset points", xytext=(6, 4),
-                fontsize=7)
-  ax.set_xscale("log")
-  ax.set_xlabel("p95 of max |e| over joints [rad] (held-out)")
-  ax.set_ylabel("share within ±0.005 rad on every joint [%]")
-  ax.set_title("tuned ASMC gains per stability margin (labels: mean chattering)", fontsize=9)
-  ax.grid(alpha=0.3)
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.2))
+  panels = (("share_within", 100.0, "share within ±0.005 rad on every joint [%]", "linear"),
+            ("p95_max_error", 1.0, "p95 of max |e| over joints [rad]", "log"))
+  paper = None
+  for k, (label, rows) in enumerate(families.items()):
+    members = {n: r for n, r in rows.items() if n != "paper"}
+    paper = rows.get("paper", paper)
+    for ax, (key, scale, _, _) in zip(axes, panels):
+      x = [r["mean_chattering"] for r in members.values()]
+      y = [scale * r[key] for r in members.values()]
+      ax.plot(x, y, "o", ms=7, color=f"C{k}", label=label, zorder=3)
+      for name, xi, yi in zip(members, x, y):
+        ax.annotate(name[len("margin_"):], (xi, yi), textcoords="offset points",
+                    xytext=(5, 4), fontsize=7, color=f"C{k}")
+  for ax, (key, scale, ylabel, yscale) in zip(axes, panels):
+    if paper is not None:
+      ax.plot([paper["mean_chattering"]], [scale * paper[key]], "*", ms=13, color="C3",
+              label="paper's gains", zorder=4)
+    ax.set_xscale("log")
+    ax.set_yscale(yscale)
+    ax.set_xlabel("mean chattering, sum_j TV(tau_j) over 4 s [N m]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+  axes[0].legend(fontsize=7, loc="best")
+  fig.suptitle("tuned ASMC gains on the held-out Monte-Carlo; numbers: the stability margin "
+               "dt max(psi/a, alpha) they were tuned under", fontsize=9)
   fig.tight_layout()
   fig.savefig(path, dpi=130)
   plt.close(fig)
@@ -150,6 +182,10 @@ def main(argv=None) -> None:
                       help="engine of the held-out sweeps (default: the spec's)")
   parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                       help="override of the tuning spec for every member (repeatable)")
+  parser.add_argument("--label", default=None, help="this family's name in the figure")
+  parser.add_argument("--compare", nargs=2, action="append", default=[],
+                      metavar=("DIR", "LABEL"),
+                      help="a finished family drawn beside this one (repeatable)")
   args = parser.parse_args(argv)
   for margin in args.margins:
     if not margin > 0:
@@ -167,7 +203,9 @@ def main(argv=None) -> None:
     text = table(rows, args.heldout_size or "spec's")
     (args.out / "tradeoff.md").write_text(text + "\n")
     print(text, flush=True)
-  plot(rows, args.out / "tradeoff.png")
+  families = {args.label or args.out.name: rows}
+  families.update({label: collected_rows(Path(folder)) for folder, label in args.compare})
+  plot(families, args.out / "tradeoff.png")
 
 
 if __name__ == "__main__":
