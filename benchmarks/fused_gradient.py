@@ -91,8 +91,10 @@ def mjx_value_and_grad(config, inputs):
   return fn, (gains, plant_models, fault, reference)
 
 
-def _timed(fn, args, repeats: int) -> dict:
+def _timed(fn, args, repeats: int, on_compiled=None) -> dict:
   compiled, lower_s, compile_s = common.compile_timed(fn, *args)
+  if on_compiled is not None:  # written before the runs, in case they are cut short
+    on_compiled(dict(lower_s=lower_s, compile_s=compile_s))
   start = time.perf_counter()
   jax.block_until_ready(compiled(*args))
   first_s = time.perf_counter() - start
@@ -150,7 +152,9 @@ def main():
     grads = None
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
-      compiled, timing = _timed(fused_value_and_grad(config, k), inputs, args.repeats)
+      compiled, timing = _timed(
+          fused_value_and_grad(config, k), inputs, args.repeats,
+          on_compiled=lambda t: record(dict(step="grad_compiled", batch=batch, **t)))
       loss, grads = compiled(*inputs)
       record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
                   robot_steps_per_s=batch * steps / timing["median_s"],
@@ -169,7 +173,9 @@ def main():
                   **{f"rel_{name}": _relative(getattr(grads, name)[:m], getattr(xla_grads, name))
                      for name in aj.Gains._fields}))
     if "forward" in args.steps:
-      compiled, timing = _timed(fused_forward(config), inputs, args.repeats)
+      compiled, timing = _timed(
+          fused_forward(config), inputs, args.repeats,
+          on_compiled=lambda t: record(dict(step="forward_compiled", batch=batch, **t)))
       record(dict(step="forward", batch=batch, num_steps=steps,
                   robot_steps_per_s=batch * steps / timing["median_s"], **timing))
     if "xla_grad" in args.steps:
