@@ -285,8 +285,10 @@ def time_loop(batch: int, horizon: float, repeats: int, seed: int = 0
   """Robot-steps/s of the peer on ``common.paper_batch`` (+-10 % plants, case 2).
 
   Returns:
-    the row (compile = model upload, kernel loading and graph capture; run_s the
-    median of ``repeats`` runs after a warm-up) and the last run's metrics.
+    the row (compile_s: model upload, kernel loading and graph capture; kernels
+    that the check or an earlier run compiled come from Warp's kernel cache, so
+    a cold first compile is longer; run_s: the median of ``repeats`` runs after
+    a warm-up) and the last run's metrics.
   """
   plants, model, gains, fault, reference = common.paper_batch(batch, "float32", seed=seed)
   model = jax.tree.map(lambda x: x[0], model)
