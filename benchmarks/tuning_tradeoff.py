@@ -27,11 +27,12 @@ interrupted family continues where it stopped. Every tune and sweep is a subproc
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from tuning_curves import _fmt  # pylint: disable=import-error
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
@@ -96,12 +97,6 @@ def report_columns(report: dict, label: str) -> dict:
               val_chattering=val["chattering"], case2_worst_mrad=1e3 * max(cases["case2"]),
               cases_in_band="yes" if in_band else "no",
               half_dt_change=report["half_dt"][label]["relative_change"])
-
-
-def _fmt(x) -> str:
-  if x is None or (isinstance(x, float) and math.isnan(x)):
-    return "-"
-  return f"{x:.4g}" if isinstance(x, float) else str(x)
 
 
 def table(rows: dict, size) -> str:
