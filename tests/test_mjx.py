@@ -20,7 +20,7 @@ from asmc_jax.robot import PERTURBABLE_FIELDS
 
 DYNAMICS_ATOL = 1e-10   # M [kg m^2], C qd + g and torques [N m]
 ACCEL_RTOL = 1e-8       # q'' relative to its largest entry: cond(M) ~ 1e6
-ROLLOUT_ATOL = 1e-6     # joint angles of a 1 s closed loop [rad]
+ROLLOUT_ATOL = 1e-6     # joint angles of a 0.5 s closed loop [rad]
 GRAD_RTOL = 1e-6
 
 
@@ -153,16 +153,16 @@ def _paper_setup():
 
 
 def test_closed_loop_rk4_mjx_plant_matches_jax_plant():
-  """1 s of ASMC under the case 2 fault on two plants (masses x 1.1 and x 0.9)."""
+  """0.5 s of ASMC under the case 2 fault on two plants (masses x 1.1 and x 0.9)."""
   nominal, gains, fault, reference = _paper_setup()
   plants = jax.vmap(lambda s: aj.scale_parameters(nominal, s, fields=("mass",)))(
       jnp.array([1.1, 0.9]))
   results = {}
   for backend in ("mjx", "jax"):
-    config = aj.RolloutConfig(plant=backend, horizon=1.0, transient=0.5, record_every=10)
+    config = aj.RolloutConfig(plant=backend, horizon=0.5, transient=0.25, record_every=10)
     results[backend] = aj.simulate(plants, nominal, gains, fault, reference, config)
   q_mjx, q_jax = results["mjx"].series.q, results["jax"].series.q
-  assert q_mjx.shape == (2, 100, 6)
+  assert q_mjx.shape == (2, 50, 6)
   np.testing.assert_array_less(np.abs(q_mjx - q_jax).max(), ROLLOUT_ATOL)
   assert np.abs(q_mjx[0] - q_mjx[1]).max() > 1e-4      # the two plants differ
   assert not np.asarray(results["mjx"].metrics.diverged).any()

@@ -2,7 +2,9 @@
 dt-halved check, the gains file and the config reader.
 
 Every rollout here shares one static configuration (0.2 s, batch 2, sat
-switching), so the jitted loss and its gradient compile once for the module.
+switching), so the jitted loss and its gradient compile once per arm: the
+six-joint IRB 120 (the tuning runs) and its first two links (the checks of the
+gradient's assembly).
 """
 
 import dataclasses
@@ -56,6 +58,23 @@ def problem():
   return model, reference, scenarios, tuning.normalizers_for(aux)
 
 
+def _two_links(tree):
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], tree)
+
+
+@pytest.fixture(scope="module")
+def two_link():
+  """``problem`` on the IRB 120's first two links: the gradient-assembly checks hold for
+  any arm, and its programs compile three times faster than the six-joint ones."""
+  model, reference = _two_links(aj.irb120()), _two_links(aj.paper_reference())
+  scenarios = tuning.sample_scenarios(jax.random.key(0), model,
+                                      tuning.ScenarioSpec(onset_high=0.05), 2)
+  ones = jnp.ones(len(tuning.Terms._fields))
+  _, aux = tuning.evaluate(tuning.paper_gains("asmc", num_joints=2), scenarios, model,
+                           reference, ones, CONFIG, LOSS)
+  return model, reference, scenarios, tuning.normalizers_for(aux)
+
+
 @pytest.fixture(scope="module")
 def tuned():
   return tuning.tune(_spec("asmc"))
@@ -65,15 +84,15 @@ def tuned():
     ("smc", ("alpha", "boundary", "psi0")),
     ("asmc", ("alpha", "boundary", "delta")),
 ])
-def test_gradient_matches_central_differences(problem, controller, fields):
-  model, reference, scenarios, norms = problem
-  gains = tuning.paper_gains(controller)
+def test_gradient_matches_central_differences(two_link, controller, fields):
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains(controller, num_joints=2)
   (value, _), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
                                           CONFIG, LOSS)
   assert np.isfinite(float(value))
   rng = np.random.default_rng(7)
   for field in fields:
-    direction = jnp.asarray(rng.uniform(0.5, 1.5, 6))
+    direction = jnp.asarray(rng.uniform(0.5, 1.5, 2))
     base = getattr(gains, field)
 
     def loss_at(eps):
@@ -296,13 +315,14 @@ def test_cli_reports_a_missing_config(tmp_path, capsys):
   assert "no such config" in capsys.readouterr().err
 
 
-def test_gradient_equals_grad_of_the_batch_loss(problem):
-  model, reference, scenarios, norms = problem
-  gains = tuning.paper_gains("asmc")
+def test_gradient_equals_grad_of_the_batch_loss(two_link):
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains("asmc", num_joints=2)
   (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
                                           CONFIG, LOSS)
-  (ref_value, _), ref_grad = jax.value_and_grad(tuning.batch_loss, has_aux=True)(
-      gains, scenarios, model, reference, norms, CONFIG, LOSS)
+  (ref_value, _), ref_grad = jax.jit(
+      jax.value_and_grad(tuning.batch_loss, has_aux=True), static_argnums=(5, 6))(
+          gains, scenarios, model, reference, norms, CONFIG, LOSS)
   assert not bool(jnp.any(aux.dropped))
   np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-12)
   for field in ("alpha", "boundary", "delta", "psi0"):
@@ -322,14 +342,20 @@ def _zero_with_inf_derivative_jvp(primals, tangents):
   return 0.0 * x, tangents[0] * jnp.where(flag, jnp.inf, 0.0)
 
 
-def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(problem):
-  model, reference, scenarios, norms = problem
-  gains = tuning.paper_gains("asmc")
-  strict = dataclasses.replace(LOSS, trust_ratio=1.0)  # drops the rollout at 1.3, keeps 0.76
+@jax.jit
+def _rollout_cost_grad(gains, plant, fault, model, reference, norms):
+  return jax.grad(lambda g: tuning.rollout_cost(g, plant, fault, model, reference, norms,
+                                                CONFIG, LOSS)[0])(gains)
+
+
+def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(two_link):
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains("asmc", num_joints=2)
+  strict = dataclasses.replace(LOSS, trust_ratio=0.6)  # drops the rollout at 0.63, keeps 0.55
   (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
                                           CONFIG, strict)
   ratio = np.asarray(aux.stability_ratio).max(-1)
-  np.testing.assert_array_equal(aux.dropped, ratio > 1.0)
+  np.testing.assert_array_equal(aux.dropped, ratio > strict.trust_ratio)
   assert aux.dropped.any() and not aux.dropped.all()
   (ref_value, _), _ = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
                                            LOSS)
@@ -343,32 +369,41 @@ def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(pro
       g = jax.grad(lambda g_: tuning.stability_penalty(
           tuning_loss._direct_stability_ratio(g_, metrics, CONFIG.dt), strict))(gains)
     else:
-      g = jax.grad(lambda g_: tuning.rollout_cost(g_, one.plant, one.fault, model, reference,
-                                                  norms, CONFIG, strict)[0])(gains)
+      g = _rollout_cost_grad(gains, one.plant, one.fault, model, reference, norms)
     expected = jax.tree.map(lambda e, x: e + weights[b] * x, expected, g) if b else \
         jax.tree.map(lambda x: weights[b] * x, g)
   for field in ("alpha", "boundary", "delta"):
     np.testing.assert_allclose(getattr(grad, field), getattr(expected, field), rtol=1e-10)
 
 
-@pytest.mark.parametrize("poisoned", ["worst", "other"])
-def test_a_rollout_with_a_nonfinite_gradient_is_left_out(problem, monkeypatch, poisoned):
-  model, reference, scenarios, norms = problem
-  gains = tuning.paper_gains("asmc")
-  (value, aux), clean = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
-                                             CONFIG, LOSS)
-  worst = int(jnp.argmax(aux.costs))  # CVaR of the worst half of 2 = that rollout alone
-  target = worst if poisoned == "worst" else 1 - worst
-  mass = scenarios.plant.mass[target, 0]
+@jax.jit
+def _poisoned_loss_and_grad(gains, scenarios, model, reference, norms, marker):
+  """``loss_and_grad`` with an infinite derivative in the rollout whose plant's first
+  link mass is ``marker`` (traced, so both cases below run one compiled program)."""
   original = tuning_loss.rollout_cost
 
   def poisoned_cost(g, plant, fault, *args):
     cost, metrics = original(g, plant, fault, *args)
-    return cost + _zero_with_inf_derivative(g.alpha[0], plant.mass[0] == mass), metrics
+    return cost + _zero_with_inf_derivative(g.alpha[0], plant.mass[0] == marker), metrics
 
-  monkeypatch.setattr(tuning_loss, "rollout_cost", poisoned_cost)
-  fresh = jax.jit(lambda *a: tuning_loss._batch_loss_and_grad(*a, CONFIG, LOSS))  # traces the patch
-  (value_p, aux_p), grad = fresh(gains, scenarios, model, reference, norms)
+  tuning_loss.rollout_cost = poisoned_cost  # read when _batch_loss_and_grad is traced
+  try:
+    return tuning_loss._batch_loss_and_grad(gains, scenarios, model, reference, norms,
+                                            CONFIG, LOSS)
+  finally:
+    tuning_loss.rollout_cost = original
+
+
+@pytest.mark.parametrize("poisoned", ["worst", "other"])
+def test_a_rollout_with_a_nonfinite_gradient_is_left_out(two_link, poisoned):
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains("asmc", num_joints=2)
+  (value, aux), clean = tuning.loss_and_grad(gains, scenarios, model, reference, norms,
+                                             CONFIG, LOSS)
+  worst = int(jnp.argmax(aux.costs))  # CVaR of the worst half of 2 = that rollout alone
+  target = worst if poisoned == "worst" else 1 - worst
+  (value_p, aux_p), grad = _poisoned_loss_and_grad(gains, scenarios, model, reference, norms,
+                                                   scenarios.plant.mass[target, 0])
   assert float(value_p) == float(value)
   np.testing.assert_array_equal(aux_p.dropped, np.arange(2) == target)
   for field in ("alpha", "boundary", "delta"):

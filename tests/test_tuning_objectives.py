@@ -2,7 +2,8 @@
 chattering and effort) and the CMA-ES baseline on the same loss.
 
 Every rollout here shares one static configuration (0.1 s, batch 3, float64),
-so each jitted function compiles once for the module.
+so each jitted function compiles once for the module (once per arm: the
+IRB 120's first two links for the checks on a batch, all six for the runs).
 """
 
 import dataclasses
@@ -25,15 +26,27 @@ LOSS = tuning.LossSpec(ise_weight=1.0, max_error_weight=0.5, band_weight=1.0, ba
                        constraint_weight=3.0, trust_ratio=2.0)
 
 
+# The checks on a batch run on the IRB 120's first two links (their programs compile three
+# times faster than the six-joint ones), with budgets their paper gains break (batch-mean
+# chattering about 19 N m, effort about 11 N^2 m^2 s over 0.1 s).
+TWO_LINK_LOSS = dataclasses.replace(LOSS, chattering_budget=10.0, effort_budget=5.0)
+
+
+def _two_links(tree):
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], tree)
+
+
+def _gains(controller="asmc"):
+  return tuning.paper_gains(controller, num_joints=2)
+
+
 @pytest.fixture(scope="module")
 def problem():
-  model = aj.irb120()
-  reference = aj.paper_reference()
+  model, reference = _two_links(aj.irb120()), _two_links(aj.paper_reference())
   scenarios = tuning.sample_scenarios(jax.random.key(1), model,
                                       tuning.ScenarioSpec(onset_high=0.02), 3)
   ones = jnp.ones(len(tuning.Terms._fields))
-  _, aux = tuning.evaluate(tuning.paper_gains("asmc"), scenarios, model, reference, ones,
-                           CONFIG, LOSS)
+  _, aux = tuning.evaluate(_gains(), scenarios, model, reference, ones, CONFIG, TWO_LINK_LOSS)
   return model, reference, scenarios, tuning.normalizers_for(aux), aux
 
 
@@ -85,7 +98,8 @@ def test_budget_violation_is_the_batch_mean_over_the_budget(problem):
   chattering = float(jnp.mean(aux.terms.chattering))
   effort = float(jnp.mean(aux.terms.effort))
   np.testing.assert_allclose(np.asarray(aux.violation),
-                             [chattering / 150.0 - 1.0, effort / 500.0 - 1.0], rtol=1e-12)
+                             [chattering / TWO_LINK_LOSS.chattering_budget - 1.0,
+                              effort / TWO_LINK_LOSS.effort_budget - 1.0], rtol=1e-12)
   assert np.all(np.asarray(aux.violation) > 0), "the budgets should be active here"
 
 
@@ -95,15 +109,16 @@ def test_assembled_gradient_with_budgets_and_multipliers_is_the_loss_gradient(pr
   checked against this one in tests/test_fused_grad.py)."""
   engine = "xla"
   model, reference, scenarios, norms, _ = problem
-  gains = tuning.paper_gains("asmc")
+  gains = _gains()
   multipliers = jnp.asarray([0.7, 0.2])
   (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
-                                            LOSS, engine, None, multipliers)
+                                            TWO_LINK_LOSS, engine, None, multipliers)
   assert not bool(jnp.any(aux.dropped))
-  full = jax.grad(lambda g: tuning.batch_loss(g, scenarios, model, reference, norms, CONFIG,
-                                              LOSS, engine, None, multipliers)[0])(gains)
-  direct, _ = tuning.batch_loss(gains, scenarios, model, reference, norms, CONFIG, LOSS,
-                                engine, None, multipliers)
+  full = jax.jit(jax.grad(lambda g: tuning.batch_loss(
+      g, scenarios, model, reference, norms, CONFIG, TWO_LINK_LOSS, engine, None,
+      multipliers)[0]))(gains)
+  direct, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, TWO_LINK_LOSS,
+                              engine, None, multipliers)
   assert float(value) == pytest.approx(float(direct), rel=1e-12)
   assert float(aux.constraint) > 0
   for field in ("alpha", "boundary", "delta"):
@@ -115,19 +130,19 @@ def test_gradient_of_the_whole_objective_matches_central_differences(problem):
   """Band, max |e|, the quantile risk and both budgets with multipliers, against
   central differences along a random direction of each gain."""
   model, reference, scenarios, norms, _ = problem
-  gains = tuning.paper_gains("asmc")
+  gains = _gains()
   multipliers = jnp.asarray([0.3, 0.1])
-  _, grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG, LOSS,
-                                 "xla", None, multipliers)
+  _, grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
+                                 TWO_LINK_LOSS, "xla", None, multipliers)
   rng = np.random.default_rng(2)
   for field in ("alpha", "boundary", "delta"):
-    direction = jnp.asarray(rng.uniform(0.5, 1.5, 6))
+    direction = jnp.asarray(rng.uniform(0.5, 1.5, 2))
     base = getattr(gains, field)
 
     def at(eps, field=field, base=base, direction=direction):
       g = gains._replace(**{field: base * jnp.exp(eps * direction)})
-      return float(tuning.evaluate(g, scenarios, model, reference, norms, CONFIG, LOSS, "xla",
-                                   None, multipliers)[0])
+      return float(tuning.evaluate(g, scenarios, model, reference, norms, CONFIG,
+                                   TWO_LINK_LOSS, "xla", None, multipliers)[0])
 
     analytic = float(jnp.sum(getattr(grad, field) * base * direction))
     numeric = (at(1e-5) - at(-1e-5)) / 2e-5
@@ -137,17 +152,18 @@ def test_gradient_of_the_whole_objective_matches_central_differences(problem):
 
 def test_population_loss_is_each_candidates_batch_loss(problem):
   model, reference, scenarios, norms, _ = problem
-  base = tuning.paper_gains("asmc")
+  base = _gains()
   scales = jnp.asarray([1.0, 0.7, 1.3])[:, None]
   population = base._replace(alpha=base.alpha * scales, boundary=base.boundary / scales,
-                             delta=jnp.broadcast_to(base.delta, (3, 6)),
-                             psi0=jnp.broadcast_to(base.psi0, (3, 6)))
+                             delta=jnp.broadcast_to(base.delta, (3, 2)),
+                             psi0=jnp.broadcast_to(base.psi0, (3, 2)))
   losses, aux = tuning.population_loss(population, scenarios, model, reference, norms, CONFIG,
-                                       LOSS)
+                                       TWO_LINK_LOSS)
   assert losses.shape == (3,) and aux.costs.shape == (3, 3)
   for p in range(3):
     gains = jax.tree.map(lambda x, p=p: x[p], population)
-    value, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, LOSS)
+    value, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG,
+                               TWO_LINK_LOSS)
     assert float(losses[p]) == pytest.approx(float(value), rel=1e-12)
 
 
@@ -205,5 +221,5 @@ def test_bad_objective_options_are_refused_by_name(section, key, value, message)
 def test_normalizers_of_the_wrong_length_are_refused(problem):
   model, reference, scenarios, _, _ = problem
   with pytest.raises(ValueError, match="normalizers has shape"):
-    tuning.evaluate(tuning.paper_gains("asmc"), scenarios, model, reference, jnp.ones(4),
-                    CONFIG, LOSS)
+    tuning.evaluate(_gains(), scenarios, model, reference, jnp.ones(4), CONFIG,
+                    TWO_LINK_LOSS)

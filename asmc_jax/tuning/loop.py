@@ -148,6 +148,17 @@ def device_shardings(*batch_sizes: int) -> Optional[tuple[NamedSharding, NamedSh
   return NamedSharding(mesh, PartitionSpec(BATCH_AXIS)), NamedSharding(mesh, PartitionSpec())
 
 
+def placements(*batch_sizes: int) -> tuple[Callable, Callable]:
+  """(place_rows, place_shared): put a scenario batch along the devices, and put what
+  every device holds whole (identities when ``device_shardings`` is None). Inputs placed
+  once, from the start, keep every later call on the program they compiled."""
+  shardings = device_shardings(*batch_sizes)
+  if shardings is None:
+    return (lambda tree: tree), (lambda tree: tree)
+  return (lambda tree: jax.device_put(tree, shardings[0]),
+          lambda tree: jax.device_put(tree, shardings[1]))
+
+
 class Run(NamedTuple):
   """What both optimisers share: placed batches and the two evaluations.
 
@@ -191,21 +202,18 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
 
   if train is None:
     train = draw()
-  shardings = device_shardings(train.fault.onset.shape[0], val.fault.onset.shape[0])
-  if shardings is None:
-    place_rows = place_shared = lambda tree: tree
-  else:  # committed from the start, so no step sees new input shardings (a recompile)
-    place_rows = lambda tree: jax.device_put(tree, shardings[0])
-    place_shared = lambda tree: jax.device_put(tree, shardings[1])
+  place_rows, place_shared = placements(train.fault.onset.shape[0], val.fault.onset.shape[0])
   train, val = place_rows(train), place_rows(val)
   model, reference, init, q0 = place_shared((model, reference, init, q0))
   config, loss_spec = spec.rollout, spec.loss
   dtype = model.mass.dtype
   ones = place_shared(jnp.ones(len(Terms._fields), dtype))
-  # The multipliers are passed as the steps pass them, so this call compiles their program.
-  zeros = place_shared(jnp.zeros(len(BUDGETED), dtype))
-  (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
-                                engine, q0, zeros)
+  if spec.optimizer.name == "cmaes":  # forward only: no gradient program is compiled
+    _, aux0 = evaluate(init, train, model, reference, ones, config, loss_spec, engine, q0)
+  else:  # the multipliers are passed as the steps pass them: this compiles their program
+    zeros = place_shared(jnp.zeros(len(BUDGETED), dtype))
+    (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
+                                 engine, q0, zeros)
   normalizers = place_shared(normalizers_for(aux0))
 
   def train_grad(gains, batch, multipliers):

@@ -12,7 +12,7 @@ import numpy as np
 
 from asmc_jax import controllers, gains_io, paper
 from asmc_jax.rollout import RolloutConfig
-from asmc_jax.tuning.loop import StepRecord, TuneResult, setup
+from asmc_jax.tuning.loop import StepRecord, TuneResult, placements, setup
 from asmc_jax.tuning.loss import LossAux, Terms, evaluate
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
 from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict
@@ -183,18 +183,26 @@ def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
   candidates = candidate_gains(spec, result, model.mass.dtype)
   validation, discrete, half_dt, cases, stress = {}, {}, {}, {}, {}
   stressed = stress_scenarios(spec, model, key)
+  # Placed as the run placed its batches, so the run's validation program is reused.
+  place_rows, place_shared = placements(spec.train_size, spec.validation_size)
+  val = place_rows(result.val)
+  stressed = None if stressed is None else place_rows(stressed)
+  shared = place_shared((model, reference, result.normalizers, q0))
+
+  def on(gains, scenarios):
+    """(loss, aux) of ``gains`` on a placed validation-sized batch."""
+    return evaluate(place_shared(gains), scenarios, *shared[:3], spec.rollout, spec.loss,
+                    "xla", shared[3])
+
   for name, gains in candidates.items():
-    loss, aux = evaluate(gains, result.val, model, reference, result.normalizers,
-                         spec.rollout, spec.loss, "xla", q0)
+    loss, aux = on(gains, val)
     validation[name] = summarize(aux, float(loss), spec.loss.band)
     discrete[name] = discrete_time_report(gains, aux, spec.rollout.dt,
                                           spec.loss.stability_margin)
-    half_dt[name] = half_dt_check(gains, result.val, model, reference, result.normalizers,
-                                  spec, q0)
+    half_dt[name] = half_dt_check(place_shared(gains), val, *shared[:3], spec, shared[3])
     cases[name] = evaluate_paper_cases(gains, model, reference, spec, q0)
     if stressed is not None:
-      loss, aux = evaluate(gains, stressed, model, reference, result.normalizers, spec.rollout,
-                           spec.loss, "xla", q0)
+      loss, aux = on(gains, stressed)
       stress[name] = summarize(aux, float(loss), spec.loss.band)
   warnings = tuned_gains_warnings(spec, discrete["tuned"], half_dt["tuned"])
   return Comparison(candidates, validation, discrete, half_dt, cases, warnings, stress)
