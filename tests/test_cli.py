@@ -221,9 +221,12 @@ def test_ticker_reports_elapsed_time_and_stops_when_told():
   assert failed.getvalue() == "x ...\n"  # no final line: the error message follows
 
 
+# On the IRB 120's first two links (a model file beside the config): what this test checks
+# of the command holds for any arm, and the run compiles about three times faster.
 TINY_TUNE = """
 controller = "asmc"
 dtype = "float32"
+robot = "two_links.xml"
 [rollout]
 horizon = 0.2
 transient = 0.1
@@ -239,8 +242,17 @@ paper_horizon = 1.1
 """
 
 
+def _two_link_mjcf() -> str:
+  import asmc_jax as aj  # pylint: disable=import-outside-toplevel
+  from asmc_jax import mjcf  # pylint: disable=import-outside-toplevel
+  robot = aj.irb120()
+  return mjcf.to_mjcf(robot._replace(**{f: getattr(robot, f)[:2] for f in robot._fields
+                                        if getattr(robot, f).ndim}), name="irb120_two_links")
+
+
 def test_tune_logs_every_step_and_reports_the_wall_time(tmp_path, cache_dir):
   (tmp_path / "tiny.toml").write_text(TINY_TUNE)
+  (tmp_path / "two_links.xml").write_text(_two_link_mjcf())
   out = tmp_path / "run"
   started = time.perf_counter()
   proc = _asmc("tune", str(tmp_path / "tiny.toml"), "--out", str(out), cache_dir=cache_dir)

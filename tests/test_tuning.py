@@ -2,17 +2,19 @@
 dt-halved check, the gains file and the config reader.
 
 Every rollout here shares one static configuration (0.2 s, batch 2, sat
-switching), so the jitted loss and its gradient compile once per arm: the
-six-joint IRB 120 (the tuning runs) and its first two links (the checks of the
-gradient's assembly).
+switching) on the IRB 120's first two links (as a DH robot for the checks of
+the gradient's assembly, as a model file for the tuning runs), so the jitted
+loss and its gradient compile once per form.
 """
 
 import dataclasses
+import hashlib
 import json
 import os
 import pathlib
 import subprocess
 import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +23,8 @@ import pytest
 
 import asmc_jax as aj
 from asmc_jax import gains_io
+from asmc_jax import mjcf
+from asmc_jax import spec_robot
 from asmc_jax import tuning
 from asmc_jax.tuning import loss as tuning_loss
 
@@ -36,10 +40,30 @@ LOSS = tuning.LossSpec(ise_weight=1.0, soft_max_weight=0.5, effort_weight=0.2,
                        chattering_weight=0.2, risk="cvar", cvar_fraction=0.5, trust_ratio=2.0)
 
 
+def _two_links(tree):
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], tree)
+
+
+def _two_link_model_file() -> str:
+  """The IRB 120's first two links as an MJCF file (``to_mjcf``), for the tuning runs:
+  their programs compile about three times faster than the six-joint arm's, and what
+  these tests check of the loop holds for any arm (the 6- and 7-joint runs are in
+  tests/test_cli.py and tests/test_robot_pipeline.py)."""
+  text = mjcf.to_mjcf(_two_links(aj.irb120(jnp.float64)), name="irb120_two_links")
+  digest = hashlib.sha256(text.encode()).hexdigest()[:12]
+  path = os.path.join(tempfile.gettempdir(), f"asmc_test_irb120_two_links_{digest}.xml")
+  if not os.path.exists(path):
+    with open(path + f".{os.getpid()}", "w", encoding="utf-8") as f:
+      f.write(text)
+    os.replace(path + f".{os.getpid()}", path)
+  return path
+
+
 def _spec(controller, **optimizer):
   tune = tuning.TUNABLE[controller][:3]
   return tuning.TuneSpec(
-      controller=controller, rollout=CONFIG, loss=LOSS,
+      controller=controller, robot=spec_robot.resolve("robot", _two_link_model_file()),
+      reference=_two_links(aj.paper_reference(jnp.float64)), rollout=CONFIG, loss=LOSS,
       params=tuning.ParamSpec(tune=tune),
       scenarios=tuning.ScenarioSpec(phi_low=0.5, phi_high=1.0, onset_high=0.05),
       optimizer=tuning.OptimizerSpec(**{"steps": 4, "learning_rate": 0.1, "patience": 0,
@@ -48,23 +72,8 @@ def _spec(controller, **optimizer):
 
 
 @pytest.fixture(scope="module")
-def problem():
-  model = aj.irb120()
-  reference = aj.paper_reference()
-  scenarios = tuning.sample_scenarios(jax.random.key(0), model,
-                                      tuning.ScenarioSpec(onset_high=0.05), 2)
-  ones = jnp.ones(len(tuning.Terms._fields))
-  _, aux = tuning.evaluate(tuning.paper_gains("asmc"), scenarios, model, reference, ones, CONFIG, LOSS)
-  return model, reference, scenarios, tuning.normalizers_for(aux)
-
-
-def _two_links(tree):
-  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], tree)
-
-
-@pytest.fixture(scope="module")
 def two_link():
-  """``problem`` on the IRB 120's first two links: the gradient-assembly checks hold for
+  """A batch on the IRB 120's first two links: the gradient-assembly checks hold for
   any arm, and its programs compile three times faster than the six-joint ones."""
   model, reference = _two_links(aj.irb120()), _two_links(aj.paper_reference())
   scenarios = tuning.sample_scenarios(jax.random.key(0), model,
@@ -116,19 +125,19 @@ def test_short_tuning_run_lowers_validation_loss(tuned):
   np.testing.assert_array_equal(tuned.gains.psi0, tuned.initial_gains.psi0)
 
 
-def test_tuned_gains_give_nearly_the_same_loss_with_dt_halved(problem, tuned):
-  model, reference, _, _ = problem
+def test_tuned_gains_give_nearly_the_same_loss_with_dt_halved(tuned):
   spec = _spec("asmc")
+  model, reference = tuning.setup(spec)[:2]
   check = tuning.half_dt_check(tuned.gains, tuned.val, model, reference, tuned.normalizers,
                                spec)
   assert check["relative_change"] < HALF_DT_RTOL, check
 
 
-def test_gains_at_the_sampling_limit_are_flagged(problem):
-  model, reference, scenarios, norms = problem
+def test_gains_at_the_sampling_limit_are_flagged(two_link):
+  model, reference, scenarios, norms = two_link
   # k / a dt = 1.9: the sampled boundary layer rings at the Nyquist frequency.
-  gains = tuning.paper_gains("smc")
-  gains = gains._replace(psi0=jnp.full(6, 380.0, gains.psi0.dtype))
+  gains = tuning.paper_gains("smc", num_joints=2)
+  gains = gains._replace(psi0=jnp.full(2, 380.0, gains.psi0.dtype))
   loss, aux = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, LOSS)
   report = tuning.discrete_time_report(gains, aux, CONFIG.dt, LOSS.stability_margin)
   assert not report["within_margin"]
@@ -164,9 +173,9 @@ def test_nonfinite_update_leaves_optimizer_state_untouched():
   assert int(adam.count) == 2 and np.all(np.isfinite(adam.mu["alpha"]))
 
 
-def test_nan_in_a_rollout_is_dropped_and_a_nan_loss_is_rejected(problem):
-  model, reference, scenarios, norms = problem
-  gains = tuning.paper_gains("asmc")
+def test_nan_in_a_rollout_is_dropped_and_a_nan_loss_is_rejected(two_link):
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains("asmc", num_joints=2)
   spec = tuning.ParamSpec(tune=("alpha", "boundary", "delta"))
   params = tuning.init_params(gains, spec)
   optimizer = tuning.make_optimizer(tuning.OptimizerSpec())
@@ -175,7 +184,7 @@ def test_nan_in_a_rollout_is_dropped_and_a_nan_loss_is_rejected(problem):
   # A NaN plant: that rollout diverges at once, costs the divergence penalty and
   # is left out of the gradient; the step goes ahead on the other rollout.
   bad = scenarios._replace(plant=scenarios.plant._replace(
-      mass=scenarios.plant.mass.at[1, 2].set(jnp.nan)))
+      mass=scenarios.plant.mass.at[1, 1].set(jnp.nan)))
   (loss, aux), grad = tuning.loss_and_grad(gains, bad, model, reference, norms, CONFIG, LOSS)
   np.testing.assert_array_equal(aux.metrics.diverged, [False, True])
   np.testing.assert_array_equal(aux.dropped, [False, True])

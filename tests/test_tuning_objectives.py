@@ -2,8 +2,8 @@
 chattering and effort) and the CMA-ES baseline on the same loss.
 
 Every rollout here shares one static configuration (0.1 s, batch 3, float64),
-so each jitted function compiles once for the module (once per arm: the
-IRB 120's first two links for the checks on a batch, all six for the runs).
+on the IRB 120's first two links, so each jitted function compiles once for
+the module.
 """
 
 import dataclasses
@@ -14,26 +14,19 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
+from asmc_jax import spec_robot
 from asmc_jax import tuning
+from test_tuning import _two_link_model_file, _two_links  # pylint: disable=wrong-import-order
 
 CONFIG = aj.RolloutConfig(horizon=0.1, transient=0.05, switching="sat", record_every=0)
-# Budgets the paper's gains break (their batch-mean chattering and effort over 0.1 s are
-# about 280 N m and 1,000 N^2 m^2 s), so the constraint term is active; trust_ratio = 2
+# The IRB 120's first two links (their programs compile three times faster than the six
+# joints'), with budgets their paper gains break (batch-mean chattering about 19 N m,
+# effort about 11 N^2 m^2 s over 0.1 s), so the constraint term is active; trust_ratio = 2
 # keeps every trajectory derivative, so the assembled gradient is the exact one.
 LOSS = tuning.LossSpec(ise_weight=1.0, max_error_weight=0.5, band_weight=1.0, band=0.002,
-                       risk="quantile", quantile=0.6, chattering_budget=150.0,
-                       effort_budget=500.0, constraint="augmented_lagrangian",
+                       risk="quantile", quantile=0.6, chattering_budget=10.0,
+                       effort_budget=5.0, constraint="augmented_lagrangian",
                        constraint_weight=3.0, trust_ratio=2.0)
-
-
-# The checks on a batch run on the IRB 120's first two links (their programs compile three
-# times faster than the six-joint ones), with budgets their paper gains break (batch-mean
-# chattering about 19 N m, effort about 11 N^2 m^2 s over 0.1 s).
-TWO_LINK_LOSS = dataclasses.replace(LOSS, chattering_budget=10.0, effort_budget=5.0)
-
-
-def _two_links(tree):
-  return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], tree)
 
 
 def _gains(controller="asmc"):
@@ -46,7 +39,7 @@ def problem():
   scenarios = tuning.sample_scenarios(jax.random.key(1), model,
                                       tuning.ScenarioSpec(onset_high=0.02), 3)
   ones = jnp.ones(len(tuning.Terms._fields))
-  _, aux = tuning.evaluate(_gains(), scenarios, model, reference, ones, CONFIG, TWO_LINK_LOSS)
+  _, aux = tuning.evaluate(_gains(), scenarios, model, reference, ones, CONFIG, LOSS)
   return model, reference, scenarios, tuning.normalizers_for(aux), aux
 
 
@@ -98,8 +91,8 @@ def test_budget_violation_is_the_batch_mean_over_the_budget(problem):
   chattering = float(jnp.mean(aux.terms.chattering))
   effort = float(jnp.mean(aux.terms.effort))
   np.testing.assert_allclose(np.asarray(aux.violation),
-                             [chattering / TWO_LINK_LOSS.chattering_budget - 1.0,
-                              effort / TWO_LINK_LOSS.effort_budget - 1.0], rtol=1e-12)
+                             [chattering / LOSS.chattering_budget - 1.0,
+                              effort / LOSS.effort_budget - 1.0], rtol=1e-12)
   assert np.all(np.asarray(aux.violation) > 0), "the budgets should be active here"
 
 
@@ -112,12 +105,12 @@ def test_assembled_gradient_with_budgets_and_multipliers_is_the_loss_gradient(pr
   gains = _gains()
   multipliers = jnp.asarray([0.7, 0.2])
   (value, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
-                                            TWO_LINK_LOSS, engine, None, multipliers)
+                                            LOSS, engine, None, multipliers)
   assert not bool(jnp.any(aux.dropped))
   full = jax.jit(jax.grad(lambda g: tuning.batch_loss(
-      g, scenarios, model, reference, norms, CONFIG, TWO_LINK_LOSS, engine, None,
+      g, scenarios, model, reference, norms, CONFIG, LOSS, engine, None,
       multipliers)[0]))(gains)
-  direct, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, TWO_LINK_LOSS,
+  direct, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG, LOSS,
                               engine, None, multipliers)
   assert float(value) == pytest.approx(float(direct), rel=1e-12)
   assert float(aux.constraint) > 0
@@ -133,7 +126,7 @@ def test_gradient_of_the_whole_objective_matches_central_differences(problem):
   gains = _gains()
   multipliers = jnp.asarray([0.3, 0.1])
   _, grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
-                                 TWO_LINK_LOSS, "xla", None, multipliers)
+                                 LOSS, "xla", None, multipliers)
   rng = np.random.default_rng(2)
   for field in ("alpha", "boundary", "delta"):
     direction = jnp.asarray(rng.uniform(0.5, 1.5, 2))
@@ -142,7 +135,7 @@ def test_gradient_of_the_whole_objective_matches_central_differences(problem):
     def at(eps, field=field, base=base, direction=direction):
       g = gains._replace(**{field: base * jnp.exp(eps * direction)})
       return float(tuning.evaluate(g, scenarios, model, reference, norms, CONFIG,
-                                   TWO_LINK_LOSS, "xla", None, multipliers)[0])
+                                   LOSS, "xla", None, multipliers)[0])
 
     analytic = float(jnp.sum(getattr(grad, field) * base * direction))
     numeric = (at(1e-5) - at(-1e-5)) / 2e-5
@@ -158,18 +151,20 @@ def test_population_loss_is_each_candidates_batch_loss(problem):
                              delta=jnp.broadcast_to(base.delta, (3, 2)),
                              psi0=jnp.broadcast_to(base.psi0, (3, 2)))
   losses, aux = tuning.population_loss(population, scenarios, model, reference, norms, CONFIG,
-                                       TWO_LINK_LOSS)
+                                       LOSS)
   assert losses.shape == (3,) and aux.costs.shape == (3, 3)
   for p in range(3):
     gains = jax.tree.map(lambda x, p=p: x[p], population)
     value, _ = tuning.evaluate(gains, scenarios, model, reference, norms, CONFIG,
-                               TWO_LINK_LOSS)
+                               LOSS)
     assert float(losses[p]) == pytest.approx(float(value), rel=1e-12)
 
 
 def _spec(**optimizer):
   return tuning.TuneSpec(
-      rollout=CONFIG, loss=LOSS, scenarios=tuning.ScenarioSpec(onset_high=0.02),
+      robot=spec_robot.resolve("robot", _two_link_model_file()),
+      reference=_two_links(aj.paper_reference(jnp.float64)), rollout=CONFIG,
+      loss=LOSS, scenarios=tuning.ScenarioSpec(onset_high=0.02),
       optimizer=tuning.OptimizerSpec(**{"steps": 4, "patience": 0, **optimizer}),
       train_size=3, validation_size=3, seed=5, dtype="float64")
 
@@ -222,4 +217,4 @@ def test_normalizers_of_the_wrong_length_are_refused(problem):
   model, reference, scenarios, _, _ = problem
   with pytest.raises(ValueError, match="normalizers has shape"):
     tuning.evaluate(_gains(), scenarios, model, reference, jnp.ones(4), CONFIG,
-                    TWO_LINK_LOSS)
+                    LOSS)
