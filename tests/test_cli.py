@@ -4,11 +4,14 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import time
 
 import pytest
+
+from test_tuning import _two_link_model_file  # pylint: disable=wrong-import-order
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -242,17 +245,9 @@ paper_horizon = 1.1
 """
 
 
-def _two_link_mjcf() -> str:
-  import asmc_jax as aj  # pylint: disable=import-outside-toplevel
-  from asmc_jax import mjcf  # pylint: disable=import-outside-toplevel
-  robot = aj.irb120()
-  return mjcf.to_mjcf(robot._replace(**{f: getattr(robot, f)[:2] for f in robot._fields
-                                        if getattr(robot, f).ndim}), name="irb120_two_links")
-
-
 def test_tune_logs_every_step_and_reports_the_wall_time(tmp_path, cache_dir):
   (tmp_path / "tiny.toml").write_text(TINY_TUNE)
-  (tmp_path / "two_links.xml").write_text(_two_link_mjcf())
+  shutil.copy(_two_link_model_file(), tmp_path / "two_links.xml")
   out = tmp_path / "run"
   started = time.perf_counter()
   proc = _asmc("tune", str(tmp_path / "tiny.toml"), "--out", str(out), cache_dir=cache_dir)
