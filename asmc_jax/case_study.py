@@ -232,6 +232,7 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   n = model.num_joints
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)
   gains = dict(paper_gains(dtype, n), **(gains or {}))
+  gains = dict(zip(gains, controllers.same_structure(*gains.values())))
   labels = tuple((case, name) for name in CONTROLLERS for case in CASES)
   phi = jnp.asarray([paper.case_phi(case, n) for case, _ in labels], dtype)
   stacked = jax.tree.map(lambda *g: jnp.stack([jnp.asarray(x, dtype) for x in g]),

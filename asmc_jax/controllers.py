@@ -20,10 +20,11 @@ switching function sw is sign, eq. (9), saturation sat(s/a), eq. (27), or
 tanh(s/a), a smooth choice for gradients.
 
 The adaptive gains are integrated by forward Euler at the control sample:
-psi_hat[k+1] = psi_hat[k] + dt delta |s[k]|.
+psi_hat[k+1] = psi_hat[k] + dt delta |s[k]|, optionally projected onto
+psi_hat <= psi_max (``Gains.psi_max``).
 """
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -47,12 +48,19 @@ class Gains(NamedTuple):
       eq. (8) for ASMC [rad/s^2].
     delta: adaptation speeds of eq. (11); 0 gives the conventional SMC
       [rad/s^2 per rad/s, per s].
+    psi_max: optional upper bound of psi_hat (a projection of eq. (11), not
+      in the paper): psi_hat[k+1] = min(psi_hat[k] + dt delta |s[k]|,
+      psi_max). ``None`` (the default) is the paper's unbounded law. A bound
+      above the true Psi of eq. (11) keeps the Lyapunov argument of eqs.
+      (12)-(19); a bound below 2 a / dt keeps the sampled loop inside the
+      boundary layer stable [rad/s^2].
   """
 
   alpha: jax.Array
   boundary: jax.Array
   psi0: jax.Array
   delta: jax.Array
+  psi_max: Optional[jax.Array] = None
 
 
 class ControllerState(NamedTuple):
@@ -91,12 +99,32 @@ def smc_gains(alpha=PAPER_ALPHA, k=PAPER_K, boundary=PAPER_BOUNDARY,
 
 
 def asmc_gains(alpha=PAPER_ALPHA, delta=PAPER_DELTA, boundary=PAPER_BOUNDARY,
-               psi0=0.0, num_joints: int = 6, dtype=None) -> Gains:
-  """Adaptive SMC, eqs. (8), (11); defaults are the paper's (alpha=15, delta=300, a=0.2, psi_hat(0)=0)."""
+               psi0=0.0, num_joints: int = 6, dtype=None, psi_max=None) -> Gains:
+  """Adaptive SMC, eqs. (8), (11); defaults are the paper's (alpha=15, delta=300, a=0.2,
+  psi_hat(0)=0, no bound on psi_hat)."""
   return Gains(alpha=_full(alpha, num_joints, dtype),
                boundary=_full(boundary, num_joints, dtype),
                psi0=_full(psi0, num_joints, dtype),
-               delta=_full(delta, num_joints, dtype))
+               delta=_full(delta, num_joints, dtype),
+               psi_max=None if psi_max is None else _full(psi_max, num_joints, dtype))
+
+
+def with_psi_max(gains: Gains) -> Gains:
+  """``gains`` with ``psi_max`` given: +inf (the same unbounded law) where it is None.
+
+  Gains of one pytree structure can be stacked or compared leaf by leaf.
+  """
+  if gains.psi_max is not None:
+    return gains
+  return gains._replace(psi_max=jnp.full_like(gains.psi0, jnp.inf))
+
+
+def same_structure(*gains: Gains) -> list[Gains]:
+  """``gains`` as one pytree structure, for stacking: all with ``psi_max``
+  (``with_psi_max``) if any has it, else as given."""
+  if any(g.psi_max is not None for g in gains):
+    return [with_psi_max(g) for g in gains]
+  return list(gains)
 
 
 def sign_switch(s: jax.Array, boundary: jax.Array) -> jax.Array:
@@ -190,4 +218,6 @@ def sliding_mode_law(gains: Gains, psi_hat, q, qd, desired, dt,
   switch = SWITCHING[switching](surface, gains.boundary)
   accel = qdd_des + gains.alpha * error_rate + psi_hat * switch
   psi_hat_next = psi_hat + dt * gains.delta * jnp.abs(surface)  # eq. (11)
+  if gains.psi_max is not None:
+    psi_hat_next = jnp.minimum(psi_hat_next, gains.psi_max)
   return SlidingModeLaw(error, error_rate, surface, accel, psi_hat_next)

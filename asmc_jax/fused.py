@@ -73,6 +73,7 @@ class _Settings(NamedTuple):
   backend: str
   checkpoint_every: int
   kind: object = None  # fused_step.arm_type, or a fused_step.ChainStructure
+  gains_given: tuple = fused_step.PAPER_GAIN_FIELDS  # fused_step.gain_fields
 
   @property
   def num_segments(self) -> int:
@@ -92,7 +93,8 @@ def default_checkpoint_every(config: RolloutConfig) -> int:
 
 
 def _step_and_init(s: _Settings, differentiable: bool = False):
-  return fused_step.step_fn(s.config, s.n, s.dtype, s.stage_form, differentiable, s.kind)
+  return fused_step.step_fn(s.config, s.n, s.dtype, s.stage_form, differentiable, s.kind,
+                            s.gains_given)
 
 
 def _masked_row_step(s: _Settings, differentiable: bool):
@@ -377,7 +379,7 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
   columns = {name: jnp.asarray(value, dtype) for name, value in columns.items()}
   settings = _Settings(config, n, dtype, block, num_warps, stage_form, backend,
                        checkpoint_every or default_checkpoint_every(config),
-                       structure or fused_step.arm_type(model))
+                       structure or fused_step.arm_type(model), fused_step.gain_fields(gains))
   return _unpack_metrics(_run(settings, columns), n, dtype)
 
 

@@ -151,6 +151,8 @@ def columns(plant, model, gains, fault, reference, q0, qd0, structure=None) -> d
   for prefix, robot in (("plant", plant), ("model", model)):
     out.update({f"{prefix}.{k}": v for k, v in _arm_rows(robot, structure).items()})
   for name, value in list(gains._asdict().items()) + list(reference._asdict().items()):
+    if value is None:  # an optional gain left out (``Gains.psi_max``)
+      continue
     for i in range(value.shape[-1]):
       out[f"{name}{i}"] = value[i]
   for i in range(fault.phi.shape[-1]):
@@ -175,8 +177,17 @@ def _metric_layout(n: int, dtype):
           for name, value in acc._asdict().items()]
 
 
+def gain_fields(gains: controllers.Gains) -> tuple[str, ...]:
+  """The ``Gains`` fields given (not None): the gain columns of ``columns``."""
+  return tuple(f for f, v in gains._asdict().items() if v is not None)
+
+
+PAPER_GAIN_FIELDS = ("alpha", "boundary", "psi0", "delta")
+
+
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
-            differentiable: bool = False, kind: type = dynamics.Arm):
+            differentiable: bool = False, kind: type = dynamics.Arm,
+            gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS):
   """The scan body of ``rollout`` on per-joint scalars: ``(step, init)``.
 
   ``step(k, carry, get) -> carry`` is control sample k: the control law
@@ -191,6 +202,7 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
   values; a reverse mode that Pallas' Triton lowering takes). ``kind`` is the
   robots' prepared form (``arm_type``: ``dynamics.Arm`` for a DH ``Robot``,
   ``dynamics.ChainArm`` for a ``SerialChain``) or a ``ChainStructure``.
+  ``gains_given`` names the gain columns (``gain_fields``).
   """
   dt = jnp.asarray(config.dt, dtype)
   layout = _metric_layout(n, dtype)
@@ -212,7 +224,7 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     t = k.astype(dtype) * dt
     laws = []
     for i in range(n):
-      gains = controllers.Gains(*(get(f"{f}{i}") for f in controllers.Gains._fields))
+      gains = controllers.Gains(**{f: get(f"{f}{i}") for f in gains_given})
       desired = Sinusoid(*(get(f"{f}{i}") for f in Sinusoid._fields)).at(t)
       laws.append(controllers.sliding_mode_law(gains, psi_hat[i], q[i], qd[i], desired, dt,
                                                config.switching))

@@ -16,6 +16,8 @@ robot's name and n). For SMC
 ``psi0`` is the switching gain k of eq. (25) and ``delta`` is 0; for ASMC
 ``psi0`` is psi_hat(0) of eq. (8) and ``delta`` the adaptation speeds of
 eq. (11). ``alpha`` and ``boundary`` must be > 0, ``psi0`` and ``delta`` >= 0.
+ASMC gains may also hold ``psi_max`` (``Gains.psi_max``: the bound of the
+projected adaptive law, >= psi0); a file without it is the paper's unbounded law.
 """
 
 import collections
@@ -36,6 +38,8 @@ CONTROLLERS = ("asmc", "smc")
 NUM_JOINTS = paper.NUM_JOINTS  # the paper's robot; a file holds any n >= 1
 _POSITIVE = ("alpha", "boundary")
 _NONNEGATIVE = ("psi0", "delta")
+REQUIRED = ("alpha", "boundary", "psi0", "delta")
+OPTIONAL = ("psi_max",)
 _NUMBER = r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
 _NUMBER_LIST = re.compile(rf"\[\s*({_NUMBER}(?:,\s*{_NUMBER})*)\s*\]")  # one line each
 
@@ -60,16 +64,17 @@ def _check_gains_dict(controller: str, entry,
   """The checked lists of one controller's gains, all of one length n (``num_joints``
   if given, else the length most of its lists have)."""
   if not isinstance(entry, Mapping):
-    raise ValueError(f"gains[{controller!r}] must be an object with keys {Gains._fields}")
-  missing = [f for f in Gains._fields if f not in entry]
-  unknown = [k for k in entry if k not in Gains._fields]
+    raise ValueError(f"gains[{controller!r}] must be an object with keys {REQUIRED}")
+  missing = [f for f in REQUIRED if f not in entry]
+  unknown = [k for k in entry if k not in REQUIRED + OPTIONAL]
   if missing or unknown:
     raise ValueError(f"gains[{controller!r}]: missing keys {missing}, unknown keys "
-                     f"{unknown}; expected exactly {Gains._fields}")
+                     f"{unknown}; expected {REQUIRED}, optionally {OPTIONAL}")
+  fields = [f for f in REQUIRED + OPTIONAL if entry.get(f) is not None]
   if num_joints is None:  # the length most fields have: the odd one out is named
-    lengths = [len(entry[f]) for f in Gains._fields if isinstance(entry[f], (list, tuple))]
+    lengths = [len(entry[f]) for f in fields if isinstance(entry[f], (list, tuple))]
     num_joints = collections.Counter(lengths).most_common(1)[0][0] if lengths else None
-  values = {f: _check_values(f"{controller}.{f}", entry[f], num_joints) for f in Gains._fields}
+  values = {f: _check_values(f"{controller}.{f}", entry[f], num_joints) for f in fields}
   for field in _POSITIVE:
     for i, v in enumerate(values[field]):
       if v <= 0:
@@ -81,6 +86,11 @@ def _check_gains_dict(controller: str, entry,
   if controller == "smc" and any(values["delta"]):
     raise ValueError(f"smc.delta={values['delta']} is not allowed; SMC has delta = 0 "
                      "(use the 'asmc' key for adaptive gains)")
+  if "psi_max" in values:
+    for i, (cap, start) in enumerate(zip(values["psi_max"], values["psi0"])):
+      if cap < start:
+        raise ValueError(f"{controller}.psi_max[{i}]={cap} is not allowed; it must be >= "
+                         f"{controller}.psi0[{i}]={start}")
   return values
 
 
@@ -91,7 +101,7 @@ def gains_to_dict(gains: Gains) -> dict[str, list[float]]:
   the leaf's dtype (0.2, not 0.20000000298023224, for float32).
   """
   return {f: [float(str(v)) for v in np.asarray(getattr(gains, f)).reshape(-1)]
-          for f in Gains._fields}
+          for f in Gains._fields if getattr(gains, f) is not None}
 
 
 def save_gains(path, gains_by_controller: Mapping[str, Gains],
@@ -141,7 +151,7 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
     FileNotFoundError: no such file.
     ValueError: not JSON, unknown format, no controller, lists of different
       lengths or not of ``num_joints``, alpha or boundary <= 0, psi0 or
-      delta < 0, SMC with delta != 0.
+      delta < 0, SMC with delta != 0, psi_max < psi0.
   """
   path = os.fspath(path)
   with open(path, encoding="utf-8") as f:
@@ -175,7 +185,7 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
               if isinstance(made_for, Mapping) and "name" in made_for else "")
     raise ValueError(f"{path} holds gains for {n} joints{origin}; {what} has {num_joints} "
                      "joints: give a gains file of this robot")
-  return {c: Gains(**{f: jnp.asarray(v[f], dtype) for f in Gains._fields})
+  return {c: Gains(**{f: jnp.asarray(x, dtype) for f, x in v.items()})
           for c, v in values.items()}
 
 

@@ -208,7 +208,8 @@ def max_error_bars_figure(table: Sequence[Mapping], title: str) -> Figure:
 
 TRACKING_BAND = paper.TRACKING_BAND
 GAIN_LABELS = {"alpha": r"$\alpha$ [1/s]", "boundary": "boundary $a$ [rad/s]",
-               "psi0": r"$k$ / $\hat\psi(0)$ [rad/s$^2$]", "delta": r"$\delta$"}
+               "psi0": r"$k$ / $\hat\psi(0)$ [rad/s$^2$]", "delta": r"$\delta$",
+               "psi_max": r"bound $\psi_{max}$ [rad/s$^2$]"}
 
 
 def _finite_positive(*arrays) -> np.ndarray:

@@ -347,7 +347,7 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
                                  f"horizon={config.horizon} with dt={config.dt}")
   args = [("plant", plant, list(chain_lib.unbatched_ndim(plant))),
           ("model", model, list(chain_lib.unbatched_ndim(model))),
-          ("gains", gains, [1] * len(controllers.Gains._fields)),
+          ("gains", gains, [1] * len(jax.tree.leaves(gains))),
           ("fault", fault, list(faults_lib.UNBATCHED_NDIM)),
           ("reference", reference, [1] * len(jax.tree.leaves(reference))),
           ("q0", q0, [1]), ("qd0", qd0, [1])]

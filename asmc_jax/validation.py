@@ -239,19 +239,30 @@ def check_robot(name: str, robot) -> None:
 
 
 def check_gains(gains, n: int) -> None:
-  """alpha, a > 0; psi0, delta >= 0; finite; last axis n."""
+  """alpha, a > 0; psi0, delta >= 0; psi_max (if given) >= psi0, +inf allowed; finite;
+  last axis n."""
   if not all(hasattr(gains, f) for f in ("alpha", "boundary", "psi0", "delta")):
     raise ValueError(f"gains={type(gains).__name__} is not allowed; give an "
                      "asmc_jax.Gains (e.g. asmc_jax.asmc_gains())")
   check_floating("gains", gains)
-  for field in gains._fields:
+  given = [f for f in gains._fields if getattr(gains, f) is not None]
+  for field in given:
     check_last_axis(f"gains.{field}", getattr(gains, field), n)
-  check_batch_axes("gains", gains, [1] * len(gains._fields))
-  check_finite("gains", gains)
+  check_batch_axes("gains", gains, [1] * len(given))
+  check_finite("gains", gains._replace(psi_max=None) if hasattr(gains, "psi_max") else gains)
+  if getattr(gains, "psi_max", None) is not None:  # +inf: no bound
+    check_positive("gains.psi_max", gains.psi_max)
   check_positive("gains.alpha", gains.alpha)
   check_positive("gains.boundary", gains.boundary)
   check_nonnegative("gains.psi0", gains.psi0)
   check_nonnegative("gains.delta", gains.delta)
+  if (getattr(gains, "psi_max", None) is not None
+      and not _is_traced(gains.psi_max) and not _is_traced(gains.psi0)):
+    below = np.asarray(gains.psi_max) < np.asarray(gains.psi0)
+    if np.any(below):
+      raise ValueError(f"gains.psi_max={np.asarray(gains.psi_max).tolist()} is not allowed "
+                       f"below gains.psi0={np.asarray(gains.psi0).tolist()}; the bound on "
+                       "psi_hat must be >= psi_hat(0)")
 
 
 def check_fault(fault, n: int) -> None:

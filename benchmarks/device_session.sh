@@ -18,6 +18,7 @@
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
+#     TUNE_SPEC=tuning/asmc_bounded.toml tunes the bounded adaptive law instead;
 #   PART=heldout: the held-out Monte-Carlo (sweeps/monte_carlo.toml, 10,000, float64,
 #     fused) with the paper's gains and with those of a PART=tune run carried back in
 #     runs/device_tune/ (adam/, cmaes/: gains.json, log.jsonl, report.json), then
@@ -116,9 +117,10 @@ case "${PART:-fused}" in
     ;;
   tune)
     T=${TUNE_SECONDS:-150}
-    step 270 tune_adam python3 -m asmc_jax.cli.main tune tuning/asmc_band.toml \
+    SPEC=${TUNE_SPEC:-tuning/asmc_band.toml}
+    step 270 tune_adam python3 -m asmc_jax.cli.main tune "$SPEC" \
       --out "$RES/adam" --no-progress --max-seconds $T
-    step 270 tune_cmaes python3 -m asmc_jax.cli.main tune tuning/asmc_band.toml \
+    step 270 tune_cmaes python3 -m asmc_jax.cli.main tune "$SPEC" \
       --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
     ;;
   heldout)

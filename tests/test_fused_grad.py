@@ -137,8 +137,37 @@ def test_fused_gradient_matches_central_differences():
     assert analytic == pytest.approx(numeric, rel=FD_RTOL, abs=1e-9), (group, index)
 
 
-def test_fused_gradient_kernels_lower_to_triton_for_cuda():
+def test_bounded_adaptive_law_on_both_engines_and_its_gradient():
+  """psi_hat <= psi_max (``Gains.psi_max``): the bound binds on some joints, the
+  fused engine's metrics and adjoint equal the XLA engine's, and d/d psi_max equals
+  central differences."""
+  inputs = _inputs()
+  psi_max = jnp.array([[45.0, 1e3], [12.0, 22.0]])
+  bounded = dict(inputs, gains=inputs["gains"]._replace(psi_max=psi_max))
+  free = aj.simulate(**inputs, config=CONFIG).metrics.final_psi_hat
+  capped = aj.simulate(**bounded, config=CONFIG).metrics.final_psi_hat
+  np.testing.assert_array_equal(capped, np.minimum(free, psi_max))
+  assert np.sum(np.asarray(free) > np.asarray(psi_max)) >= 2  # the bound binds
+  wrt = {"gains": bounded["gains"]}
+  xla = jax.jit(jax.grad(functools.partial(_xla_loss, CONFIG)))(wrt, bounded)
+  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, "xla")))(wrt, bounded)
+  _assert_trees_close(got, xla, RTOL)
+  loss = jax.jit(lambda cap: _xla_loss(CONFIG, {"gains": bounded["gains"]._replace(
+      psi_max=cap)}, inputs))
+  for index in [(0, 0), (1, 0)]:
+    h = 1e-6 * float(psi_max[index])
+    numeric = (float(loss(psi_max.at[index].add(h)))
+               - float(loss(psi_max.at[index].add(-h)))) / (2 * h)
+    analytic = float(got["gains"].psi_max[index])
+    assert analytic != 0.0
+    assert analytic == pytest.approx(numeric, rel=FD_RTOL), index
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded):
   inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
+  if bounded:  # the projected adaptive law, Gains.psi_max
+    inputs["gains"] = inputs["gains"]._replace(psi_max=jnp.full((2, 2), 40.0, jnp.float32))
   config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
 
   def loss(gains):

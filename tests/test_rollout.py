@@ -117,6 +117,20 @@ def test_smc_gain_is_constant_and_asmc_gain_follows_eq11(batch):
                              rtol=ADAPTATION_RTOL)
 
 
+def test_bounded_adaptive_law_projects_eq11_onto_psi_max():
+  from asmc_jax import controllers  # pylint: disable=import-outside-toplevel
+  gains = aj.asmc_gains(num_joints=3)
+  psi_hat = jnp.array([10.0, 99.0, 200.0])
+  args = (psi_hat, jnp.zeros(3), jnp.zeros(3), (jnp.full(3, 0.5), jnp.zeros(3), jnp.zeros(3)),
+          DT)
+  free = controllers.sliding_mode_law(gains, *args)
+  bounded = controllers.sliding_mode_law(gains._replace(psi_max=jnp.full(3, 100.0)), *args)
+  np.testing.assert_array_equal(bounded.psi_hat_next, np.minimum(free.psi_hat_next, 100.0))
+  assert float(free.psi_hat_next[1]) > 100.0  # eq. (11) alone crosses the bound
+  unbounded = controllers.sliding_mode_law(controllers.with_psi_max(gains), *args)
+  jax.tree.map(np.testing.assert_array_equal, unbounded, free)
+
+
 # --- faults -------------------------------------------------------------------------
 
 

@@ -172,6 +172,18 @@ def test_gains_file_replaces_the_paper_gains(tmp_path):
   assert spec["asmc"]["delta"] == [100.0] * 6 and spec["asmc"]["alpha"] == [12.5] * 6
 
 
+def test_bounded_adaptive_law_in_a_sweep_spec():
+  spec = _variant(controllers={"asmc": {"psi_max": 350.0}})
+  plan = expand(sweep.load_spec(spec))
+  np.testing.assert_array_equal(plan.coords["gain_psi_max"][1],
+                                [[np.inf] * 6, [350.0] * 6])  # smc, asmc
+  assert "gain_psi_max" not in expand(sweep.load_spec(TINY)).coords  # paper's: unbounded
+  with pytest.raises(ValueError, match=r"controllers.asmc.psi_max.*must be >= psi0"):
+    sweep.load_spec(_variant(controllers={"asmc": {"psi0": 10.0, "psi_max": 5.0}}))
+  with pytest.raises(ValueError, match="controllers.smc"):
+    sweep.load_spec(_variant(controllers={"smc": {"psi_max": 50.0}}))
+
+
 def test_random_draws_of_a_smaller_sweep_are_a_prefix_of_a_larger_one():
   small = expand(sweep.load_spec(TINY, size=4))
   large = expand(sweep.load_spec(TINY, size=8))

@@ -236,6 +236,10 @@ def test_gains_file_round_trip(tmp_path):
   assert gains_io.load_metadata(path) == {"note": "test", "steps": 3}
   gains_io.save_gains(path, {"smc": gains["smc"]})
   assert set(gains_io.load_gains(path)) == {"smc"}
+  assert gains_io.load_gains(path)["smc"].psi_max is None  # the paper's unbounded law
+  bounded = aj.asmc_gains(psi_max=jnp.linspace(300.0, 400.0, 6))
+  gains_io.save_gains(path, {"asmc": bounded})
+  jax.tree.map(np.testing.assert_array_equal, gains_io.load_gains(path)["asmc"], bounded)
 
 
 def _write(tmp_path, document) -> pathlib.Path:
@@ -266,6 +270,9 @@ def _entry(**overrides):
     ({"format": "asmc-jax-gains/1", "smc": _entry()}, "SMC has delta = 0"),
     ({"format": "asmc-jax-gains/1", "asmc": {"alpha": [15.0] * 6}}, "missing keys"),
     ({"format": "asmc-jax-gains/1", "asmc": _entry(alpha=["a"] * 6)}, "not a finite number"),
+    ({"format": "asmc-jax-gains/1", "asmc": _entry(psi0=[5.0] * 6, psi_max=[4.0] * 6)},
+     r"asmc.psi_max\[0\]=4.0 is not allowed; it must be >= asmc.psi0\[0\]=5.0"),
+    ({"format": "asmc-jax-gains/1", "asmc": _entry(psi_max=[300.0] * 5)}, "asmc.psi_max"),
 ])
 def test_gains_file_validation(tmp_path, document, message):
   with pytest.raises(ValueError, match=message):
@@ -287,7 +294,7 @@ def test_gains_file_errors(tmp_path):
 # --- Configs ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["asmc_robust", "asmc_band", "smc"])
+@pytest.mark.parametrize("name", ["asmc_robust", "asmc_band", "asmc_bounded", "smc"])
 @pytest.mark.parametrize("quick", [False, True])
 def test_shipped_configs_load(name, quick):
   spec = tuning.load_spec(REPO / "tuning" / f"{name}.toml", quick=quick, steps=7)
@@ -312,6 +319,10 @@ def test_shipped_configs_load(name, quick):
     ({"scenarios": {"phi": "list", "phi_list": [[1.0] * 5]}}, "phi_list"),
     ({"init": {"alpha": [1.0, 2.0]}}, "init.alpha"),
     ({"optimizer": {"name": "lbfgs"}}, "optimizer.name"),
+    ({"params": {"tune": ["alpha", "psi_max"]}}, "cannot tune psi_max: it has no initial"),
+    ({"init": {"psi0": 1.0, "psi_max": 300.0}, "params": {"tune": ["psi0", "psi_max"]}},
+     "tune psi0 or psi_max, not both"),
+    ({"init": {"psi0": 10.0, "psi_max": 5.0}}, "gains.psi_max"),
 ])
 def test_bad_configs_raise(document, message):
   with pytest.raises(ValueError, match=message):
@@ -383,6 +394,24 @@ def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(two
         jax.tree.map(lambda x: weights[b] * x, g)
   for field in ("alpha", "boundary", "delta"):
     np.testing.assert_allclose(getattr(grad, field), getattr(expected, field), rtol=1e-10)
+
+
+def test_direct_stability_ratio_at_the_bound_moves_with_psi_max_only():
+  dt = 1e-3
+  gains = aj.asmc_gains(num_joints=2, psi_max=jnp.array([100.0, 300.0]))
+  metrics = aj.Metrics(*([jnp.zeros(2)] * len(aj.Metrics._fields)))._replace(
+      final_psi_hat=jnp.array([100.0, 250.0]))  # joint 1 at its bound, joint 2 below
+  ratio = lambda g: tuning_loss._direct_stability_ratio(g, metrics, dt)
+  np.testing.assert_allclose(ratio(gains), tuning_loss.stability_ratio(gains, metrics, dt))
+  d = jax.jacobian(ratio)(gains)
+  np.testing.assert_allclose(np.diag(d.psi_max), [dt / 0.2, 0.0])
+  np.testing.assert_allclose(np.diag(d.delta), [0.0, dt * 250.0 / 300.0 / 0.2])
+  # The penalty holds the bound's ratio dt psi_max / a (joint 2: 1.5, not 1.25);
+  # unbounded joints (+inf) keep the rollout's own.
+  held = tuning.bounded_ratio(gains, ratio(gains), dt)
+  np.testing.assert_allclose(held, [0.5, 1.5])
+  free = gains._replace(psi_max=jnp.array([100.0, jnp.inf]))
+  np.testing.assert_allclose(tuning.bounded_ratio(free, ratio(free), dt), [0.5, 1.25])
 
 
 @jax.jit

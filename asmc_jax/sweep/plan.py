@@ -18,6 +18,7 @@ so any chunk of rollouts gets exactly the inputs it would get in one batch.
 import dataclasses
 import functools
 import itertools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -239,12 +240,15 @@ def _check_plants(table, levels: np.ndarray, num_draws: int) -> None:
 
 def _gains(controllers: dict, dtype) -> tuple[Table, dict]:
   names = controllers["names"]
-  gains = Gains(*(np.asarray([controllers[c][f] for c in names], dtype)
-                  for f in Gains._fields))
+  # psi_max only where a controller bounds psi_hat; the others' bound is then +inf
+  fields = [f for f in Gains._fields if any(f in controllers[c] for c in names)]
+  unbounded = [math.inf] * len(controllers[names[0]]["alpha"])
+  gains = Gains(**{f: np.asarray([controllers[c].get(f, unbounded) for c in names], dtype)
+                   for f in fields})
   coords = {"controller": (("controller",), np.array(names)),
             "controller_kind": (("controller",), np.array([controllers[c]["kind"]
                                                            for c in names]))}
-  for field in Gains._fields:
+  for field in fields:
     coords[f"gain_{field}"] = (("controller", "joint"), getattr(gains, field))
   return Table(("controller",), gains), coords
 

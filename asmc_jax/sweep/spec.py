@@ -35,7 +35,8 @@ inclusive ``linspace``)::
                                   # to the spec's folder; its "smc"/"asmc" entries
                                   # replace the paper's gains of those labels
   [controllers.asmc]              # optional overrides, scalars or n numbers:
-  delta = 300.0                   #   asmc: alpha, boundary, psi0, delta
+  delta = 300.0                   #   asmc: alpha, boundary, psi0, delta, psi_max
+                                  #   (the bound on psi_hat, >= psi0; none by default)
   [controllers.smc_hard]          #   smc: alpha, boundary, k (= psi0)
   kind = "smc"
   k = 60.0
@@ -145,7 +146,7 @@ SIMULATION_DEFAULTS = {
     "plant": "jax", "position_limit": 1e3, "velocity_limit": 1e4,
 }
 GAIN_KEYS = {"smc": ("kind", "alpha", "boundary", "k", "psi0", "delta"),
-             "asmc": ("kind", "alpha", "boundary", "psi0", "delta")}
+             "asmc": ("kind", "alpha", "boundary", "psi0", "delta", "psi_max")}
 PHI_KEYS = {"random": ("samples", "low", "high", "seed"),
             "pairs": ("levels", "joints"),
             "uniform": ("levels",),
@@ -263,7 +264,8 @@ def _gains_file(path: str, robot: RobotRef) -> dict[str, dict[str, list[float]]]
   with jax.enable_x64(True):  # the file's numbers exactly, whatever the session's dtype
     by_controller = load_gains(path, dtype=np.float64, num_joints=robot.num_joints,
                                robot=robot.name)
-  return {label: {f: [float(x) for x in np.asarray(getattr(g, f))] for f in g._fields}
+  return {label: {f: [float(x) for x in np.asarray(getattr(g, f))] for f in g._fields
+                  if getattr(g, f) is not None}
           for label, g in by_controller.items()}
 
 
@@ -282,13 +284,16 @@ def _controller(label: str, table: dict, from_file: dict, robot: RobotRef) -> di
   if kind == "smc" and "k" in table and "psi0" in table:
     raise ValueError(f"{key}: give k or psi0 (the same gain of eq. (25)), not both")
   checks = {"alpha": schema.positive, "boundary": schema.positive, "psi0": _nonnegative,
-            "k": _nonnegative, "delta": _nonnegative}
+            "k": _nonnegative, "delta": _nonnegative, "psi_max": schema.positive}
   for name, value in table.items():
     if name != "kind":
       gains["psi0" if name == "k" else name] = spec_robot.per_joint(f"{key}.{name}", value,
                                                                     robot, checks[name])
   if kind == "smc" and any(gains["delta"]):
     schema.fail(f"{key}.delta", gains["delta"], "SMC has delta = 0 (use kind = 'asmc' to adapt)")
+  if "psi_max" in gains and any(c < p for c, p in zip(gains["psi_max"], gains["psi0"])):
+    schema.fail(f"{key}.psi_max", gains["psi_max"],
+                f"the bound on psi_hat must be >= psi0={gains['psi0']}")
   return {"kind": kind, **gains}
 
 

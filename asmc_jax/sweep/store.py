@@ -101,6 +101,7 @@ ATTRS = {
     "gain_boundary": ("rad s-1", "boundary layer width a, eq. (27)"),
     "gain_psi0": ("rad s-2", "switching gain at t = 0 (k or psi_hat(0))"),
     "gain_delta": ("s-2", "adaptation speed delta, eq. (11)"),
+    "gain_psi_max": ("rad s-2", "bound on psi_hat of the projected eq. (11) (inf: none)"),
     "joint": ("1", "joint number"),
     "joint_name": (None, "joint name in the model file"),
     "onset": ("s", "fault onset time"),

@@ -14,8 +14,9 @@ chattering V = sum_j sum_k |tau_j[k] - tau_j[k-1]| (total variation of tau_c).
 I_0, S_0, E_0, V_0 are the batch means for the initial gains, so the weights
 are relative and the initial mean cost is the sum of the weights.
 
-Tunable gains (``Gains`` fields alpha, boundary a, delta, and psi0: k of
-eq. (25) for SMC, psi_hat(0) of eq. (8) for ASMC) are optimised as
+Tunable gains (``Gains`` fields alpha, boundary a, delta, psi0: k of
+eq. (25) for SMC, psi_hat(0) of eq. (8) for ASMC, and for ASMC the bound
+psi_max of the projected adaptive law) are optimised as
 unconstrained parameters theta with gain = exp(theta) or softplus(theta), per
 joint or one value shared by all joints.
 
@@ -26,8 +27,10 @@ pushed psi / a up would "win" on integration artefacts. The stability penalty
 
   w_stab sum_j relu(r_j - margin)^2 / margin^2,   r_j = dt max(psi_hat_j(T) / a_j, alpha_j)
 
-(psi_hat is non-decreasing, so its final value is its maximum) keeps the gains
-below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluates tuned gains
+(psi_hat is non-decreasing, with or without the bound, so its final value is
+its maximum; a joint with a finite bound psi_max has r_j = dt max(psi_max_j / a_j,
+alpha_j), the value psi_hat reaches on some plant, at some time: ``bounded_ratio``)
+keeps the gains below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluates tuned gains
 with dt halved, and ``discrete_time_report`` flags gains past the margin.
 Near the limit the derivative through the rollout itself explodes, so the
 gradient is assembled per rollout: one with r above ``trust_ratio`` (1 by
@@ -61,8 +64,8 @@ from asmc_jax.tuning.spec import (BUDGETED, CONSTRAINTS, CONTROLLERS, ENGINES,
                                   check_memory, check_spec, estimate_memory, load_spec,
                                   paper_gains, resolve_engine, spec_from_dict, spec_to_dict)
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
-from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, budget_violation,
-                                  constraint_term, cost_terms, evaluate, in_band_indicator,
+from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, bounded_ratio,
+                                  budget_violation, constraint_term, cost_terms, evaluate, in_band_indicator,
                                   loss_and_grad, metrics_cost, normalizers_for,
                                   population_loss, risk_measure, rollout_cost,
                                   stability_penalty, stability_ratio, updated_multipliers)
@@ -105,6 +108,7 @@ __all__ = (
     "TuneResult",
     "TuneSpec",
     "batch_loss",
+    "bounded_ratio",
     "budget_violation",
     "candidate_gains",
     "check_memory",

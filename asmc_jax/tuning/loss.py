@@ -104,14 +104,31 @@ def _direct_stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: floa
   """``stability_ratio`` in value; in derivative, the gains' direct effect only.
 
   psi_hat(T) = psi_hat(0) + delta int |s| dt (eq. 11) enters with the
-  integral held constant, so no derivative goes through the trajectory.
+  integral held constant, so no derivative goes through the trajectory; a
+  psi_hat(T) at its bound ``gains.psi_max`` enters as that bound.
   """
   active = gains.delta > 0
   safe_delta = jnp.where(active, gains.delta, 1.0)
   surface_integral = jax.lax.stop_gradient(
       jnp.where(active, (metrics.final_psi_hat - gains.psi0) / safe_delta, 0.0))
   psi_max = jnp.maximum(gains.psi0 + gains.delta * surface_integral, gains.psi0)
+  if gains.psi_max is not None:
+    psi_max = jnp.where(metrics.final_psi_hat >= gains.psi_max, gains.psi_max, psi_max)
   return dt * jnp.maximum(psi_max / gains.boundary, gains.alpha)
+
+
+def bounded_ratio(gains: controllers.Gains, ratio: jax.Array, dt: float) -> jax.Array:
+  """The ratio the stability penalty holds: (B, n) or (n,), like ``ratio``.
+
+  With a finite bound ``gains.psi_max`` it is dt max(psi_max / a, alpha): psi_hat
+  only grows (eq. (11)), so some plant, at some time, takes it to its bound, and a
+  bound inside the margin keeps every plant inside it; the derivative is then the
+  gains' alone. Unbounded joints (None or +inf) keep the rollout's ``ratio``.
+  """
+  if gains.psi_max is None:
+    return ratio
+  bound = dt * jnp.maximum(gains.psi_max / gains.boundary, gains.alpha)
+  return jnp.where(jnp.isfinite(gains.psi_max), jnp.maximum(bound, ratio), ratio)
 
 
 def stability_penalty(ratio: jax.Array, loss: LossSpec) -> jax.Array:
@@ -206,7 +223,7 @@ def metrics_cost(gains: controllers.Gains, metrics: Metrics, normalizers: jax.Ar
   diverged = jnp.where(metrics.diverged, loss.divergence_penalty * (1.0 + lost), 0.0)
   performance = cost + jax.lax.stop_gradient(diverged)
   ratio = stability_ratio(gains, metrics, config.dt)
-  penalty = stability_penalty(ratio, loss)
+  penalty = stability_penalty(bounded_ratio(gains, ratio, config.dt), loss)
   total = performance + penalty
   return total, RolloutCost(total, performance, penalty, ratio, metrics)
 
@@ -334,8 +351,9 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
   untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
   dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(rows))
   metrics = jax.lax.stop_gradient(parts.metrics)
-  direct = jax.vmap(jax.grad(lambda g, m: stability_penalty(
-      _direct_stability_ratio(g, m, config.dt), loss)), in_axes=(None, 0))(gains, metrics)
+  direct = jax.vmap(jax.grad(lambda g, m: stability_penalty(bounded_ratio(
+      g, _direct_stability_ratio(g, m, config.dt), config.dt), loss)),
+      in_axes=(None, 0))(gains, metrics)
   mask = lambda x: dropped.reshape((-1,) + (1,) * (x.ndim - 1))
   scale = lambda x: weights.reshape((-1,) + (1,) * (x.ndim - 1)).astype(x.dtype)
   grad = jax.tree.map(lambda r, d: jnp.sum(jnp.where(mask(r), scale(d) * d, r), axis=0),

@@ -13,7 +13,7 @@ import numpy as np
 from asmc_jax import controllers, gains_io, paper
 from asmc_jax.rollout import RolloutConfig
 from asmc_jax.tuning.loop import StepRecord, TuneResult, placements, setup
-from asmc_jax.tuning.loss import LossAux, Terms, evaluate
+from asmc_jax.tuning.loss import LossAux, Terms, bounded_ratio, evaluate
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
 from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict
 
@@ -54,9 +54,11 @@ def discrete_time_report(gains: controllers.Gains, aux: LossAux, dt: float,
   Returns:
     per-joint max over the batch of dt psi_hat_max / a and dt alpha, the max
     ratio, and flags ``within_margin`` (<= margin) and ``unstable_sampled``
-    (>= 2, the explicit-sampling limit).
+    (>= 2, the explicit-sampling limit). With a finite bound psi_max the ratio
+    is that of the bound (``loss.bounded_ratio``), which psi_hat reaches on
+    some plant, at some time.
   """
-  ratio = np.asarray(aux.stability_ratio).max(axis=0)
+  ratio = np.asarray(bounded_ratio(gains, aux.stability_ratio, dt)).max(axis=0)
   psi_max = np.maximum(np.asarray(aux.metrics.final_psi_hat).max(axis=0),
                        np.asarray(gains.psi0))
   return dict(
@@ -152,12 +154,13 @@ class Comparison(NamedTuple):
 def candidate_gains(spec: TuneSpec, result: TuneResult, dtype) -> dict[str, controllers.Gains]:
   """The paper's gains, the initial ones unless they are the paper's, the tuned ones."""
   published = paper_gains(spec.controller, dtype, num_joints=spec.robot.num_joints)
+  initial, tuned = result.initial_gains, result.gains
+  published, initial, tuned = controllers.same_structure(published, initial, tuned)
   candidates = {"paper": published}
-  initial = result.initial_gains
   if not all(np.allclose(getattr(initial, f), getattr(published, f))
              for f in published._fields):
     candidates["initial"] = initial
-  candidates["tuned"] = result.gains
+  candidates["tuned"] = tuned
   return candidates
 
 

@@ -28,7 +28,7 @@ from asmc_jax.trajectory import Sinusoid
 
 ENGINES = ("xla", "fused", "auto")
 CONTROLLERS = ("asmc", "smc")
-TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0"),
+TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0", "psi_max"),
            "smc": ("alpha", "boundary", "psi0")}
 TRANSFORMS = ("log", "softplus")
 RISKS = ("mean", "cvar", "quantile")
@@ -128,7 +128,8 @@ class LossSpec:
       Validation and CMA-ES use the penalty (lambda = 0) as a fixed merit
       function.
     constraint_weight: rho.
-    stability_margin: allowed dt max(psi / a, alpha).
+    stability_margin: allowed dt max(psi / a, alpha) (with a finite bound
+      ``Gains.psi_max``, of psi_max itself: ``loss.bounded_ratio``).
     stability_weight: weight of the squared hinge past the margin.
     divergence_penalty: cost added to a diverged rollout (no gradient; it
       keeps truncated accumulators from looking cheap).
@@ -277,6 +278,9 @@ def paper_gains(controller: str, dtype=None,
 def check_positive_start(gains: controllers.Gains, params: ParamSpec) -> None:
   """Every tuned gain starts > 0, as the log / softplus reparameterisation needs."""
   for name in params.tune:
+    if getattr(gains, name) is None:
+      raise ValueError(f"cannot tune {name}: it has no initial value (None: psi_hat "
+                       f"unbounded); set init.{name} in the config")
     value = np.asarray(getattr(gains, name))
     if np.any(value <= 0):
       raise ValueError(f"cannot tune {name}: its initial value {value.tolist()} is not > 0 "
@@ -399,7 +403,7 @@ def check_spec(spec: TuneSpec) -> None:
     raise ValueError("rollout.record_every must be 0 for tuning (metrics only)")
   init = spec.init if spec.init is not None else paper_gains(spec.controller, num_joints=n)
   for field in getattr(init, "_fields", ()):
-    if np.shape(getattr(init, field))[-1:] != (n,):
+    if getattr(init, field) is not None and np.shape(getattr(init, field))[-1:] != (n,):
       raise ValueError(f"init.{field} has shape {np.shape(getattr(init, field))}; expected "
                        f"({n},){note}")
   validation.check_gains(init, n)
@@ -411,6 +415,9 @@ def check_spec(spec: TuneSpec) -> None:
                          f"finite numbers{note}")
   if spec.controller == "smc" and np.any(np.asarray(init.delta) != 0):
     raise ValueError("init.delta must be 0 for controller 'smc'")
+  if "psi0" in p.tune and "psi_max" in p.tune:
+    raise ValueError("params.tune=" + repr(list(p.tune)) + " is not allowed: tune psi0 or "
+                     "psi_max, not both (the bound must stay >= psi_hat(0))")
   check_positive_start(init, p)
   check_memory(spec)
 
