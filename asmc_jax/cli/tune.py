@@ -214,7 +214,8 @@ def _print_comparison(spec, comparison) -> None:
       rows.append([f"{case} {n}{flag}"] + cases[n][case] + [max(cases[n][case])])
   print(_table(["case, gains"] + [f"e{j}" for j in joints] + ["max"], rows))
   print("\ngains:")
-  fields = comparison.gains["paper"]._fields
+  fields = [f for f in comparison.gains["paper"]._fields
+            if getattr(comparison.gains["paper"], f) is not None]  # psi_max: if any bounds
   rows = [[f"{field} {n}"] + np.asarray(getattr(comparison.gains[n], field)).tolist()
           for field in fields for n in names]
   print(_table(["field, gains"] + [f"j{j}" for j in joints], rows))
