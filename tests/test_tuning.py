@@ -19,6 +19,7 @@ import tempfile
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import asmc_jax as aj
@@ -171,6 +172,21 @@ def test_nonfinite_update_leaves_optimizer_state_untouched():
   assert not np.allclose(new_params["alpha"], params["alpha"])
   adam = new_state[1][0]
   assert int(adam.count) == 2 and np.all(np.isfinite(adam.mu["alpha"]))
+
+
+def test_clipping_survives_a_gradient_whose_squared_norm_overflows():
+  from asmc_jax.tuning import params as tuning_params  # pylint: disable=import-outside-toplevel
+  clip, reference = tuning_params.clip_by_global_norm(1.0), optax.clip_by_global_norm(1.0)
+  huge = {"alpha": jnp.array([3e19, 4e19], jnp.float32), "delta": jnp.array([1.0], jnp.float32)}
+  assert not np.isfinite(float(optax.tree_utils.tree_norm(huge)))
+  assert float(tuning_params.global_norm(huge)) == pytest.approx(5e19, rel=1e-6)
+  clipped, _ = clip.update(huge, clip.init(huge))
+  np.testing.assert_allclose(clipped["alpha"], [0.6, 0.8], rtol=1e-6)  # optax gives zeros
+  for scale in (1e-3, 1.0, 1e3):  # elsewhere exactly optax's
+    grads = {"alpha": scale * jnp.array([0.3, -2.0], jnp.float32),
+             "delta": scale * jnp.array([0.7], jnp.float32)}
+    jax.tree.map(np.testing.assert_array_equal, clip.update(grads, None)[0],
+                 reference.update(grads, reference.init(grads))[0])
 
 
 def test_nan_in_a_rollout_is_dropped_and_a_nan_loss_is_rejected(two_link):

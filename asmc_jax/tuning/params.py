@@ -51,10 +51,35 @@ def gains_from_params(params: Params, base: controllers.Gains,
   return base._replace(**updates)
 
 
+def global_norm(tree) -> jax.Array:
+  """The global 2-norm of ``tree``; where the plain sum of squares overflows (a
+  gradient of 1e20 in float32, near the sampled-loop limit), the same norm
+  computed on the tree scaled by its largest |entry|."""
+  plain = optax.tree_utils.tree_norm(tree)
+  leaves = jax.tree.leaves(tree)
+  largest = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves]))
+  safe = jnp.where(largest > 0, largest, 1.0)
+  scaled = safe * optax.tree_utils.tree_norm(jax.tree.map(lambda x: x / safe, tree))
+  return jnp.where(jnp.isfinite(plain), plain, scaled)
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+  """``optax.clip_by_global_norm`` with ``global_norm``: a finite gradient whose
+  squared norm overflows is clipped to ``max_norm``, not scaled to zero."""
+
+  def update(updates, state, params=None):
+    del params
+    norm = global_norm(updates)
+    clip = lambda g: jnp.where(norm < max_norm, g, (g / norm.astype(g.dtype)) * max_norm)
+    return jax.tree.map(clip, updates), state
+
+  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def make_optimizer(spec: OptimizerSpec) -> optax.GradientTransformation:
-  """Global-norm clipping followed by Adam / AdamW / SGD."""
+  """Global-norm clipping (``clip_by_global_norm``) followed by Adam / AdamW / SGD."""
   inner = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd}[spec.name]
-  return optax.chain(optax.clip_by_global_norm(spec.clip_norm), inner(spec.learning_rate))
+  return optax.chain(clip_by_global_norm(spec.clip_norm), inner(spec.learning_rate))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -77,7 +102,7 @@ def guarded_update(optimizer: optax.GradientTransformation, params: Params, opt_
   ok = jnp.isfinite(loss) & _all_finite(grads) & _all_finite(new_params)
   keep = lambda new, old: jnp.where(ok, new, old)
   return (jax.tree.map(keep, new_params, params), jax.tree.map(keep, new_state, opt_state),
-          ok, optax.tree_utils.tree_norm(grads))
+          ok, global_norm(grads))
 
 
 def make_step(optimizer: optax.GradientTransformation, base: controllers.Gains,
