@@ -64,13 +64,13 @@ def benchmark_robot(name: str, dtype):
   return loaded.robot, reference._replace(offset=jnp.zeros_like(reference.offset))
 
 
-def paper_batch(batch: int, dtype, seed: int = 0, robot: str = "irb120"):
+def paper_batch(batch: int, dtype, seed: int = 0, robot: str = "irb120", psi_max=None):
   """Inputs of a batch of ASMC rollouts under the paper's case-2 fault.
 
   Each rollout has its own plant, the nominal arm (``benchmark_robot``; the
   IRB 120 by default) with independent +-10 % errors in masses, centroids and
   inertias (the paper's "virtual robot"); the controller uses the nominal
-  model.
+  model. ``psi_max`` bounds psi_hat (``Gains.psi_max``; None: the paper's law).
 
   Returns:
     (plant, model, gains, fault, reference), every leaf with a leading axis
@@ -83,7 +83,8 @@ def paper_batch(batch: int, dtype, seed: int = 0, robot: str = "irb120"):
   tile = lambda tree: jax.tree.map(
       lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), tree)
   fault = aj.Fault(jnp.asarray(aj.paper.case_phi("case2", n), dtype), jnp.zeros((), dtype))
-  return (plant, tile(nominal), tile(aj.asmc_gains(num_joints=n, dtype=dtype)), tile(fault),
+  gains = aj.asmc_gains(num_joints=n, dtype=dtype, psi_max=psi_max)
+  return (plant, tile(nominal), tile(gains), tile(fault),
           tile(reference))
 
 

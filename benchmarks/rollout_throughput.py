@@ -95,7 +95,7 @@ def run_mjwarp(batch: int, horizon: float, repeats: int, references: dict) -> di
 
 
 def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
-             references: dict, robot: str = "irb120") -> dict:
+             references: dict, robot: str = "irb120", psi_max=None) -> dict:
   if impl == "mjwarp":
     if dtype != "float32" or robot != "irb120":
       return dict(robot=robot, impl=impl, dtype=dtype, batch=batch,
@@ -107,7 +107,9 @@ def run_case(impl: str, dtype: str, batch: int, horizon: float, repeats: int,
     row["impl"] = ("fused (block {block}, {num_warps} warp, {stage_form} RK4)" if
                    jax.default_backend() == "gpu" else
                    "fused (XLA vector form, {stage_form} RK4)").format(**FUSED_OPTIONS)
-  inputs = common.paper_batch(batch, dtype, robot=robot)
+  inputs = common.paper_batch(batch, dtype, robot=robot, psi_max=psi_max)
+  if psi_max is not None:
+    row["psi_max"] = psi_max
   try:
     fn, args = _runner(impl, config, inputs)
     mesh = devices.local_mesh()
@@ -191,6 +193,9 @@ def main(argv=None) -> int:
                            "them: one per core uses every core); no effect on a GPU")
   parser.add_argument("--robots", nargs="+", default=["irb120"], choices=common.ROBOTS,
                       help="arms (common.benchmark_robot); ur5e and panda need MuJoCo")
+  parser.add_argument("--psi-max", type=float, default=None,
+                      help="bound psi_hat (Gains.psi_max, not in the paper; rollout, fused and "
+                      "mjx, not the MJWarp peer); default: none")
   parser.add_argument("--out-dir", default=None, help="default: benchmarks/results/")
   parser.add_argument("--name", default="rollout_throughput")
   args = parser.parse_args(argv)
@@ -215,7 +220,8 @@ def main(argv=None) -> int:
           start = time.perf_counter()
           try:
             repeats = args.repeats if impl == "fused" else (args.rollout_repeats or args.repeats)
-            row = run_case(impl, dtype, batch, horizon, repeats, references, robot)
+            row = run_case(impl, dtype, batch, horizon, repeats, references, robot,
+                           args.psi_max)
           except Exception as err:  # pylint: disable=broad-except
             traceback.print_exc()
             row = dict(robot=robot, impl=impl, dtype=dtype, batch=batch,
