@@ -428,6 +428,8 @@ def test_direct_stability_ratio_at_the_bound_moves_with_psi_max_only():
   np.testing.assert_allclose(held, [0.5, 1.5])
   free = gains._replace(psi_max=jnp.array([100.0, jnp.inf]))
   np.testing.assert_allclose(tuning.bounded_ratio(free, ratio(free), dt), [0.5, 1.25])
+  d_free = jax.grad(lambda g: jnp.sum(tuning.bounded_ratio(g, ratio(g), dt)))(free)
+  assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(d_free))
 
 
 @jax.jit

@@ -127,8 +127,10 @@ def bounded_ratio(gains: controllers.Gains, ratio: jax.Array, dt: float) -> jax.
   """
   if gains.psi_max is None:
     return ratio
-  bound = dt * jnp.maximum(gains.psi_max / gains.boundary, gains.alpha)
-  return jnp.where(jnp.isfinite(gains.psi_max), jnp.maximum(bound, ratio), ratio)
+  finite = jnp.isfinite(gains.psi_max)
+  cap = jnp.where(finite, gains.psi_max, 0.0)  # no inf in the unused branch's derivative
+  bound = dt * jnp.maximum(cap / gains.boundary, gains.alpha)
+  return jnp.where(finite, jnp.maximum(bound, ratio), ratio)
 
 
 def stability_penalty(ratio: jax.Array, loss: LossSpec) -> jax.Array:
