@@ -63,6 +63,11 @@ class Gains(NamedTuple):
   psi_max: Optional[jax.Array] = None
 
 
+# Every gain set has these; the optional ones (psi_max) default to None.
+REQUIRED_GAINS = tuple(f for f in Gains._fields if f not in Gains._field_defaults)
+OPTIONAL_GAINS = tuple(Gains._field_defaults)
+
+
 class ControllerState(NamedTuple):
   """psi_hat: (n,) adaptive switching gains of eq. (8)."""
 

@@ -182,9 +182,7 @@ def gain_fields(gains: controllers.Gains) -> tuple[str, ...]:
   return tuple(f for f, v in gains._asdict().items() if v is not None)
 
 
-# The gains every set has (the paper's); the optional ones default to None.
-PAPER_GAIN_FIELDS = tuple(f for f in controllers.Gains._fields
-                          if f not in controllers.Gains._field_defaults)
+PAPER_GAIN_FIELDS = controllers.REQUIRED_GAINS
 
 
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",

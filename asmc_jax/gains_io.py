@@ -30,6 +30,7 @@ from typing import Any, Mapping, Optional
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax import controllers
 from asmc_jax import paper
 from asmc_jax.controllers import Gains
 
@@ -38,8 +39,8 @@ CONTROLLERS = ("asmc", "smc")
 NUM_JOINTS = paper.NUM_JOINTS  # the paper's robot; a file holds any n >= 1
 _POSITIVE = ("alpha", "boundary")
 _NONNEGATIVE = ("psi0", "delta")
-REQUIRED = ("alpha", "boundary", "psi0", "delta")
-OPTIONAL = ("psi_max",)
+REQUIRED = controllers.REQUIRED_GAINS
+OPTIONAL = controllers.OPTIONAL_GAINS
 _NUMBER = r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
 _NUMBER_LIST = re.compile(rf"\[\s*({_NUMBER}(?:,\s*{_NUMBER})*)\s*\]")  # one line each
 

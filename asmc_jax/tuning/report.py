@@ -157,8 +157,8 @@ def candidate_gains(spec: TuneSpec, result: TuneResult, dtype) -> dict[str, cont
   initial, tuned = result.initial_gains, result.gains
   published, initial, tuned = controllers.same_structure(published, initial, tuned)
   candidates = {"paper": published}
-  same = lambda a, b: a is b if a is None or b is None else np.allclose(a, b)
-  if not all(same(getattr(initial, f), getattr(published, f)) for f in published._fields):
+  if not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(initial),
+                                                jax.tree.leaves(published))):
     candidates["initial"] = initial
   candidates["tuned"] = tuned
   return candidates
