@@ -10,11 +10,12 @@
 #     IRB 120 (DH) and the Panda; irb120-chain is
 #     the IRB 120 as a general SerialChain) (float32, 4 s; the Panda needs
 #     the MuJoCo wheels in .whl/ to read the Panda's file);
-#   PART=gradient: the fused engine's value-and-grad, its agreement with the XLA path and
-#     its forward (fused_gradient.py), then the same value-and-grad in a second process
-#     with the same compilation cache (warm start), then the MJX peer's value-and-grad
-#     (MJX_BATCH rollouts over 50 steps; needs the MuJoCo and MJX wheels in .whl/);
-#     GRAD_LIMIT, WARM_LIMIT, MJX_LIMIT (0: skip) and GRAD_STEPS shorten it;
+#   PART=gradient: the fused engine's value-and-grad and its agreement with the XLA path
+#     (fused_gradient.py), the fused forward compiling and running in a second process
+#     meanwhile, then the same value-and-grad in a third process with the same compilation
+#     cache (warm start) if CALL_LIMIT leaves time, then (MJX_LIMIT > 0) the MJX peer's
+#     value-and-grad (MJX_BATCH rollouts over 50 steps; needs the MuJoCo and MJX wheels);
+#     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
@@ -104,15 +105,28 @@ case "${PART:-fused}" in
       --checkpoint-every 0 64 --repeats 1 --out-dir "$RES"
     ;;
   gradient)
+    # The fused forward compiles in a second process while the value-and-grad compiles
+    # (both on the host's CPU; rows carry unix_time to show the timed runs did not
+    # overlap); the cache lives under runs/, which a warm machine keeps between calls.
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    CACHE=$PWD/runs/asmc_cache
     cd benchmarks
-    step ${GRAD_LIMIT:-380} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
-      --steps ${GRAD_STEPS:-grad check forward} --out-dir "$RES" --cache-dir /tmp/asmc_cache
-    step ${WARM_LIMIT:-90} fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} \
-      --steps grad --repeats 1 --name fused_gradient_warm --out-dir "$RES" \
-      --cache-dir /tmp/asmc_cache
-    [ "${MJX_LIMIT:-100}" -gt 0 ] && step ${MJX_LIMIT:-100} mjx_gradient python3 fused_gradient.py --batches ${MJX_BATCH:-1024} --steps mjx_grad \
-      --mjx-batch ${MJX_BATCH:-1024} --mjx-horizon 0.05 --repeats 3 --name mjx_gradient \
-      --out-dir "$RES"
+    [[ " ${GRAD_STEPS:-grad check forward} " == *" forward "* ]] && \
+      (step ${FORWARD_LIMIT:-330} fused_forward python3 fused_gradient.py --batches ${BATCHES} \
+        --steps forward --repeats 5 --name fused_forward --out-dir "$RES" \
+        --cache-dir "$CACHE" >/dev/null) &
+    step ${GRAD_LIMIT:-440} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
+      --steps $(echo ${GRAD_STEPS:-grad check} | sed 's/forward//') --out-dir "$RES" \
+      --cache-dir "$CACHE"
+    left=$(( ${CALL_LIMIT:-570} - SECONDS ))
+    [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
+      fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
+      --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE"
+    wait
+    [ "${MJX_LIMIT:-0}" -gt 0 ] && step ${MJX_LIMIT} mjx_gradient python3 fused_gradient.py \
+      --batches ${MJX_BATCH:-1024} --steps mjx_grad --mjx-batch ${MJX_BATCH:-1024} \
+      --mjx-horizon 0.05 --repeats 3 --name mjx_gradient --out-dir "$RES"
+    pack
     cd ..
     ;;
   tune)

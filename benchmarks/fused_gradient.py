@@ -137,7 +137,8 @@ def main():
   out.parent.mkdir(parents=True, exist_ok=True)
 
   def record(row: dict) -> None:
-    row = dict(row, device=info.get("device"), jax=info.get("jax"))
+    row = dict(row, device=info.get("device"), jax=info.get("jax"),
+               unix_time=round(time.time(), 1))
     print(json.dumps(row), flush=True)
     with out.open("a") as f:
       f.write(json.dumps(row) + "\n")
