@@ -186,7 +186,8 @@ def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
   candidates = candidate_gains(spec, result, model.mass.dtype)
   validation, discrete, half_dt, cases, stress = {}, {}, {}, {}, {}
   stressed = stress_scenarios(spec, model, key)
-  # Placed as the run placed its batches, so the run's validation program is reused.
+  # Placed as the run placed its batches, on the run's engine, so the run's validation
+  # program is reused.
   place_rows, place_shared = placements(spec.train_size, spec.validation_size)
   val = place_rows(result.val)
   stressed = None if stressed is None else place_rows(stressed)
@@ -195,7 +196,7 @@ def compare(spec: TuneSpec, result: TuneResult) -> Comparison:
   def on(gains, scenarios):
     """(loss, aux) of ``gains`` on a placed validation-sized batch."""
     return evaluate(place_shared(gains), scenarios, *shared[:3], spec.rollout, spec.loss,
-                    "xla", shared[3])
+                    result.engine, shared[3])
 
   for name, gains in candidates.items():
     loss, aux = on(gains, val)
