@@ -111,12 +111,13 @@ case "${PART:-fused}" in
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
     CACHE=$PWD/runs/asmc_cache
     cd benchmarks
-    [[ " ${GRAD_STEPS:-grad check forward} " == *" forward "* ]] && \
+    steps=" ${GRAD_STEPS:-grad check forward} "
+    [[ $steps == *" forward "* ]] && \
       (step ${FORWARD_LIMIT:-330} fused_forward python3 fused_gradient.py --batches ${BATCHES} \
         --steps forward --repeats 5 --name fused_forward --out-dir "$RES" \
         --cache-dir "$CACHE" >/dev/null) &
     step ${GRAD_LIMIT:-440} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
-      --steps $(echo ${GRAD_STEPS:-grad check} | sed 's/forward//') --out-dir "$RES" \
+      --steps ${steps/ forward / } --out-dir "$RES" \
       --cache-dir "$CACHE"
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
