@@ -3,10 +3,16 @@
 Accumulating in the scan carry keeps sweeps of many thousands of rollouts free
 of stored time series. Windows:
 
-* ``max_abs_error`` and ``rms_error`` use the samples with t >= ``transient``
-  (the paper judges tracking "after about 0.5 s"; the default window starts
-  at 1 s);
+* ``max_abs_error``, ``rms_error`` and ``steady_tau_variation`` use the samples
+  with t >= ``transient`` (the paper judges tracking "after about 0.5 s"; the
+  default window starts at 1 s);
 * ``iae``, ``max_abs_tau`` and ``tau_variation`` use the whole horizon.
+
+``tau_variation`` over the whole horizon counts the start-up transient: with
+q'(0) = 0 != q_d'(0), the first sample's alpha e'(0) term commands a torque
+that decays within about 0.1 s, and for large alpha that one transient is most
+of the total. ``steady_tau_variation`` is the chattering of the tracking phase
+alone.
 
 Three further sums serve gradient-based tuning: ``ise`` and
 ``tau_sq_integral`` (whole horizon) and ``soft_max_error``, a smooth stand-in
@@ -47,6 +53,8 @@ class Metrics(NamedTuple):
     iae: integral of |e| dt over the horizon [rad s].
     max_abs_tau: max |tau_c| over the horizon [N m].
     tau_variation: total variation sum |tau_c[k] - tau_c[k-1]| (chattering) [N m].
+    steady_tau_variation: the same sum over the samples with t_k >= transient
+      (tau_c[k-1] may precede the window) [N m].
     final_psi_hat: psi_hat at the end of the horizon [rad/s^2].
     diverged: () bool, the state left the finite, bounded region.
     divergence_time: () time of divergence [s]; inf if it never diverged.
@@ -67,6 +75,7 @@ class Metrics(NamedTuple):
   ise: jax.Array
   tau_sq_integral: jax.Array
   soft_max_error: jax.Array
+  steady_tau_variation: jax.Array
 
 
 class Accumulator(NamedTuple):
@@ -84,6 +93,7 @@ class Accumulator(NamedTuple):
   ise: jax.Array
   tau_sq_integral: jax.Array
   log_sum_pow_error: jax.Array
+  steady_tau_variation: jax.Array
 
 
 def init(num_joints: int, dtype) -> Accumulator:
@@ -95,7 +105,8 @@ def init(num_joints: int, dtype) -> Accumulator:
       divergence_time=jnp.full((), jnp.inf, dtype),
       ise=zeros, tau_sq_integral=zeros,
       # log(0) stand-in: finite, so logaddexp and its gradient stay finite.
-      log_sum_pow_error=jnp.full(num_joints, jnp.finfo(dtype).min / 4, dtype))
+      log_sum_pow_error=jnp.full(num_joints, jnp.finfo(dtype).min / 4, dtype),
+      steady_tau_variation=zeros)
 
 
 def _saturate(x):
@@ -134,6 +145,9 @@ def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
           jnp.logaddexp(acc.log_sum_pow_error,
                         0.5 * SOFT_MAX_POWER * jnp.log(error**2 + SOFT_MAX_EPS**2)),
           acc.log_sum_pow_error),
+      steady_tau_variation=jnp.where(
+          in_window, _saturate(acc.steady_tau_variation + step_variation),
+          acc.steady_tau_variation),
   )
   return new
 
@@ -153,6 +167,7 @@ def finalize(acc: Accumulator, psi_hat) -> Metrics:
       tau_sq_integral=acc.tau_sq_integral,
       soft_max_error=_saturate(
           jnp.exp((acc.log_sum_pow_error - jnp.log(count)) / SOFT_MAX_POWER)),
+      steady_tau_variation=acc.steady_tau_variation,
   )
 
 

@@ -10,7 +10,8 @@ command line, as a user would:
 - ``+-15%``: plants with U[-15%, +15%] errors, outside the +-10% of the spec.
 
 Prints one markdown table per condition (in-band share, median / p95 / worst max |e|, mean
-and median chattering (sum_j TV(tau_j)), mean and worst max |tau|, the largest dt max(psi_hat / a, alpha), diverged) and
+and median chattering (sum_j TV(tau_j), over the 4 s and over t >= 1 s, without the
+start-up transient), mean and worst max |tau|, the largest dt max(psi_hat / a, alpha), diverged) and
 writes ``<out>/heldout_robustness.md`` and ``.json``. Resumable: a condition whose summary
 exists is not rerun.
 
@@ -24,14 +25,15 @@ import re
 import sys
 from pathlib import Path
 
-import numpy as np
 from tuning_curves import _fmt  # pylint: disable=import-error
 from tuning_tradeoff import run  # pylint: disable=import-error
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "sweeps" / "monte_carlo.toml"
 KEYS = ("share_within", "median_max_error", "p95_max_error", "max_max_error",
-        "mean_chattering", "median_chattering", "mean_max_tau", "max_max_tau", "max_stability_ratio", "diverged")
+        "mean_chattering", "median_chattering", "mean_steady_chattering",
+        "median_steady_chattering", "mean_max_tau", "max_max_tau", "max_stability_ratio",
+        "diverged")
 CONDITIONS = {"nominal": {}, "dt/2": {"dt": "0.0005"}, "+-15%": {"levels": "[0.15]"}}
 SLUGS = {"nominal": "nominal", "dt/2": "dt_half", "+-15%": "plants_15"}  # file names
 
@@ -58,18 +60,7 @@ def heldout(spec: Path, gains, size: int, summary: Path, log: Path) -> dict:
     if gains is not None:
       command += ["--gains", str(gains)]
     run(command, log)
-  row = dict(json.loads(summary.read_text())["summary"]["controllers"]["asmc"])
-  row["median_chattering"] = median_chattering(summary.with_suffix(".zarr"))
-  return row
-
-
-def median_chattering(store: Path) -> float:
-  """The median over non-diverged ASMC rollouts of sum_j TV(tau_j): the sweep summary
-  gives the mean, which a few rollouts far past the sampled limit dominate."""
-  from asmc_jax import load_results  # pylint: disable=import-outside-toplevel
-  ds = load_results(str(store)).sel(controller="asmc")
-  values = ds["tau_variation"].sum("joint").values[~ds["diverged"].values]
-  return float(np.median(values)) if values.size else float("nan")
+  return dict(json.loads(summary.read_text())["summary"]["controllers"]["asmc"])
 
 
 def table(rows: dict) -> str:

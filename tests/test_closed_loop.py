@@ -123,6 +123,7 @@ def test_metrics_recomputed_from_the_recorded_series():
       "ise": DT * (e**2).sum(0),
       "max_abs_tau": np.abs(tau).max(0),
       "tau_variation": np.abs(np.diff(tau, axis=0)).sum(0),
+      "steady_tau_variation": np.abs(np.diff(tau, axis=0))[window[1:]].sum(0),
       "tau_sq_integral": DT * (tau**2).sum(0),
       "soft_max_error": np.mean((e[window] ** 2 + aj.metrics.SOFT_MAX_EPS**2)
                                 ** (aj.metrics.SOFT_MAX_POWER / 2), 0)

@@ -20,7 +20,6 @@ from asmc_jax.robot import PERTURBABLE_FIELDS
 
 DYNAMICS_ATOL = 1e-10   # M [kg m^2], C qd + g and torques [N m]
 ACCEL_RTOL = 1e-8       # q'' relative to its largest entry: cond(M) ~ 1e6
-ROLLOUT_ATOL = 1e-6     # joint angles of a 0.5 s closed loop [rad]
 GRAD_RTOL = 1e-6
 
 
@@ -152,24 +151,8 @@ def _paper_setup():
   return nominal, aj.asmc_gains(dtype=jnp.float64), fault, aj.paper_reference(jnp.float64)
 
 
-def test_closed_loop_rk4_mjx_plant_matches_jax_plant():
-  """0.5 s of ASMC under the case 2 fault on two plants (masses x 1.1 and x 0.9)."""
-  nominal, gains, fault, reference = _paper_setup()
-  plants = jax.vmap(lambda s: aj.scale_parameters(nominal, s, fields=("mass",)))(
-      jnp.array([1.1, 0.9]))
-  results = {}
-  for backend in ("mjx", "jax"):
-    config = aj.RolloutConfig(plant=backend, horizon=0.5, transient=0.25, record_every=10)
-    results[backend] = aj.simulate(plants, nominal, gains, fault, reference, config)
-  q_mjx, q_jax = results["mjx"].series.q, results["jax"].series.q
-  assert q_mjx.shape == (2, 50, 6)
-  np.testing.assert_array_less(np.abs(q_mjx - q_jax).max(), ROLLOUT_ATOL)
-  assert np.abs(q_mjx[0] - q_mjx[1]).max() > 1e-4      # the two plants differ
-  assert not np.asarray(results["mjx"].metrics.diverged).any()
-
-
 # One dynamics evaluation per step (semi-implicit Euler) keeps the compiled
-# MJX code of the next two tests small; RK4 is covered above.
+# MJX code of the next two tests small; RK4 is covered by the sweep test below.
 SHORT = dict(horizon=0.05, integrator="semi_implicit_euler", transient=0.0)
 
 
@@ -284,6 +267,8 @@ def test_batched_robot_is_rejected_with_a_clear_message():
 
 
 def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
+  """The RK4 closed loop (the sweep's default integrator) on two random +-10% plants:
+  50 steps of ASMC through ``asmc_jax.sweep``, MJX plant against the JAX plant."""
   from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
 
   def spec(plant):
@@ -300,3 +285,6 @@ def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
   for name in ("max_abs_error", "iae", "final_psi_hat"):
     np.testing.assert_allclose(with_mjx[name].values, with_jax[name].values, rtol=1e-9,
                                atol=1e-12, err_msg=name)
+  assert not with_mjx["diverged"].values.any()
+  iae = with_mjx["iae"].values.reshape(2, -1)
+  assert np.abs(iae[0] - iae[1]).max() > 0  # two different plants and faults

@@ -277,6 +277,8 @@ def test_diverged_rollout_is_flagged_and_aggregates_stay_finite():
     sel = lambda name, label=label, kept=kept: ds[name].sel(controller=label).where(kept)
     assert row["mean_chattering"] == pytest.approx(
         float(sel("tau_variation").sum("joint", min_count=1).mean(skipna=True)))
+    steady = sel("steady_tau_variation").sum("joint", min_count=1)
+    assert row["median_steady_chattering"] == pytest.approx(float(steady.median(skipna=True)))
     assert row["max_max_tau"] == pytest.approx(float(sel("max_abs_tau").max()))
     gains = ds.sel(controller=label)
     ratio = ds.attrs["dt"] * np.maximum(sel("final_psi_hat") / gains["gain_boundary"],

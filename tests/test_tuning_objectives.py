@@ -96,6 +96,18 @@ def test_budget_violation_is_the_batch_mean_over_the_budget(problem):
   assert np.all(np.asarray(aux.violation) > 0), "the budgets should be active here"
 
 
+def test_chattering_window_picks_the_metric_of_the_tracking_window(problem):
+  *_, aux = problem
+  steady = tuning.cost_terms(aux.metrics, dataclasses.replace(LOSS, chattering_window="transient"))
+  np.testing.assert_array_equal(steady.chattering,
+                                np.sum(aux.metrics.steady_tau_variation, axis=-1))
+  np.testing.assert_array_equal(tuning.cost_terms(aux.metrics, LOSS).chattering,
+                                aux.terms.chattering)
+  # The start-up transient (t < 0.05 s here) holds part of the whole-horizon total.
+  assert np.all(np.asarray(steady.chattering) < np.asarray(aux.terms.chattering))
+  assert np.all(np.asarray(steady.chattering) > 0)
+
+
 def test_assembled_gradient_with_budgets_and_multipliers_is_the_loss_gradient(problem):
   """Rows from one reverse pass with the risk's and the budgets' cotangents sum to
   ``grad(batch_loss)`` when no rollout is dropped (the fused engine's assembly is
@@ -204,6 +216,7 @@ def test_time_limit_stops_either_optimizer():
     ("loss", "band", 0.0, "loss.band"),
     ("loss", "chattering_budget", -1.0, "loss.chattering_budget"),
     ("loss", "constraint", "barrier", "loss.constraint"),
+    ("loss", "chattering_window", "start", "loss.chattering_window"),
     ("optimizer", "population", 1, "optimizer.population"),
     ("optimizer", "max_seconds", -5.0, "optimizer.max_seconds"),
     ("optimizer", "name", "lbfgs", "optimizer.name"),

@@ -86,6 +86,7 @@ ATTRS = {
     "ise": ("rad2 s", "integral of e^2 dt over the horizon"),
     "tau_sq_integral": ("N2 m2 s", "integral of tau_c^2 dt over the horizon"),
     "soft_max_error": ("rad", "smooth max |e| for t >= transient (power mean)"),
+    "steady_tau_variation": ("N m", "total variation of tau_c for t >= transient"),
     "series_q": ("rad", "joint angle q"),
     "series_qd": ("rad s-1", "joint rate q'"),
     "series_q_desired": ("rad", "desired joint angle q_d"),

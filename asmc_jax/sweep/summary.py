@@ -20,14 +20,16 @@ def _quantile(values: np.ndarray, q: float) -> Optional[float]:
 
 
 def _kept_stats(kept: np.ndarray, arrays) -> dict:
-  """Chattering, max |tau| and stability-ratio statistics of the ``kept`` rollouts;
-  ``arrays`` are laid out as ``completed``."""
-  values = [np.asarray(x.values).ravel()[kept] for x in arrays]
+  """Chattering (whole horizon and t >= transient), max |tau| and stability-ratio
+  statistics of the ``kept`` rollouts; ``arrays`` are laid out as ``completed``."""
+  keys = ("mean_chattering", "median_chattering", "mean_steady_chattering",
+          "median_steady_chattering", "mean_max_tau", "max_max_tau", "max_stability_ratio")
   if not kept.any():
-    return dict.fromkeys(("mean_chattering", "mean_max_tau", "max_max_tau",
-                          "max_stability_ratio"))
-  return {"mean_chattering": float(values[0].mean()), "mean_max_tau": float(values[1].mean()),
-          "max_max_tau": float(values[1].max()), "max_stability_ratio": float(values[2].max())}
+    return dict.fromkeys(keys)
+  chattering, steady, max_tau, ratio = (np.asarray(x.values).ravel()[kept] for x in arrays)
+  values = (chattering.mean(), np.median(chattering), steady.mean(), np.median(steady),
+            max_tau.mean(), max_tau.max(), ratio.max())
+  return dict(zip(keys, map(float, values)))
 
 
 def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
@@ -45,8 +47,10 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
     ``{"tolerance", "rollouts", "completed", "controllers": {label: {
     "rollouts", "within", "share_within", "diverged", "mean_max_error",
     "median_max_error", "p95_max_error", "max_max_error", "mean_chattering",
+    "median_chattering", "mean_steady_chattering", "median_steady_chattering",
     "mean_max_tau", "max_max_tau", "max_stability_ratio"}}}``: chattering is
-    sum_j TV(tau_c,j), max_tau max_j max |tau_c,j|, the stability ratio
+    sum_j TV(tau_c,j) over the horizon (steady: over t >= transient, without the
+    start-up transient), max_tau max_j max |tau_c,j|, the stability ratio
     dt max(psi_hat(T) / a, alpha) over rollouts and joints (the sampled loop's
     gain inside the boundary layer; unstable at 2); statistics are None where no
     rollout is left.
@@ -56,6 +60,7 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
   tolerance = float(tolerance)
   worst = ds["max_abs_error"].max("joint")
   chattering = ds["tau_variation"].sum("joint")
+  steady = ds["steady_tau_variation"].sum("joint")
   max_tau = ds["max_abs_tau"].max("joint")
   ratio = float(ds.attrs["dt"]) * np.maximum(ds["final_psi_hat"] / ds["gain_boundary"],
                                              ds["gain_alpha"]).max("joint")
@@ -78,7 +83,7 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
         "p95_max_error": _quantile(errors, 0.95),
         "max_max_error": float(errors.max()) if errors.size else None,
         **_kept_stats(kept, [x.sel(sel).transpose(*ds["completed"].sel(sel).dims)
-                             for x in (chattering, max_tau, ratio)]),
+                             for x in (chattering, steady, max_tau, ratio)]),
     }
   return {"tolerance": tolerance, "rollouts": int(ds["completed"].size),
           "completed": int(ds["completed"].sum()), "controllers": controllers}

@@ -89,7 +89,9 @@ def cost_terms(metrics: Metrics, loss: LossSpec = LossSpec()) -> Terms:
   return Terms(ise=jnp.sum(metrics.ise, axis=-1),
                soft_max=jnp.mean(metrics.soft_max_error, axis=-1),
                effort=jnp.sum(metrics.tau_sq_integral, axis=-1),
-               chattering=jnp.sum(metrics.tau_variation, axis=-1),
+               chattering=jnp.sum(metrics.steady_tau_variation
+                                  if loss.chattering_window == "transient"
+                                  else metrics.tau_variation, axis=-1),
                max_error=jnp.max(metrics.max_abs_error, axis=-1),
                band=1.0 - in_band_indicator(metrics.max_abs_error, loss))
 

@@ -34,6 +34,7 @@ TRANSFORMS = ("log", "softplus")
 RISKS = ("mean", "cvar", "quantile")
 OPTIMIZERS = ("adam", "adamw", "sgd", "cmaes")
 CONSTRAINTS = ("penalty", "augmented_lagrangian")
+CHATTERING_WINDOWS = ("horizon", "transient")  # LossSpec.chattering_window
 # Batch means with a budget (``LossSpec.chattering_budget``, ``effort_budget``), in
 # the order of ``LossAux.violation``.
 BUDGETED = ("chattering", "effort")
@@ -101,6 +102,10 @@ class LossSpec:
       for t >= transient.
     effort_weight: weight of sum_j int tau_j^2 dt.
     chattering_weight: weight of the total variation of tau_c.
+    chattering_window: where the chattering term and budget count TV(tau_c):
+      ``"horizon"`` (``Metrics.tau_variation``, the start-up transient
+      included) or ``"transient"`` (``Metrics.steady_tau_variation``, t >=
+      ``rollout.transient``).
     max_error_weight: weight of max_j max |e_j| for t >= transient (the
       reported metric itself; its derivative is that of the sample attaining
       the max). With ``risk = "quantile"`` this makes the loss a quantile of
@@ -144,6 +149,7 @@ class LossSpec:
   soft_max_weight: float = 0.0
   effort_weight: float = 0.0
   chattering_weight: float = 0.0
+  chattering_window: str = "horizon"
   max_error_weight: float = 0.0
   band_weight: float = 0.0
   band: float = paper.TRACKING_BAND
@@ -360,6 +366,7 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_positive_scalar("loss.band", l.band)
   validation.check_positive_scalar("loss.band_temperature", l.band_temperature)
   validation.check_choice("loss.constraint", l.constraint, CONSTRAINTS)
+  validation.check_choice("loss.chattering_window", l.chattering_window, CHATTERING_WINDOWS)
   validation.check_positive_scalar("loss.constraint_weight", l.constraint_weight)
   validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
   validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
@@ -429,8 +436,8 @@ def check_spec(spec: TuneSpec) -> None:
 XLA_BYTES_PER_SAMPLE = 16_000
 XLA_BYTES_PER_CHECKPOINT = 600
 # The fused engine's adjoint keeps S state rows per rollout per checkpoint and per
-# sample of the replayed segment (S = 75 for 6 joints; rounded up).
-FUSED_STATE_ROWS = 80
+# sample of the replayed segment (S = 81 for 6 joints; rounded up).
+FUSED_STATE_ROWS = 85
 
 
 def estimate_memory(spec: TuneSpec) -> int:
