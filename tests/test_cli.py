@@ -271,17 +271,20 @@ def test_tune_logs_every_step_and_reports_the_wall_time(tmp_path, cache_dir):
 
 
 def test_tune_runs_the_shipped_band_config_with_cma_es(tmp_path, cache_dir):
-  """tuning/asmc_band.toml (--quick) end to end with the gradient-free baseline."""
+  """tuning/asmc_band.toml (--quick) end to end with the gradient-free baseline, on the
+  IRB 120's first two links (``--robot``; the six-joint tuning run is the autotune
+  notebook's, the seven-joint one tests/test_robot_pipeline.py's)."""
   out = tmp_path / "cma"
+  shutil.copy(_two_link_model_file(), tmp_path / "two_links.xml")
   proc = _asmc("tune", str(REPO / "tuning" / "asmc_band.toml"), "--quick", "--optimizer",
                "cmaes", "--steps", "2", "--max-seconds", "600", "--no-progress", "--out",
-               str(out), cache_dir=cache_dir)
+               str(out), "--robot", str(tmp_path / "two_links.xml"), cache_dir=cache_dir)
   assert proc.returncode == 0, proc.stderr[-3000:]
   assert "2 CMA-ES generations" in proc.stdout and "sigma" in proc.stdout
   report = json.loads((out / "report.json").read_text())
   assert report["spec"]["optimizer"]["name"] == "cmaes"
   assert report["spec"]["optimizer"]["max_seconds"] == 600
-  population = 4 + int(3 * math.log(18))  # 3 gains x 6 joints
+  population = 4 + int(3 * math.log(6))  # 3 gains x 2 joints
   assert [r["rollouts"] for r in report["history"]] == [(population + 1) * 4 * k
                                                         for k in (1, 2)]
   assert 0.0 <= report["validation"]["tuned"]["in_band"] <= 1.0

@@ -48,8 +48,8 @@ def _two_links(tree):
 def _two_link_model_file() -> str:
   """The IRB 120's first two links as an MJCF file (``to_mjcf``), for the tuning runs:
   their programs compile about three times faster than the six-joint arm's, and what
-  these tests check of the loop holds for any arm (the 6- and 7-joint runs are in
-  tests/test_cli.py and tests/test_robot_pipeline.py)."""
+  these tests check of the loop holds for any arm (the 6- and 7-joint runs are the
+  autotune notebook's and tests/test_robot_pipeline.py's)."""
   text = mjcf.to_mjcf(_two_links(aj.irb120(jnp.float64)), name="irb120_two_links")
   digest = hashlib.sha256(text.encode()).hexdigest()[:12]
   path = os.path.join(tempfile.gettempdir(), f"asmc_test_irb120_two_links_{digest}.xml")
