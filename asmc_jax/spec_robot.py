@@ -24,9 +24,9 @@ Defaults that depend on the robot (the paper is silent on other arms):
 * the fault cases: ``paper.case_phi(case, n)``;
 * the gains: the paper's values (Sec. 4) on each of the n joints.
 
-Sweeps and tuning run a ``SerialChain`` on the pure-JAX plant only
-(``check_plant``): ``mjx_plant.put_robot`` takes a chain, but the sweep's MJX
-path is tested with DH robots only.
+Sweeps run a ``SerialChain`` on either plant (``mjx_plant.put_robot`` takes a
+chain); tuning runs it on the pure-JAX plant only (``check_plant``): its MJX
+path is untested.
 """
 
 import dataclasses
@@ -210,10 +210,11 @@ def perturbable_fields(ref: RobotRef) -> tuple[str, ...]:
 
 
 def check_plant(key: str, plant: str, ref: RobotRef) -> None:
-  """Specs run the MJX plant on a DH ``Robot`` only."""
+  """Tuning specs run the MJX plant on a DH ``Robot`` only."""
   if plant == "mjx" and ref.is_chain:
-    schema.fail(key, plant, f"specs run the MJX plant on the IRB 120's DH model only; "
-                f"{ref.describe()} is a serial chain from a model file, so use 'jax'")
+    schema.fail(key, plant, f"tuning runs the MJX plant on the IRB 120's DH model only; "
+                f"{ref.describe()} is a serial chain from a model file, so use 'jax' "
+                "(sweeps take either plant)")
 
 
 def joints_note(ref: RobotRef) -> str:

@@ -144,11 +144,17 @@ def test_mjx_dynamics_match_pure_jax_and_mujoco_c():
       np.testing.assert_allclose(bias_c, out["bias_ref"][r, k], rtol=0, atol=DYNAMICS_ATOL)
 
 
-def _paper_setup():
+def _paper_setup(joints=None):
+  """The IRB 120's case-2 closed loop, or its links ``joints`` alone (as a shorter chain
+  with the same per-joint gains, fault and reference), which compiles faster in MJX."""
   nominal = aj.irb120(jnp.float64)
   fault = aj.Fault(jnp.asarray(aj.PAPER_CASES["case2"], jnp.float64),
                    jnp.zeros((), jnp.float64))
-  return nominal, aj.asmc_gains(dtype=jnp.float64), fault, aj.paper_reference(jnp.float64)
+  setup = nominal, aj.asmc_gains(dtype=jnp.float64), fault, aj.paper_reference(jnp.float64)
+  if joints is None:
+    return setup
+  index = jnp.asarray(joints)
+  return jax.tree.map(lambda x: x if x.ndim == 0 else x[index], setup)
 
 
 # One dynamics evaluation per step (semi-implicit Euler) keeps the compiled
@@ -157,7 +163,7 @@ SHORT = dict(horizon=0.05, integrator="semi_implicit_euler", transient=0.0)
 
 
 def test_batch_over_model_fields_equals_unbatched_runs():
-  nominal, gains, fault, reference = _paper_setup()
+  nominal, gains, fault, reference = _paper_setup(joints=(0, 1))
   plants = jax.vmap(lambda s: aj.scale_parameters(nominal, s, fields=("mass",)))(
       jnp.array([1.1, 0.9]))
   config = aj.RolloutConfig(plant="mjx", record_every=1, **SHORT)
@@ -186,12 +192,14 @@ def test_put_robots_batches_parameter_fields_only():
 
 
 def test_gradient_through_mjx_rollout_matches_jax_plant():
-  """d(IAE)/d(alpha, plant inertia scale) over 50 steps, both plants.
+  """d(IAE)/d(alpha, plant inertia scale) over 50 steps, both plants, on the IRB 120's
+  links 1 and 6 as a two-link chain.
 
   The inertia scale reaches MJX through the principal-axes decomposition,
   whose derivative must stay finite at link 6's repeated moments.
   """
-  nominal, gains, fault, reference = _paper_setup()
+  nominal, gains, fault, reference = _paper_setup(joints=(0, 5))
+  assert nominal.mass.shape == (2,)
 
   def loss(backend, alpha, scale):
     config = aj.RolloutConfig(plant=backend, record_every=0, **SHORT)
@@ -268,11 +276,14 @@ def test_batched_robot_is_rejected_with_a_clear_message():
 
 def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
   """The RK4 closed loop (the sweep's default integrator) on two random +-10% plants:
-  50 steps of ASMC through ``asmc_jax.sweep``, MJX plant against the JAX plant."""
+  50 steps of ASMC through ``asmc_jax.sweep``, MJX plant against the JAX plant, on the
+  IRB 120's first two links read from an MJCF file (the six-joint arm's MJX dynamics are
+  checked above; its RK4 program takes minutes to compile here)."""
   from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from test_tuning import _two_link_model_file  # pylint: disable=import-outside-toplevel
 
   def spec(plant):
-    return {"name": f"mjx_{plant}",
+    return {"name": f"mjx_{plant}", "robot": _two_link_model_file(),
             "simulation": {"horizon": 0.05, "transient": 0.02, "plant": plant},
             "controllers": {"names": ["asmc"]},
             "phi": {"mode": "random", "samples": 2, "low": 0.4, "high": 1.0, "seed": 1},

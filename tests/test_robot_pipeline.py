@@ -130,7 +130,6 @@ def test_paper_refuses_gains_of_another_robot(tmp_path, capsys):
     (dict(reference={"amplitude": [0.5] * 6}), "list of 7 numbers (robot 'panda'"),
     (dict(parameter_error={"mode": "scale", "levels": [0.1], "fields": ["dh_d"]}),
      "robot 'panda' (7 joints)"),
-    (dict(simulation={"plant": "mjx"}), "simulation.plant='mjx'"),
     (dict(robot="nonexistent.urdf"), "robot='nonexistent.urdf' is not allowed; it is neither"),
 ])
 def test_a_seven_joint_spec_refuses_lists_of_another_length(change, fragment):
@@ -145,7 +144,8 @@ def test_a_seven_joint_spec_refuses_lists_of_another_length(change, fragment):
      "scenarios.phi_list[0] has 6 entries; expected 7 (robot 'panda' has 7 joints)"),
     ({"init": {"delta": [300.0] * 6}}, "init.delta"),
     ({"reference": {"offset": [0.0] * 6}}, "reference.offset"),
-    ({"rollout": {"plant": "mjx"}}, "rollout.plant='mjx'"),
+    ({"rollout": {"plant": "mjx"}}, "rollout.plant='mjx' is not allowed; tuning runs the MJX "
+     "plant on the IRB 120's DH model only"),
     ({"robot": "ur5e", "scenarios": {"phi": "list", "phi_list": [[1.0] * 7]}},
      "expected 6 (robot 'ur5e' has 6 joints)"),
 ])

@@ -539,7 +539,6 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
   else:
     robot_ref = spec_robot.resolve("robot", raw.get("robot", spec_robot.DEFAULT), base_dir)
   simulation = _simulation(raw.get("simulation", {}))
-  spec_robot.check_plant("simulation.plant", simulation["plant"], robot_ref)
   phi = _phi(raw["phi"], size, robot_ref)
   run = _run(raw.get("run", {}))
   if batch_size is not None:
