@@ -19,6 +19,8 @@
 #     value-and-grad at XLA_BATCH, checkpoint_every = 64, in a fifth process), then
 #     (MJX_LIMIT > 0) the MJX peer's value-and-grad (MJX_BATCH rollouts over 50 steps;
 #     needs the MuJoCo and MJX wheels);
+#     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
+#     and adjoint as XLA vector code) value-and-grad and forward in a sixth process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process;
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
@@ -130,6 +132,12 @@ case "${PART:-fused}" in
         fused_gradient_ptxas_O0 python3 fused_gradient.py --batches ${BATCHES} --steps grad \
         --repeats 3 --name fused_gradient_ptxas_O0 --out-dir "$RES" \
         --cache-dir "$CACHE.O0" $LOCK >/dev/null) &
+    # The fused step and its adjoint as XLA vector code on (B,) arrays (backend xla), in
+    # case neither Triton compile of the backward kernel finishes.
+    [ "${XLA_BACKEND_LIMIT:-480}" -gt 0 ] && \
+      (step ${XLA_BACKEND_LIMIT:-480} fused_gradient_xla_backend python3 fused_gradient.py \
+        --batches ${BATCHES} --steps grad forward --backend xla --repeats 3 \
+        --name fused_gradient_xla_backend --out-dir "$RES" $LOCK >/dev/null) &
     [ "${XLA_GRAD_LIMIT:-0}" -gt 0 ] && \
       (step ${XLA_GRAD_LIMIT} xla_gradient python3 fused_gradient.py --batches ${BATCHES} \
         --steps xla_grad --xla-batch ${XLA_BATCH:-$BATCHES} --name xla_gradient \

@@ -55,18 +55,19 @@ def tuning_loss(metrics) -> jax.Array:
   return jnp.sum(per_joint, axis=-1)
 
 
-def fused_value_and_grad(config, checkpoint_every: int):
+def fused_value_and_grad(config, checkpoint_every: int, backend=None):
   def loss(gains, plant, model, fault, reference):
     result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False, checkpoint_every=checkpoint_every)
+                                  validate=False, checkpoint_every=checkpoint_every,
+                                  backend=backend)
     return jnp.sum(tuning_loss(result.metrics))
   return jax.jit(jax.value_and_grad(loss))
 
 
-def fused_forward(config):
+def fused_forward(config, backend=None):
   def run(gains, plant, model, fault, reference):
     result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False)
+                                  validate=False, backend=backend)
     return tuning_loss(result.metrics)
   return jax.jit(run)
 
@@ -150,6 +151,9 @@ def main():
   parser.add_argument("--mjx-horizon", type=float, default=0.05,
                       help="horizon of the mjx_grad step [s]")
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--backend", default=None, choices=fused.BACKENDS,
+                      help="the fused engine's backend (default: triton on a GPU); xla runs "
+                           "the fused step and its adjoint as XLA vector code")
   parser.add_argument("--cache-dir", default=None)
   parser.add_argument("--name", default="fused_gradient")
   parser.add_argument("--out-dir", default=str(common.RESULTS))
@@ -178,6 +182,7 @@ def main():
   config = common.paper_config(horizon=args.horizon)
   steps = config.num_steps
   k = args.checkpoint_every or fused.default_checkpoint_every(config)
+  backend = args.backend or ("triton" if jax.default_backend() == "gpu" else "xla")
   for batch in args.batches:
     plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32)
     inputs = (gains, plant, model, fault, reference)
@@ -185,10 +190,11 @@ def main():
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
       compiled, timing = _timed(
-          fused_value_and_grad(config, k), inputs, args.repeats, lock=lock,
+          fused_value_and_grad(config, k, args.backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="grad_compiled", batch=batch, **t)))
       loss, grads = compiled(*inputs)
       record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
+                  backend=backend,
                   robot_steps_per_s=batch * steps / timing["median_s"],
                   loss=float(loss), grad_finite=bool(all(
                       np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))),
@@ -208,9 +214,10 @@ def main():
                      for name in aj.Gains._fields if getattr(grads, name) is not None}))
     if "forward" in args.steps:
       compiled, timing = _timed(
-          fused_forward(config), inputs, args.repeats, lock=lock,
+          fused_forward(config, args.backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="forward_compiled", batch=batch, **t)))
       record(dict(step="forward", batch=batch, num_steps=steps,
+                  backend=backend,
                   robot_steps_per_s=batch * steps / timing["median_s"], **timing))
     if "xla_forward" in args.steps:
       compiled, timing = _timed(
