@@ -58,6 +58,7 @@ from asmc_jax.rollout import RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
 
 BACKENDS = ("triton", "interpret", "xla")
+BACKWARD_FORMS = ("one_kernel", "split")
 STAGE_FORMS = fused_step.STAGE_FORMS
 
 
@@ -74,6 +75,7 @@ class _Settings(NamedTuple):
   checkpoint_every: int
   kind: object = None  # fused_step.arm_type, or a fused_step.ChainStructure
   gains_given: tuple = fused_step.PAPER_GAIN_FIELDS  # fused_step.gain_fields
+  backward_form: str = "one_kernel"  # one of BACKWARD_FORMS (Pallas backends only)
 
   @property
   def num_segments(self) -> int:
@@ -273,6 +275,8 @@ def _pallas_forward_checkpointed(s: _Settings, columns):
 
 
 def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
+  if s.backward_form == "split":
+    return _pallas_backward_split(s, columns, checkpoints, ct_final, names)
   table, index, batch, padded = _table(columns, s.dtype, s.block)
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
   state_rows = _next_pow2(num_rows)
@@ -283,39 +287,100 @@ def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
   def kernel(table_ref, checkpoint_ref, ct_final_ref, ct_rows_ref, ct_values_ref,
              replay_ref):
     get = lambda name: table_ref[index[name], :]
-    row_step = _masked_row_step(s, differentiable=False)
 
     def segment(i, carry):
       c = s.num_segments - 1 - i
-
-      def replay(j, rows):
-        for r, value in enumerate(rows):
-          replay_ref[j, r, :] = value
-        return row_step(c * K + j, rows, get)
-
-      jax.lax.fori_loop(0, K, replay, tuple(checkpoint_ref[c, r, :] for r in range(num_rows)))
-
-      def reverse(i, carry):
-        j = K - 1 - i
-        ct_rows, ct_values = carry
-        rows = tuple(replay_ref[j, r, :] for r in range(num_rows))
-        d_rows, d_values = _step_vjp(s, c * K + j, rows, ct_rows, get, names)
-        return d_rows, {name: ct_values[name] + d_values[name] for name in names}
-
-      return jax.lax.fori_loop(0, K, reverse, carry)
+      _replay_segment(s, c * K, tuple(checkpoint_ref[c, r, :] for r in range(num_rows)),
+                      replay_ref, get)
+      return _reverse_segment(s, c * K, replay_ref, carry, get, names)
 
     ct_rows = tuple(ct_final_ref[r, :] for r in range(num_rows))
     zeros = {name: jnp.zeros_like(ct_rows[0]) for name in names}
     ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, (ct_rows, zeros))
-    for r, value in enumerate(ct_rows):
-      ct_rows_ref[r, :] = value
-    for r, name in enumerate(names):
-      ct_values_ref[r, :] = ct_values[name]
+    _write_cotangents(ct_rows, ct_values, names, ct_rows_ref, ct_values_ref)
 
   ct_rows, ct_values, _ = _pallas_call(
       s, kernel, [table, checkpoints, ct_final],
       [(state_rows, padded), (_next_pow2(max(len(names), 1)), padded),
        (_next_pow2(K), state_rows, padded)])
+  return (tuple(ct_rows[:num_rows, :batch]),
+          {name: ct_values[r, :batch] for r, name in enumerate(names)})
+
+
+def _replay_segment(s: _Settings, k0, rows, states_ref, get) -> None:
+  """Samples k0 .. k0 + K - 1 from ``rows``, each state written to ``states_ref[j]``."""
+  row_step = _masked_row_step(s, differentiable=False)
+
+  def replay(j, rows):
+    for r, value in enumerate(rows):
+      states_ref[j, r, :] = value
+    return row_step(k0 + j, rows, get)
+
+  jax.lax.fori_loop(0, s.checkpoint_every, replay, rows)
+
+
+def _reverse_segment(s: _Settings, k0, states_ref, carry, get, names):
+  """The step's VJP from sample k0 + K - 1 down to k0 at the states of ``states_ref``,
+  ``carry`` = (row cotangents, {name: summed cotangent}) in and out."""
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  K = s.checkpoint_every
+
+  def reverse(i, carry):
+    j = K - 1 - i
+    ct_rows, ct_values = carry
+    rows = tuple(states_ref[j, r, :] for r in range(num_rows))
+    d_rows, d_values = _step_vjp(s, k0 + j, rows, ct_rows, get, names)
+    return d_rows, {name: ct_values[name] + d_values[name] for name in names}
+
+  return jax.lax.fori_loop(0, K, reverse, carry)
+
+
+def _write_cotangents(ct_rows, ct_values, names, ct_rows_ref, ct_values_ref) -> None:
+  for r, value in enumerate(ct_rows):
+    ct_rows_ref[r, :] = value
+  for r, name in enumerate(names):
+    ct_values_ref[r, :] = ct_values[name]
+
+
+def _pallas_backward_split(s: _Settings, columns, checkpoints, ct_final, names):
+  """``_pallas_backward`` as two kernels per segment (``backward_form="split"``).
+
+  An XLA loop over the segments, last to first, launches a replay kernel (the
+  checkpointing forward's code: K samples from the segment's checkpoint into a
+  (K, S, B) buffer) and then a reverse kernel (the step's VJP over the buffer),
+  so that no kernel holds both; the cotangents pass between launches through
+  device memory. Same values as the one-kernel form.
+  """
+  table, index, batch, padded = _table(columns, s.dtype, s.block)
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  state_rows = _next_pow2(num_rows)
+  value_rows = _next_pow2(max(len(names), 1))
+  K = s.checkpoint_every
+  checkpoints = _pad(checkpoints, (s.num_segments, state_rows), padded)
+
+  def replay_kernel(table_ref, start_ref, k0_ref, states_ref):
+    get = lambda name: table_ref[index[name], :]
+    _replay_segment(s, k0_ref[0, :], tuple(start_ref[r, :] for r in range(num_rows)),
+                    states_ref, get)
+
+  def reverse_kernel(table_ref, states_ref, k0_ref, ct_rows_in_ref, ct_values_in_ref,
+                     ct_rows_ref, ct_values_ref):
+    get = lambda name: table_ref[index[name], :]
+    carry = (tuple(ct_rows_in_ref[r, :] for r in range(num_rows)),
+             {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
+    ct_rows, ct_values = _reverse_segment(s, k0_ref[0, :], states_ref, carry, get, names)
+    _write_cotangents(ct_rows, ct_values, names, ct_rows_ref, ct_values_ref)
+
+  def segment(i, carry):
+    c = s.num_segments - 1 - i
+    k0 = jnp.full((1, padded), c * K, jnp.int32)
+    (states,) = _pallas_call(s, replay_kernel, [table, checkpoints[c], k0],
+                             [(_next_pow2(K), state_rows, padded)])
+    return _pallas_call(s, reverse_kernel, [table, states, k0, *carry],
+                        [(state_rows, padded), (value_rows, padded)])
+
+  carry = (_pad(ct_final, (state_rows,), padded), jnp.zeros((value_rows, padded), s.dtype))
+  ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, carry)
   return (tuple(ct_rows[:num_rows, :batch]),
           {name: ct_values[r, :batch] for r, name in enumerate(names)})
 
@@ -369,9 +434,11 @@ _run.defvjp(_run_fwd, _run_bwd, symbolic_zeros=True)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
-                                             "backend", "checkpoint_every", "structure"))
+                                             "backend", "checkpoint_every", "structure",
+                                             "backward_form"))
 def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
-                 stage_form, backend, checkpoint_every=0, structure=None):
+                 stage_form, backend, checkpoint_every=0, structure=None,
+                 backward_form="one_kernel"):
   n = model.num_joints
   dtype = np.dtype(model.mass.dtype)
   columns = jax.vmap(functools.partial(fused_step.columns, structure=structure))(
@@ -379,7 +446,8 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
   columns = {name: jnp.asarray(value, dtype) for name, value in columns.items()}
   settings = _Settings(config, n, dtype, block, num_warps, stage_form, backend,
                        checkpoint_every or default_checkpoint_every(config),
-                       structure or fused_step.arm_type(model), fused_step.gain_fields(gains))
+                       structure or fused_step.arm_type(model), fused_step.gain_fields(gains),
+                       backward_form)
   return _unpack_metrics(_run(settings, columns), n, dtype)
 
 
@@ -448,7 +516,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    stage_form: str = "loop",
                    backend: Optional[str] = None, validate: bool = True,
                    checkpoint_every: int = 0,
-                   batch_bucket: Optional[int] = None) -> RolloutResult:
+                   batch_bucket: Optional[int] = None,
+                   backward_form: str = "one_kernel") -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
   Differentiable: ``jax.grad`` of any function of the metrics runs the
@@ -483,6 +552,10 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       gradients of the B real ones), so calls whose B varies compile once per
       bucket; None: ``DEFAULT_BATCH_BUCKET[backend]``; 0: at B, a compile per
       B (for a caller whose own jit fixes B, where padding only adds work).
+    backward_form: the GPU adjoint as one kernel (``"one_kernel"``) or, per
+      segment, a replay kernel and a reverse kernel (``"split"``: two smaller
+      kernels for Triton to compile, 2 T / K launches); same values. Pallas
+      backends only (``"xla"`` ignores it).
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -501,6 +574,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
+  if backward_form not in BACKWARD_FORMS:
+    raise ValueError(f"backward_form={backward_form!r} must be one of {list(BACKWARD_FORMS)}")
   if batch_bucket is None:
     batch_bucket = DEFAULT_BATCH_BUCKET[backend]
   validation.check_int("batch_bucket", batch_bucket, minimum=0)
@@ -530,7 +605,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     inputs = _pad_batch(inputs, size)
   metrics = _fused_batch(*inputs, config=config, block=block, num_warps=num_warps,
                          stage_form=stage_form, backend=backend,
-                         checkpoint_every=checkpoint_every, structure=structure)
+                         checkpoint_every=checkpoint_every, structure=structure,
+                         backward_form=backward_form)
   if size > batch:
     metrics = _take_batch(metrics, batch)
   return RolloutResult(metrics=metrics, series=None)

@@ -19,6 +19,8 @@
 #     value-and-grad at XLA_BATCH, checkpoint_every = 64, in a fifth process), then
 #     (MJX_LIMIT > 0) the MJX peer's value-and-grad (MJX_BATCH rollouts over 50 steps;
 #     needs the MuJoCo and MJX wheels);
+#     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
+#     (backward_form="split") in another process;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in a sixth process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process;
@@ -132,6 +134,12 @@ case "${PART:-fused}" in
         fused_gradient_ptxas_O0 python3 fused_gradient.py --batches ${BATCHES} --steps grad \
         --repeats 3 --name fused_gradient_ptxas_O0 --out-dir "$RES" \
         --cache-dir "$CACHE.O0" $LOCK >/dev/null) &
+    # The adjoint as a replay kernel and a reverse kernel per segment (smaller kernels).
+    [ "${SPLIT_LIMIT:-540}" -gt 0 ] && \
+      (step ${SPLIT_LIMIT:-540} fused_gradient_split python3 fused_gradient.py \
+        --batches ${BATCHES} --steps grad --backward-form split --repeats 3 \
+        --name fused_gradient_split --out-dir "$RES" --cache-dir "$CACHE.split" $LOCK \
+        >/dev/null) &
     # The fused step and its adjoint as XLA vector code on (B,) arrays (backend xla), in
     # case neither Triton compile of the backward kernel finishes.
     [ "${XLA_BACKEND_LIMIT:-480}" -gt 0 ] && \

@@ -55,11 +55,12 @@ def tuning_loss(metrics) -> jax.Array:
   return jnp.sum(per_joint, axis=-1)
 
 
-def fused_value_and_grad(config, checkpoint_every: int, backend=None):
+def fused_value_and_grad(config, checkpoint_every: int, backend=None,
+                         backward_form="one_kernel"):
   def loss(gains, plant, model, fault, reference):
     result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
                                   validate=False, checkpoint_every=checkpoint_every,
-                                  backend=backend)
+                                  backend=backend, backward_form=backward_form)
     return jnp.sum(tuning_loss(result.metrics))
   return jax.jit(jax.value_and_grad(loss))
 
@@ -151,6 +152,9 @@ def main():
   parser.add_argument("--mjx-horizon", type=float, default=0.05,
                       help="horizon of the mjx_grad step [s]")
   parser.add_argument("--repeats", type=int, default=3)
+  parser.add_argument("--backward-form", default="one_kernel", choices=fused.BACKWARD_FORMS,
+                      help="the adjoint as one kernel, or a replay and a reverse kernel per "
+                           "segment")
   parser.add_argument("--backend", default=None, choices=fused.BACKENDS,
                       help="the fused engine's backend (default: triton on a GPU); xla runs "
                            "the fused step and its adjoint as XLA vector code")
@@ -190,11 +194,11 @@ def main():
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
       compiled, timing = _timed(
-          fused_value_and_grad(config, k, args.backend), inputs, args.repeats, lock=lock,
+          fused_value_and_grad(config, k, args.backend, args.backward_form), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="grad_compiled", batch=batch, **t)))
       loss, grads = compiled(*inputs)
       record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
-                  backend=backend,
+                  backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],
                   loss=float(loss), grad_finite=bool(all(
                       np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))),
