@@ -18,7 +18,9 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   its checkpoint into a (K, S, B) buffer, then applies the VJP of the step
   (derived by JAX from the same straight-line code) from its last sample to
   its first, summing the inputs' cotangents. On a GPU the whole backward is
-  one kernel (one thread per rollout), as the forward is.
+  one kernel (one thread per rollout), as the forward is, or, with
+  ``backward_form="split"``, two kernels per segment (the replay, then the
+  reverse), each smaller for Triton to compile.
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are

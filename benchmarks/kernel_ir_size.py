@@ -1,6 +1,7 @@
 """Size of the fused engine's GPU kernels, measured on any machine.
 
-Lowers the fused forward and its value-and-grad for CUDA (Pallas' Triton
+Lowers the fused forward and its value-and-grad (the adjoint as one kernel,
+and as ``backward_form="split"``'s replay and reverse kernels) for CUDA (Pallas' Triton
 lowering, no GPU needed) and reports each Triton kernel's serialized IR (the
 MLIR bytecode XLA hands to Triton, in the escaped form the StableHLO text
 carries). Triton's compile time grows faster than linearly in kernel size,
@@ -51,15 +52,22 @@ def main():
                                   validate=False, backend="triton")
     return fused_gradient.tuning_loss(result.metrics)
 
-  def loss(gains, plant, model, fault, reference):
+  def loss(gains, plant, model, fault, reference, backward_form):
     result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
                                   validate=False, backend="triton",
-                                  checkpoint_every=args.checkpoint_every)
+                                  checkpoint_every=args.checkpoint_every,
+                                  backward_form=backward_form)
     return jnp.sum(fused_gradient.tuning_loss(result.metrics))
+
+  def value_and_grad(backward_form):
+    return jax.value_and_grad(lambda *a: loss(*a, backward_form=backward_form))
 
   rows = []
   programs = [("forward", forward, ["forward"]),
-              ("value-and-grad", jax.value_and_grad(loss), ["checkpointing forward", "backward"])]
+              ("value-and-grad", value_and_grad("one_kernel"),
+               ["checkpointing forward", "backward"]),
+              ("value-and-grad, split", value_and_grad("split"),
+               ["checkpointing forward", "replay", "reverse"])]
   for program, fn, kernels in programs:
     start = time.perf_counter()
     text = jax.jit(fn).trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()

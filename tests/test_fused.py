@@ -76,6 +76,9 @@ def test_fused_rejects_unsupported_config():
   with pytest.raises(ValueError, match="backend='cuda'"):
     fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
                          backend="cuda")
+  with pytest.raises(ValueError, match="backward_form='two'"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
+                         backward_form="two")
 
 
 @pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))

@@ -58,10 +58,10 @@ def _loss(metrics):
 WRT = ("gains", "fault", "plant", "model", "reference")
 
 
-def _fused_loss(config, backend, wrt_values, inputs):
+def _fused_loss(config, backend, wrt_values, inputs, backward_form="one_kernel"):
   merged = dict(inputs, **wrt_values)
   return _loss(fused.simulate_fused(**merged, config=config, block=2, backend=backend,
-                                    validate=False).metrics)
+                                    validate=False, backward_form=backward_form).metrics)
 
 
 def _xla_loss(config, wrt_values, inputs):
@@ -96,11 +96,14 @@ def _assert_trees_close(got, expected, rtol):
                                err_msg=jax.tree_util.keystr(path))
 
 
-@pytest.mark.parametrize("backend", ["xla", "interpret"])
-def test_fused_gradient_matches_xla_reverse_mode(backend):
+@pytest.mark.parametrize("backend, backward_form", [("xla", "one_kernel"),
+                                                   ("interpret", "one_kernel"),
+                                                   ("interpret", "split")])
+def test_fused_gradient_matches_xla_reverse_mode(backend, backward_form):
   inputs = _inputs()
   wrt = {k: inputs[k] for k in WRT}
-  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, backend)))(wrt, inputs)
+  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, backend,
+                                           backward_form=backward_form)))(wrt, inputs)
   expected = _xla_grad(CONFIG)
   _assert_trees_close(got, expected, RTOL)
   # Not vacuous: every gain and the fault move the loss.
@@ -163,8 +166,9 @@ def test_bounded_adaptive_law_on_both_engines_and_its_gradient():
     assert analytic == pytest.approx(numeric, rel=FD_RTOL), index
 
 
-@pytest.mark.parametrize("bounded", [False, True])
-def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded):
+@pytest.mark.parametrize("bounded, backward_form", [(False, "one_kernel"), (True, "one_kernel"),
+                                                   (False, "split")])
+def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form):
   inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
   if bounded:  # the projected adaptive law, Gains.psi_max
     inputs["gains"] = inputs["gains"]._replace(psi_max=jnp.full((2, 2), 40.0, jnp.float32))
@@ -172,11 +176,13 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded):
 
   def loss(gains):
     return _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config, block=2,
-                                      backend="triton", validate=False).metrics)
+                                      backend="triton", validate=False,
+                                      backward_form=backward_form).metrics)
 
   text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()
-  assert text.count("triton") >= 2  # the checkpointing forward and the backward kernel
+  # The checkpointing forward, and the backward kernel (split: replay and reverse).
+  assert text.count('ir = "') == (2 if backward_form == "one_kernel" else 3)
 
 
 def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
