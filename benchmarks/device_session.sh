@@ -19,6 +19,8 @@
 #     value-and-grad at XLA_BATCH, checkpoint_every = 64, in a fifth process), then
 #     (MJX_LIMIT > 0) the MJX peer's value-and-grad (MJX_BATCH rollouts over 50 steps;
 #     needs the MuJoCo and MJX wheels);
+#     ROBOT_LIMIT (default 480; 0: off) adds GRAD_ROBOT's (default panda; needs .whl/) fused
+#     and XLA forwards in another process;
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
@@ -134,6 +136,12 @@ case "${PART:-fused}" in
         fused_gradient_ptxas_O0 python3 fused_gradient.py --batches ${BATCHES} --steps grad \
         --repeats 3 --name fused_gradient_ptxas_O0 --out-dir "$RES" \
         --cache-dir "$CACHE.O0" $LOCK >/dev/null) &
+    # Another arm's fused and XLA forwards (issue of other robots), if MuJoCo can read its file.
+    [ "${ROBOT_LIMIT:-480}" -gt 0 ] && python3 -c "import mujoco" 2>/dev/null && \
+      (step ${ROBOT_LIMIT:-480} forward_${GRAD_ROBOT:-panda} python3 fused_gradient.py \
+        --robot ${GRAD_ROBOT:-panda} --batches ${BATCHES} --steps forward xla_forward \
+        --repeats 5 --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
+        --cache-dir "$CACHE.${GRAD_ROBOT:-panda}" $LOCK >/dev/null) &
     # The adjoint as a replay kernel and a reverse kernel per segment (smaller kernels).
     [ "${SPLIT_LIMIT:-540}" -gt 0 ] && \
       (step ${SPLIT_LIMIT:-540} fused_gradient_split python3 fused_gradient.py \

@@ -139,6 +139,8 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--batches", type=int, nargs="+", default=[16384])
   parser.add_argument("--horizon", type=float, default=4.0)
+  parser.add_argument("--robot", default="irb120", choices=common.ROBOTS,
+                      help="the arm (common.benchmark_robot); ur5e and panda need MuJoCo")
   parser.add_argument("--checkpoint-every", type=int, default=0,
                       help="K of the adjoint; 0: ceil(sqrt(steps))")
   parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
@@ -182,13 +184,15 @@ def main():
     with out.open("a") as f:
       f.write(json.dumps(row) + "\n")
 
-  record(dict(step="info", xla_flags=os.environ.get("XLA_FLAGS", ""), **info))
+  record(dict(step="info", robot=args.robot, xla_flags=os.environ.get("XLA_FLAGS", ""),
+              **info))
   config = common.paper_config(horizon=args.horizon)
   steps = config.num_steps
   k = args.checkpoint_every or fused.default_checkpoint_every(config)
   backend = args.backend or ("triton" if jax.default_backend() == "gpu" else "xla")
   for batch in args.batches:
-    plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32)
+    plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32,
+                                                               robot=args.robot)
     inputs = (gains, plant, model, fault, reference)
     grads = None
     if "grad" in args.steps:
