@@ -61,6 +61,7 @@ from asmc_jax.trajectory import Sinusoid
 
 BACKENDS = ("triton", "interpret", "xla")
 BACKWARD_FORMS = ("one_kernel", "split")
+DERIVATIVES = ("reverse", "forward")
 STAGE_FORMS = fused_step.STAGE_FORMS
 
 
@@ -437,10 +438,10 @@ _run.defvjp(_run_fwd, _run_bwd, symbolic_zeros=True)
 
 @functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
                                              "backend", "checkpoint_every", "structure",
-                                             "backward_form"))
+                                             "backward_form", "derivatives"))
 def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
                  stage_form, backend, checkpoint_every=0, structure=None,
-                 backward_form="one_kernel"):
+                 backward_form="one_kernel", derivatives="reverse"):
   n = model.num_joints
   dtype = np.dtype(model.mass.dtype)
   columns = jax.vmap(functools.partial(fused_step.columns, structure=structure))(
@@ -450,7 +451,8 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
                        checkpoint_every or default_checkpoint_every(config),
                        structure or fused_step.arm_type(model), fused_step.gain_fields(gains),
                        backward_form)
-  return _unpack_metrics(_run(settings, columns), n, dtype)
+  run = _run if derivatives == "reverse" else _forward
+  return _unpack_metrics(run(settings, columns), n, dtype)
 
 
 def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
@@ -519,7 +521,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    backend: Optional[str] = None, validate: bool = True,
                    checkpoint_every: int = 0,
                    batch_bucket: Optional[int] = None,
-                   backward_form: str = "one_kernel") -> RolloutResult:
+                   backward_form: str = "one_kernel",
+                   derivatives: str = "reverse") -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
   Differentiable: ``jax.grad`` of any function of the metrics runs the
@@ -558,6 +561,12 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       segment, a replay kernel and a reverse kernel (``"split"``: two smaller
       kernels for Triton to compile, 2 T / K launches); same values. Pallas
       backends only (``"xla"`` ignores it).
+    derivatives: ``"reverse"``: the discrete adjoint (``grad``, ``vjp``);
+      ``"forward"``: no adjoint, so that ``jax.jvp`` and ``jax.jacfwd`` work
+      (JAX's forward mode of the same step, in the same kernel form: a
+      tangent per direction, no checkpoints). Reverse mode of the
+      ``"forward"`` form is JAX's own: it stores every sample (``"xla"``)
+      or is refused (Pallas).
 
   Returns:
     ``RolloutResult`` with batched ``metrics`` and ``series=None``.
@@ -578,6 +587,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
   if backward_form not in BACKWARD_FORMS:
     raise ValueError(f"backward_form={backward_form!r} must be one of {list(BACKWARD_FORMS)}")
+  if derivatives not in DERIVATIVES:
+    raise ValueError(f"derivatives={derivatives!r} must be one of {list(DERIVATIVES)}")
   if batch_bucket is None:
     batch_bucket = DEFAULT_BATCH_BUCKET[backend]
   validation.check_int("batch_bucket", batch_bucket, minimum=0)
@@ -608,7 +619,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   metrics = _fused_batch(*inputs, config=config, block=block, num_warps=num_warps,
                          stage_form=stage_form, backend=backend,
                          checkpoint_every=checkpoint_every, structure=structure,
-                         backward_form=backward_form)
+                         backward_form=backward_form, derivatives=derivatives)
   if size > batch:
     metrics = _take_batch(metrics, batch)
   return RolloutResult(metrics=metrics, series=None)

@@ -21,6 +21,7 @@
 #     needs the MuJoCo and MJX wheels);
 #     ROBOT_LIMIT (default 480; 0: off) adds GRAD_ROBOT's (default panda; needs .whl/) fused
 #     and XLA forwards in another process;
+#     JVP_LIMIT (default 480; 0: off) adds forward mode for shared gains (--steps jvp);
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
@@ -142,6 +143,11 @@ case "${PART:-fused}" in
         --robot ${GRAD_ROBOT:-panda} --batches ${BATCHES} --steps forward xla_forward \
         --repeats 5 --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
         --cache-dir "$CACHE.${GRAD_ROBOT:-panda}" $LOCK >/dev/null) &
+    # Forward mode for shared gains (4 tangent directions), beside the reverse pass.
+    [ "${JVP_LIMIT:-480}" -gt 0 ] && \
+      (step ${JVP_LIMIT:-480} fused_jvp python3 fused_gradient.py --batches ${BATCHES} \
+        --steps jvp --repeats 3 --name fused_jvp --out-dir "$RES" --cache-dir "$CACHE.jvp" \
+        $LOCK >/dev/null) &
     # The adjoint as a replay kernel and a reverse kernel per segment (smaller kernels).
     [ "${SPLIT_LIMIT:-540}" -gt 0 ] && \
       (step ${SPLIT_LIMIT:-540} fused_gradient_split python3 fused_gradient.py \

@@ -14,6 +14,9 @@ soon as it finishes (so a run cut short keeps what it measured):
   against the XLA path's (``vmap`` of ``value_and_grad`` through
   ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
 * ``forward``: the fused forward alone, for the ratio;
+* ``jvp``: forward mode for shared gains (``fused_shared_gain_jvp``: every
+  rollout's derivatives with respect to alpha, a, psi0, delta shared by the
+  joints, 4 tangent directions), against the reverse pass of ``grad``;
 * ``xla_forward``: the XLA engine's forward (``jit(vmap(rollout))``, as
   ``simulate`` runs it) on the same batch, beside the fused forward;
 * ``xla_grad``: the XLA path's value-and-grad at ``--xla-batch``, for each
@@ -63,6 +66,29 @@ def fused_value_and_grad(config, checkpoint_every: int, backend=None,
                                   backend=backend, backward_form=backward_form)
     return jnp.sum(tuning_loss(result.metrics))
   return jax.jit(jax.value_and_grad(loss))
+
+
+SHARED_GAINS = ("alpha", "boundary", "psi0", "delta")
+
+
+def fused_shared_gain_jvp(config, backend=None):
+  """Forward mode for shared gains: every rollout's derivatives of its loss with
+  respect to alpha, a, psi0 and delta shared by all joints (4 directions, ``vmap``
+  of ``jax.jvp`` through ``derivatives="forward"``), the (B, 4) that a tuner of
+  shared gains needs."""
+  def loss(gains, plant, model, fault, reference):
+    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
+                                  validate=False, backend=backend, derivatives="forward")
+    return tuning_loss(result.metrics)
+
+  def run(gains, plant, model, fault, reference):
+    directions = [gains._replace(**{f: (jnp.ones_like if f == name else jnp.zeros_like)(
+        getattr(gains, f)) for f in SHARED_GAINS}) for name in SHARED_GAINS]
+    directions = jax.tree.map(lambda *x: jnp.stack(x), *directions)
+    jvp = lambda d: jax.jvp(lambda g: loss(g, plant, model, fault, reference), (gains,), (d,))
+    values, tangents = jax.vmap(jvp, out_axes=(None, 0))(directions)
+    return values, tangents.T
+  return jax.jit(run)
 
 
 def fused_forward(config, backend=None):
@@ -144,7 +170,8 @@ def main():
   parser.add_argument("--checkpoint-every", type=int, default=0,
                       help="K of the adjoint; 0: ceil(sqrt(steps))")
   parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
-                      choices=["grad", "check", "forward", "xla_forward", "xla_grad", "mjx_grad"])
+                      choices=["grad", "check", "forward", "jvp", "xla_forward", "xla_grad",
+                               "mjx_grad"])
   parser.add_argument("--check-batch", type=int, default=256)
   parser.add_argument("--xla-batch", type=int, default=1024)
   parser.add_argument("--xla-checkpoint-every", type=int, nargs="+", default=[64],
@@ -227,6 +254,15 @@ def main():
       record(dict(step="forward", batch=batch, num_steps=steps,
                   backend=backend,
                   robot_steps_per_s=batch * steps / timing["median_s"], **timing))
+    if "jvp" in args.steps:
+      compiled, timing = _timed(
+          fused_shared_gain_jvp(config, args.backend), inputs, args.repeats, lock=lock,
+          on_compiled=lambda t: record(dict(step="jvp_compiled", batch=batch, **t)))
+      _, tangents = compiled(*inputs)
+      record(dict(step="jvp", batch=batch, num_steps=steps, backend=backend, directions=4,
+                  robot_steps_per_s=batch * steps / timing["median_s"],
+                  tangents_finite=bool(np.all(np.isfinite(np.asarray(tangents)))),
+                  memory=common.compiled_memory(compiled), **timing))
     if "xla_forward" in args.steps:
       compiled, timing = _timed(
           common.batched_rollout(config), (plant, model, gains, fault, reference),

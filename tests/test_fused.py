@@ -79,6 +79,9 @@ def test_fused_rejects_unsupported_config():
   with pytest.raises(ValueError, match="backward_form='two'"):
     fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
                          backward_form="two")
+  with pytest.raises(ValueError, match="derivatives='both'"):
+    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
+                         derivatives="both")
 
 
 @pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))

@@ -319,3 +319,43 @@ def test_batches_of_one_bucket_compile_once(caplog):
 
   calls = [forward(5), forward(7), gradient(5), gradient(7), forward(5, 0), forward(7, 0)]
   assert [_fused_batch_compiles(caplog, call) for call in calls] == [1, 0, 2, 0, 1, 1]
+
+
+@pytest.mark.parametrize("backend", ["xla", "interpret"])
+def test_forward_mode_matches_xla_jvp(backend):
+  """``derivatives="forward"``: ``jax.jvp`` through the fused engine (no adjoint) equals
+  the XLA engine's forward mode, in a direction moving every gain and phi."""
+  inputs = _inputs()
+  primals = (inputs["gains"], inputs["fault"])
+  tangents = (jax.tree.map(jnp.ones_like, inputs["gains"]),
+              inputs["fault"]._replace(phi=jnp.full_like(inputs["fault"].phi, 0.5),
+                                       onset=jnp.zeros_like(inputs["fault"].onset)))
+
+  def fused_loss(gains, fault):
+    return _loss(fused.simulate_fused(**dict(inputs, gains=gains, fault=fault), config=CONFIG,
+                                      block=2, backend=backend, validate=False,
+                                      derivatives="forward").metrics)
+
+  def xla_loss(gains, fault):
+    return _loss(aj.simulate(**dict(inputs, gains=gains, fault=fault), config=CONFIG).metrics)
+
+  value, tangent = jax.jit(lambda: jax.jvp(fused_loss, primals, tangents))()
+  expected_value, expected_tangent = jax.jit(lambda: jax.jvp(xla_loss, primals, tangents))()
+  np.testing.assert_allclose(value, expected_value, rtol=RTOL)
+  np.testing.assert_allclose(tangent, expected_tangent, rtol=RTOL)
+  assert abs(float(tangent)) > 0
+
+
+def test_forward_mode_lowers_to_one_triton_kernel_for_cuda():
+  inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
+
+  def loss(gains):
+    return _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config, block=2,
+                                      backend="triton", validate=False,
+                                      derivatives="forward").metrics)
+
+  ones = jax.tree.map(jnp.ones_like, inputs["gains"])
+  text = jax.jit(lambda g: jax.jvp(loss, (g,), (ones,))).trace(inputs["gains"]).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert text.count('ir = "') == 1  # primal and tangent in one kernel
