@@ -67,21 +67,14 @@ def test_fused_rejects_unsupported_config():
   inputs = _inputs(2)
   with pytest.raises(ValueError, match="record_every"):
     fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=1))
-  with pytest.raises(ValueError, match="block"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
-                         block=3)
-  with pytest.raises(ValueError, match="stage_form='scan'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
-                         stage_form="scan")
-  with pytest.raises(ValueError, match="backend='cuda'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
-                         backend="cuda")
-  with pytest.raises(ValueError, match="backward_form='two'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
-                         backward_form="two")
-  with pytest.raises(ValueError, match="derivatives='both'"):
-    fused.simulate_fused(*inputs, config=aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0),
-                         derivatives="both")
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
+  bad = [(dict(block=3), "block"), (dict(stage_form="scan"), "stage_form='scan'"),
+         (dict(backend="cuda"), "backend='cuda'"),
+         (dict(backward_form="two"), "backward_form='two'"),
+         (dict(derivatives="both"), "derivatives='both'")]
+  for kwargs, message in bad:
+    with pytest.raises(ValueError, match=message):
+      fused.simulate_fused(*inputs, config=config, **kwargs)
 
 
 @pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
