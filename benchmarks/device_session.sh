@@ -25,7 +25,7 @@
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
-#     and adjoint as XLA vector code) value-and-grad and forward in a sixth process;
+#     and adjoint as XLA vector code) value-and-grad and forward in another process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process;
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
