@@ -56,11 +56,10 @@ from asmc_jax import fused_step
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
 from asmc_jax.robot import Robot
-from asmc_jax.rollout import RolloutConfig, RolloutResult
+from asmc_jax.rollout import BACKWARD_FORMS, RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
 
 BACKENDS = ("triton", "interpret", "xla")
-BACKWARD_FORMS = ("one_kernel", "split")
 DERIVATIVES = ("reverse", "forward")
 STAGE_FORMS = fused_step.STAGE_FORMS
 
@@ -83,6 +82,11 @@ class _Settings(NamedTuple):
   @property
   def num_segments(self) -> int:
     return -(-self.config.num_steps // self.checkpoint_every)
+
+
+def default_backend() -> str:
+  """``simulate_fused``'s backend when none is given: ``"triton"`` on a GPU, else ``"xla"``."""
+  return "triton" if jax.default_backend() == "gpu" else "xla"
 
 
 def _next_pow2(x: int) -> int:
@@ -521,7 +525,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
                    backend: Optional[str] = None, validate: bool = True,
                    checkpoint_every: int = 0,
                    batch_bucket: Optional[int] = None,
-                   backward_form: str = "one_kernel",
+                   backward_form: Optional[str] = None,
                    derivatives: str = "reverse") -> RolloutResult:
   """Batched rollouts (metrics only) as one GPU kernel; same results as ``simulate``.
 
@@ -560,7 +564,7 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     backward_form: the GPU adjoint as one kernel (``"one_kernel"``) or, per
       segment, a replay kernel and a reverse kernel (``"split"``: two smaller
       kernels for Triton to compile, 2 T / K launches); same values. Pallas
-      backends only (``"xla"`` ignores it).
+      backends only (``"xla"`` ignores it). None: ``config.backward_form``.
     derivatives: ``"reverse"``: the discrete adjoint (``grad``, ``vjp``);
       ``"forward"``: no adjoint, so that ``jax.jvp`` and ``jax.jacfwd`` work
       (JAX's forward mode of the same step, in the same kernel form: a
@@ -579,12 +583,13 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   if block < 1 or block & (block - 1):
     raise ValueError(f"block={block} must be a power of two")
   if backend is None:
-    backend = "triton" if jax.default_backend() == "gpu" else "xla"
+    backend = default_backend()
   if backend not in BACKENDS:
     raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS)}")
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
+  backward_form = config.backward_form if backward_form is None else backward_form
   if backward_form not in BACKWARD_FORMS:
     raise ValueError(f"backward_form={backward_form!r} must be one of {list(BACKWARD_FORMS)}")
   if derivatives not in DERIVATIVES:

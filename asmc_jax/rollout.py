@@ -29,6 +29,8 @@ from asmc_jax import chain as chain_lib
 from asmc_jax.robot import Robot
 from asmc_jax.trajectory import Sinusoid
 
+BACKWARD_FORMS = ("one_kernel", "split")  # the fused engine's GPU adjoint
+
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
@@ -51,7 +53,12 @@ class RolloutConfig:
     checkpoint_every: with ``record_every == 0``, rematerialise the scan in
       blocks of this many samples (``jax.checkpoint``) so reverse-mode memory
       grows with num_steps / checkpoint_every + checkpoint_every instead of
-      num_steps; 0 disables it.
+      num_steps; 0 disables it. The fused engine's adjoint takes it as its K
+      (checkpoints every K samples; 0: ceil(sqrt(num_steps))).
+    backward_form: the fused engine's adjoint on a GPU, one kernel
+      (``"one_kernel"``) or two per segment (``"split"``: smaller kernels for
+      Triton to compile); same values (``fused.simulate_fused``). The XLA
+      engine ignores it.
   """
 
   dt: float = 1e-3
@@ -65,6 +72,7 @@ class RolloutConfig:
   position_limit: float = 1e3
   velocity_limit: float = 1e4
   checkpoint_every: int = 0
+  backward_form: str = "one_kernel"
 
   def __post_init__(self):
     validation.check_positive_scalar("dt", self.dt)
@@ -81,6 +89,7 @@ class RolloutConfig:
     validation.check_positive_scalar("position_limit", self.position_limit)
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
     validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)
+    validation.check_choice("backward_form", self.backward_form, BACKWARD_FORMS)
     validation.check_rollout_config(self)
     validation.check_window(self)
 

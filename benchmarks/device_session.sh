@@ -32,6 +32,7 @@
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
 #     TUNE_SPEC=tuning/asmc_bounded.toml tunes the bounded adaptive law instead;
+#     BACKWARD_FORM=split takes the adjoint as two kernels per segment;
 #   PART=heldout: the held-out Monte-Carlo (sweeps/monte_carlo.toml, 10,000, float64,
 #     fused) with the paper's gains and with those of a PART=tune run carried back in
 #     runs/device_tune/ (adam/, cmaes/: gains.json, log.jsonl, report.json), then
@@ -181,8 +182,9 @@ case "${PART:-fused}" in
   tune)
     T=${TUNE_SECONDS:-150}
     SPEC=${TUNE_SPEC:-tuning/asmc_band.toml}
+    FORM=${BACKWARD_FORM:-one_kernel}  # split: if only the two-kernel adjoint compiles
     step 270 tune_adam python3 -m asmc_jax.cli.main tune "$SPEC" \
-      --out "$RES/adam" --no-progress --max-seconds $T
+      --out "$RES/adam" --no-progress --max-seconds $T --set rollout.backward_form=$FORM
     step 270 tune_cmaes python3 -m asmc_jax.cli.main tune "$SPEC" \
       --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
     ;;

@@ -216,7 +216,7 @@ def main():
   config = common.paper_config(horizon=args.horizon)
   steps = config.num_steps
   k = args.checkpoint_every or fused.default_checkpoint_every(config)
-  backend = args.backend or ("triton" if jax.default_backend() == "gpu" else "xla")
+  backend = args.backend or fused.default_backend()
   for batch in args.batches:
     plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32,
                                                                robot=args.robot)

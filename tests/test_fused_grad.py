@@ -172,12 +172,13 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form)
   inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
   if bounded:  # the projected adaptive law, Gains.psi_max
     inputs["gains"] = inputs["gains"]._replace(psi_max=jnp.full((2, 2), 40.0, jnp.float32))
-  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0)
+  # The form as RolloutConfig.backward_form (the tuning spec's rollout.backward_form).
+  config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0,
+                            backward_form=backward_form)
 
   def loss(gains):
     return _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config, block=2,
-                                      backend="triton", validate=False,
-                                      backward_form=backward_form).metrics)
+                                      backend="triton", validate=False).metrics)
 
   text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()

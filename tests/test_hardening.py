@@ -257,6 +257,7 @@ def test_a_scale_level_that_overflows_float32_is_refused_by_the_plan():
     ({"batch": {"train": 10**12}}, "batch.train"),
     ({"rollout": {"horizon": 0.5}}, "rollout.transient=1.0"),
     ({"rollout": {"horizon": 1e308}}, "horizon=1e+308"),
+    ({"rollout": {"backward_form": "two"}}, "rollout.backward_form='two'"),
     ({"seed": 1.5}, "seed=1.5"),
     ({"scenarios": {"phi": "list", "phi_list": [["a"] * 6]}}, "scenarios.phi_list[0]"),
 ])
@@ -268,8 +269,10 @@ def test_tuning_specs_with_wrong_types_are_refused(document, fragment):
 
 def test_tuning_spec_types_of_good_values_pass():
   spec = tuning.spec_from_dict({"optimizer": {"resample": True, "steps": 3},
-                                "init": {"alpha": 10}, "loss": {"cvar_fraction": 1}})
+                                "init": {"alpha": 10}, "loss": {"cvar_fraction": 1},
+                                "rollout": {"backward_form": "split"}})
   assert spec.optimizer.resample is True and spec.loss.cvar_fraction == 1
+  assert spec.rollout.backward_form == "split"
 
 
 # ---------------------------------------------------------------- CLI
