@@ -258,6 +258,7 @@ def test_a_scale_level_that_overflows_float32_is_refused_by_the_plan():
     ({"rollout": {"horizon": 0.5}}, "rollout.transient=1.0"),
     ({"rollout": {"horizon": 1e308}}, "horizon=1e+308"),
     ({"rollout": {"backward_form": "two"}}, "rollout.backward_form='two'"),
+    ({"loss": {"outlier_factor": 0.5}}, "loss.outlier_factor=0.5"),
     ({"seed": 1.5}, "seed=1.5"),
     ({"scenarios": {"phi": "list", "phi_list": [["a"] * 6]}}, "scenarios.phi_list[0]"),
 ])

@@ -412,20 +412,58 @@ def test_rollouts_past_the_trust_ratio_keep_only_the_direct_penalty_gradient(two
   (ref_value, _), _ = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
                                            LOSS)
   assert float(value) == float(ref_value)
-  weights = jax.grad(lambda c: tuning.risk_measure(c, "cvar", LOSS.cvar_fraction))(aux.costs)
+  _assert_assembled_from_rows(grad, gains, two_link, aux, strict)
+
+
+def _assert_assembled_from_rows(grad, gains, two_link, aux, loss):
+  """``grad`` is the risk-weighted sum of the rollouts' own gradients, a dropped
+  rollout's replaced by that of its stability penalty at a fixed trajectory."""
+  model, reference, scenarios, norms = two_link
+  weights = jax.grad(lambda c: tuning.risk_measure(c, loss.risk, loss.cvar_fraction))(aux.costs)
   expected = 0.0
   for b in range(2):
     one = jax.tree.map(lambda x: x[b], scenarios)
     if aux.dropped[b]:
       metrics = jax.tree.map(lambda x: x[b], aux.metrics)
       g = jax.grad(lambda g_: tuning.stability_penalty(
-          tuning_loss._direct_stability_ratio(g_, metrics, CONFIG.dt), strict))(gains)
+          tuning_loss._direct_stability_ratio(g_, metrics, CONFIG.dt), loss))(gains)
     else:
       g = _rollout_cost_grad(gains, one.plant, one.fault, model, reference, norms)
     expected = jax.tree.map(lambda e, x: e + weights[b] * x, expected, g) if b else \
         jax.tree.map(lambda x: weights[b] * x, g)
   for field in ("alpha", "boundary", "delta"):
     np.testing.assert_allclose(getattr(grad, field), getattr(expected, field), rtol=1e-10)
+
+
+def test_an_outlying_gradient_row_keeps_only_the_direct_penalty_gradient(two_link):
+  """``loss.outlier_factor``: the row far above the batch's median (here, of two rows,
+  the larger one) is replaced as a row past the trust ratio is."""
+  model, reference, scenarios, norms = two_link
+  gains = tuning.paper_gains("asmc", num_joints=2)
+  outlying = dataclasses.replace(LOSS, risk="mean", outlier_factor=1.01)
+  (_, aux), grad = tuning.loss_and_grad(gains, scenarios, model, reference, norms, CONFIG,
+                                        outlying)
+  sizes = []
+  for b in range(2):
+    one = jax.tree.map(lambda x: x[b], scenarios)
+    row = _rollout_cost_grad(gains, one.plant, one.fault, model, reference, norms)
+    sizes.append(np.sqrt(sum(np.sum((np.asarray(g) * np.asarray(r)) ** 2)
+                             for g, r in zip(jax.tree.leaves(gains), jax.tree.leaves(row)))))
+  assert max(sizes) > 1.01 * np.mean(sizes)  # an outlier to find
+  np.testing.assert_array_equal(aux.dropped, np.asarray(sizes) == max(sizes))
+  _assert_assembled_from_rows(grad, gains, two_link, aux, outlying)
+
+
+def test_outlier_rows_measure_in_log_gain_units_against_the_counted_rows():
+  gains = aj.controllers.Gains(alpha=jnp.array([1.0, 100.0]), boundary=jnp.array([1.0, 1.0]),
+                               delta=None, psi0=None)
+  rows = gains._replace(alpha=jnp.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.05], [1e6, 0.0],
+                                         [0.0, 0.0], [50.0, 0.0]]),
+                        boundary=jnp.zeros((6, 2)))
+  # |gains * row|: 1, 1, 5 (0.05 on the gain of 100), 1e6 (dropped already), 0 (no weight), 50
+  dropped = jnp.array([False, False, False, True, False, False])
+  flagged = tuning_loss._outlier_rows(gains, rows, dropped, 4.0)  # median of 1, 1, 5, 50: 3
+  np.testing.assert_array_equal(flagged, [False, False, False, True, False, True])
 
 
 def test_direct_stability_ratio_at_the_bound_moves_with_psi_max_only():

@@ -34,8 +34,9 @@ keeps the gains below ``margin`` (0.5 by default), ``half_dt_check`` re-evaluate
 with dt halved, and ``discrete_time_report`` flags gains past the margin.
 Near the limit the derivative through the rollout itself explodes, so the
 gradient is assembled per rollout: one with r above ``trust_ratio`` (1 by
-default) or with a non-finite gradient contributes only its penalty's
-derivative at a fixed trajectory (``_batch_loss_and_grad``).
+default), with a non-finite gradient, or (``outlier_factor``) with a gradient
+far above the batch's median contributes only its penalty's derivative at a
+fixed trajectory (``_batch_loss_and_grad``).
 
 Everything heavy is one of three jitted functions of the gains,
 ``loss_and_grad``, ``evaluate`` and (CMA-ES) ``population_loss``; each runs

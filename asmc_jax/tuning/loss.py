@@ -7,8 +7,8 @@ and budgets on batch means.
 ``evaluate`` and ``loss_and_grad`` are the two jitted functions of the gains
 that run the rollouts (``rollout`` under ``vmap``, or the fused engine). The
 gradient is assembled per rollout (``_batch_loss_and_grad``), so a rollout
-past ``trust_ratio`` or with a non-finite gradient is steered by its penalty
-alone.
+past ``trust_ratio``, with a non-finite gradient or (``outlier_factor``) with
+an outlying one is steered by its penalty alone.
 """
 
 import functools
@@ -60,8 +60,9 @@ class LossAux(NamedTuple):
     stability_penalty: (B,).
     metrics: the rollouts' ``Metrics`` (leading axis B).
     dropped: (B,) rollouts whose trajectory derivative was left out of the
-      gradient: past ``trust_ratio``, or a finite cost with a non-finite
-      gradient (``loss_and_grad``; all False from ``evaluate``).
+      gradient: past ``trust_ratio``, a finite cost with a non-finite
+      gradient, or an outlying one (``outlier_factor``) (``loss_and_grad``;
+      all False from ``evaluate``).
     violation: (2,) g_k = batch mean / budget - 1 of chattering and effort
       (``spec.BUDGETED``; 0 where there is no budget).
     constraint: () the budgets' term of the loss.
@@ -306,6 +307,19 @@ def _all_finite_per_row(tree) -> jax.Array:
   return functools.reduce(jnp.logical_and, leaves)
 
 
+def _outlier_rows(gains: controllers.Gains, rows: controllers.Gains, dropped: jax.Array,
+                  factor: float) -> jax.Array:
+  """(B,) whether row b's |gains * row_b| exceeds ``factor`` times the median of the
+  rows that count: not already ``dropped``, finite and not zero (a row the risk
+  gives no weight, e.g. outside CVaR's tail; ``LossSpec.outlier_factor``)."""
+  squares = [jnp.sum(jnp.reshape((g * r) ** 2, (r.shape[0], -1)), axis=1)
+             for g, r in zip(jax.tree.leaves(gains), jax.tree.leaves(rows))]
+  norms = jnp.sqrt(functools.reduce(jnp.add, squares))
+  counted = ~dropped & jnp.isfinite(norms) & (norms > 0)
+  median = jnp.nanmedian(jnp.where(counted, norms, jnp.nan))
+  return norms > factor * median
+
+
 def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
                          reference, normalizers: jax.Array, config: RolloutConfig,
                          loss: LossSpec, engine: str = "xla", q0=None, multipliers=None):
@@ -317,7 +331,8 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
   d loss / d gains as row b: the risk's weight times d cost_b / d gains plus
   the budgets' derivative through its chattering and effort X_b. A rollout
   past ``loss.trust_ratio``, or whose cost is finite but whose row is not, is
-  "dropped" (``aux.dropped``): its row is replaced by the risk's weight times
+  "dropped" (``aux.dropped``), and so is one whose row is an outlier
+  (``loss.outlier_factor``): its row is replaced by the risk's weight times
   the derivative of its stability penalty with the trajectory held fixed,
   which still pushes its gains back from the limit. With nothing dropped this
   is ``grad(batch_loss)``.
@@ -354,6 +369,9 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
       rows, = pullback(weights)
   untrusted = jnp.max(parts.ratio, axis=-1) > loss.trust_ratio
   dropped = jnp.isfinite(costs) & (untrusted | ~_all_finite_per_row(rows))
+  if loss.outlier_factor:
+    dropped = dropped | (jnp.isfinite(costs) & _outlier_rows(gains, rows, dropped,
+                                                             loss.outlier_factor))
   metrics = jax.lax.stop_gradient(parts.metrics)
   direct = jax.vmap(jax.grad(lambda g, m: stability_penalty(bounded_ratio(
       g, _direct_stability_ratio(g, m, config.dt), config.dt), loss)),

@@ -143,6 +143,13 @@ class LossSpec:
       with the trajectory held fixed: the derivative through a loop this close
       to the sampling limit grows geometrically with the horizon (measured on
       the IRB 120 over 2 s: |grad| ~1e3 below 1.25, 1e9 to inf above 1.5).
+    outlier_factor: a rollout whose gradient row, measured as
+      |gains * d cost_b / d gains| (the derivative in log-gain units, over
+      every gain), exceeds this many times the median of the batch's other
+      rows is treated like one past ``trust_ratio``; 0: off. Near the sampled
+      limit a few rollouts' rows can be 1e5-1e6 times the median (the bounded
+      law at dt psi_max / a = 1.8 on 32 scenarios of 4 s: 2 of 32), and after
+      clipping the step follows them alone.
   """
 
   ise_weight: float = 1.0
@@ -165,6 +172,7 @@ class LossSpec:
   stability_weight: float = 100.0
   divergence_penalty: float = 10.0
   trust_ratio: float = 1.0
+  outlier_factor: float = 0.0
 
   @property
   def budgets(self) -> tuple[float, ...]:
@@ -370,6 +378,10 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_positive_scalar("loss.constraint_weight", l.constraint_weight)
   validation.check_positive_scalar("loss.stability_margin", l.stability_margin)
   validation.check_positive_scalar("loss.trust_ratio", l.trust_ratio)
+  validation.check_finite_scalar("loss.outlier_factor", l.outlier_factor)
+  if l.outlier_factor != 0 and l.outlier_factor <= 1:
+    raise ValueError(f"loss.outlier_factor={l.outlier_factor} is not allowed; it must be > 1 "
+                     "(a multiple of the median row), or 0 (off)")
   o = spec.optimizer
   validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
   validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
