@@ -10,7 +10,7 @@ whether a few rollouts carry the clipped step.
 Usage:
   python benchmarks/tuning_gradient_rows.py tuning/asmc_bounded.toml --batch 32
   python benchmarks/tuning_gradient_rows.py tuning/asmc_bounded.toml --batch 32 \\
-      --out benchmarks/results/tuning_gradient_rows_bounded_b32_cpu.md
+      --out benchmarks/results/outlier_rows_cpu/gradient_rows_b32.md
 """
 
 import argparse

@@ -145,8 +145,9 @@ class LossSpec:
       the IRB 120 over 2 s: |grad| ~1e3 below 1.25, 1e9 to inf above 1.5).
     outlier_factor: a rollout whose gradient row, measured as
       |gains * d cost_b / d gains| (the derivative in log-gain units, over
-      every gain), exceeds this many times the median of the batch's other
-      rows is treated like one past ``trust_ratio``; 0: off. Near the sampled
+      every gain), exceeds this many times the median of the batch's rows
+      (those not dropped already) is treated like one past ``trust_ratio``;
+      0: off. Near the sampled
       limit a few rollouts' rows can be 1e5-1e6 times the median (the bounded
       law at dt psi_max / a = 1.8 on 32 scenarios of 4 s: 2 of 32), and after
       clipping the step follows them alone.
