@@ -32,8 +32,7 @@ def _rows(spec):
 
   grads = jax.jit(jax.vmap(jax.value_and_grad(one, has_aux=True), in_axes=(None, 0, 0)))
   (costs, parts), rows = grads(run.init, run.train.plant, run.train.fault)
-  sizes = np.sqrt(sum(np.sum((np.asarray(g) * np.asarray(r)) ** 2, axis=1)
-                      for g, r in zip(jax.tree.leaves(run.init), jax.tree.leaves(rows))))
+  sizes = np.asarray(tuning_loss.gradient_row_sizes(run.init, rows))
   return sizes, np.asarray(costs), np.asarray(parts.ratio).max(axis=-1)
 
 

@@ -307,14 +307,20 @@ def _all_finite_per_row(tree) -> jax.Array:
   return functools.reduce(jnp.logical_and, leaves)
 
 
-def _outlier_rows(gains: controllers.Gains, rows: controllers.Gains, dropped: jax.Array,
-                  factor: float) -> jax.Array:
-  """(B,) whether row b's |gains * row_b| exceeds ``factor`` times the median of the
-  rows that count: not already ``dropped``, finite and not zero (a row the risk
-  gives no weight, e.g. outside CVaR's tail; ``LossSpec.outlier_factor``)."""
+def gradient_row_sizes(gains: controllers.Gains, rows: controllers.Gains) -> jax.Array:
+  """(B,) |gains * row_b| over every gain: rollout b's gradient row ((B, n) leaves) in
+  log-gain units, the measure of ``LossSpec.outlier_factor``."""
   squares = [jnp.sum(jnp.reshape((g * r) ** 2, (r.shape[0], -1)), axis=1)
              for g, r in zip(jax.tree.leaves(gains), jax.tree.leaves(rows))]
-  norms = jnp.sqrt(functools.reduce(jnp.add, squares))
+  return jnp.sqrt(functools.reduce(jnp.add, squares))
+
+
+def _outlier_rows(gains: controllers.Gains, rows: controllers.Gains, dropped: jax.Array,
+                  factor: float) -> jax.Array:
+  """(B,) whether row b's ``gradient_row_sizes`` exceeds ``factor`` times the median
+  of the rows that count: not already ``dropped``, finite and not zero (a row the
+  risk gives no weight, e.g. outside CVaR's tail; ``LossSpec.outlier_factor``)."""
+  norms = gradient_row_sizes(gains, rows)
   counted = ~dropped & jnp.isfinite(norms) & (norms > 0)
   median = jnp.nanmedian(jnp.where(counted, norms, jnp.nan))
   return norms > factor * median
