@@ -66,7 +66,7 @@ def heldout(spec: Path, gains, size: int, summary: Path, log: Path) -> dict:
 def table(rows: dict) -> str:
   lines = ["| gains | " + " | ".join(KEYS) + " |", "|---" * (len(KEYS) + 1) + "|"]
   for name, row in rows.items():
-    lines.append(f"| {name} | " + " | ".join(_fmt(row[k]) for k in KEYS) + " |")
+    lines.append(f"| {name} | " + " | ".join(_fmt(row.get(k)) for k in KEYS) + " |")
   return "\n".join(lines)
 
 
