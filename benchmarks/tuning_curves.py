@@ -29,12 +29,24 @@ def load_run(folder: Path) -> dict:
   return dict(steps=lines, report=report)
 
 
+def best_so_far(steps: list, key: str, initial: float = math.inf):
+  """(x, best validation loss up to x, the start's included) over the steps with a finite
+  validation loss; x starts at 0 with the start's loss."""
+  points = [(s[key], s["val_loss"]) for s in steps
+            if s.get("val_loss") is not None and math.isfinite(s["val_loss"])]
+  xs = [0.0] + [x for x, _ in points]
+  best, ys = initial, [initial]
+  for _, y in points:
+    best = min(best, y)
+    ys.append(best)
+  return xs, ys
+
+
 def best_until(steps: list, key: str, limit: float, initial: float = math.inf) -> float:
   """The best validation loss among the start (``initial``) and the steps with ``key`` <=
   ``limit``: the loss of the best gains a run has at that point (nan if none)."""
-  values = [s["val_loss"] for s in steps
-            if s[key] <= limit and s.get("val_loss") is not None and math.isfinite(s["val_loss"])]
-  best = min(values + [initial])
+  xs, ys = best_so_far(steps, key, initial)
+  best = min(y for x, y in zip(xs, ys) if x <= limit)
   return best if math.isfinite(best) else float("nan")
 
 
@@ -65,19 +77,6 @@ def curves_table(runs: dict, seconds=SECONDS) -> str:
     rows.append(f"| {name} | " + " | ".join(
         _fmt(best_until(run["steps"], "rollouts", b, initial)) for b in budgets) + " |")
   return "\n".join(rows)
-
-
-def best_so_far(steps: list, key: str, initial: float):
-  """(x, best validation loss up to x, the start's included) over the steps with a finite
-  validation loss; x starts at 0 with the start's loss."""
-  points = [(s[key], s["val_loss"]) for s in steps
-            if s.get("val_loss") is not None and math.isfinite(s["val_loss"])]
-  xs = [0.0] + [x for x, _ in points]
-  best, ys = initial, [initial]
-  for _, y in points:
-    best = min(best, y)
-    ys.append(best)
-  return xs, ys
 
 
 def curves_figure(runs: dict):
