@@ -19,6 +19,7 @@ from asmc_jax import sweep
 from asmc_jax.sweep.plan import expand
 from asmc_jax.sweep.store import ChunkGrid, StoreDamagedError, ZarrStore
 
+from conftest import IN_PROCESS_XLA_FLAGS  # pylint: disable=wrong-import-order
 from test_sweep import TINY, TINY_TOML, _env, run_concurrently  # pylint: disable=wrong-import-order
 
 SUBPROCESS_TIMEOUT = 600
@@ -154,7 +155,9 @@ ZarrStore.write_chunk = slow_write
 from asmc_jax.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """
-  env = _env(tmp_path, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+  # Compiled as the fixture's in-process run was, so that the datasets compare bitwise.
+  env = _env(tmp_path,
+             XLA_FLAGS=f"{IN_PROCESS_XLA_FLAGS} --xla_force_host_platform_device_count=1")
   run_concurrently(
       [[sys.executable, "-c", code, "sweep", "tiny.toml", "--out", str(out), "--no-progress",
         "--cpu-devices", "1", "--summary-json", str(tmp_path / f"run{i}.json")]
