@@ -4,9 +4,10 @@ The adjoint (``asmc_jax.fused``'s ``custom_vjp``) runs here as XLA vector code
 and in Pallas' interpreter (the GPU kernel's plumbing); the Triton form is
 only lowered. Two links of the IRB 120, float64, 30 samples, K = 7 (so the
 last segment has identity steps), gains inside the boundary layer (so
-d/da is not zero) and one rollout that diverges. Last, the batch buckets: a
-batch of 5 run padded to 8 gives the unpadded metrics and gradients, and
-batches of one bucket compile once.
+d/da is not zero), the bounded adaptive law binding on some joints, and a
+pair of rollouts of which one diverges (``MIXED``). Last, the batch buckets:
+batches of one bucket compile once, and a batch of 5 run padded to 8 gives
+the unpadded metrics and gradients.
 """
 
 import dataclasses
@@ -25,15 +26,18 @@ RTOL = 1e-8  # float64, fused adjoint vs XLA reverse mode
 FD_RTOL = 1e-5  # central differences, step 1e-6 relative
 
 CONFIG = aj.RolloutConfig(horizon=0.03, transient=0.01, record_every=0, checkpoint_every=7)
-DIVERGING = aj.RolloutConfig(horizon=0.03, transient=0.01, record_every=0,
-                             checkpoint_every=7, position_limit=2e-3)
+# max |q| of the two rollouts is about 0.028 and 0.022 rad: the first diverges late in the
+# horizon (after the transient), the second never (asserted where it is used).
+MIXED = dataclasses.replace(CONFIG, position_limit=0.025)
+# Gains.psi_max of the bounded adaptive law: it binds on (0, 0) and (1, 0) (asserted).
+PSI_MAX = jnp.array([[45.0, 1e3], [12.0, 22.0]])
 
 
 def _two_link(robot):
   return jax.tree.map(lambda x: x if x.ndim == 0 else x[:2], robot)
 
 
-def _inputs(batch=2):
+def _inputs(batch=2, bounded=False):
   nominal = _two_link(aj.irb120(jnp.float64))
   plant = aj.random_parameter_errors(jax.random.key(5), nominal, 0.1, batch)
   tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), tree)
@@ -41,6 +45,8 @@ def _inputs(batch=2):
                    boundary=jnp.array([[8.0, 10.0], [12.0, 6.0]]),
                    psi0=jnp.array([[30.0, 20.0], [5.0, 0.0]]),
                    delta=jnp.array([[300.0, 0.0], [100.0, 300.0]]))
+  if bounded:
+    gains = gains._replace(psi_max=PSI_MAX)
   fault = aj.Fault(jnp.array([[0.5, 0.8], [0.9, 0.6]]), jnp.array([0.0, 0.01]))
   reference = tile(aj.Sinusoid(jnp.array([2.0, 1.5]), jnp.full(2, jnp.pi), jnp.zeros(2),
                                jnp.zeros(2)))
@@ -70,10 +76,11 @@ def _xla_loss(config, wrt_values, inputs):
 
 
 @functools.lru_cache(maxsize=None)
-def _xla_grad(config):
-  inputs = _inputs()
+def _xla_value_and_grad(config):
+  """The reference: XLA reverse mode, bounded law, on the ``_inputs(bounded=True)`` pair."""
+  inputs = _inputs(bounded=True)
   wrt = {k: inputs[k] for k in WRT}
-  return jax.jit(jax.grad(functools.partial(_xla_loss, config)))(wrt, inputs)
+  return jax.jit(jax.value_and_grad(functools.partial(_xla_loss, config)))(wrt, inputs)
 
 
 def _symmetric_inertia(grads):
@@ -100,34 +107,43 @@ def _assert_trees_close(got, expected, rtol):
                                                    ("interpret", "one_kernel"),
                                                    ("interpret", "split")])
 def test_fused_gradient_matches_xla_reverse_mode(backend, backward_form):
-  inputs = _inputs()
+  """Bounded law, one rollout of the pair diverging: the value and the gradient."""
+  inputs = _inputs(bounded=True)
+  diverged = aj.simulate(**inputs, config=MIXED).metrics.diverged
+  np.testing.assert_array_equal(np.asarray(diverged), [True, False])
   wrt = {k: inputs[k] for k in WRT}
-  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, backend,
-                                           backward_form=backward_form)))(wrt, inputs)
-  expected = _xla_grad(CONFIG)
+  value, got = jax.jit(jax.value_and_grad(functools.partial(
+      _fused_loss, MIXED, backend, backward_form=backward_form)))(wrt, inputs)
+  expected_value, expected = _xla_value_and_grad(MIXED)
+  np.testing.assert_allclose(float(value), float(expected_value), rtol=RTOL)
   _assert_trees_close(got, expected, RTOL)
-  # Not vacuous: every gain and the fault move the loss.
-  for leaf in jax.tree.leaves(got["gains"]) + [got["fault"].phi]:
+  # Not vacuous: every gain and the fault of both rollouts move the loss; the bound
+  # moves it where it binds.
+  gains = got["gains"]
+  for leaf in [gains.alpha, gains.boundary, gains.psi0, gains.delta, got["fault"].phi]:
     assert np.all(np.abs(np.asarray(leaf)) > 0)
+  assert np.all(np.abs(np.asarray(gains.psi_max)[:, 0]) > 0)
 
 
-def test_fused_gradient_of_diverging_rollouts_matches_xla():
-  inputs = _inputs()
-  metrics = fused.simulate_fused(**inputs, config=DIVERGING, block=2, backend="xla").metrics
-  assert bool(np.all(np.asarray(metrics.diverged)))
-  wrt = {k: inputs[k] for k in WRT}
-  got = jax.jit(jax.grad(functools.partial(_fused_loss, DIVERGING, "xla")))(wrt, inputs)
-  _assert_trees_close(got, _xla_grad(DIVERGING), RTOL)
+def test_bounded_adaptive_law_caps_psi_hat():
+  """psi_hat <= psi_max (``Gains.psi_max``) and the bound binds on some joints. (Its
+  gradient: the tests above and below.)"""
+  free = aj.simulate(**_inputs(), config=CONFIG).metrics.final_psi_hat
+  capped = aj.simulate(**_inputs(bounded=True), config=CONFIG).metrics.final_psi_hat
+  np.testing.assert_array_equal(capped, np.minimum(free, PSI_MAX))
+  binds = np.asarray(free) > np.asarray(PSI_MAX)
+  np.testing.assert_array_equal(binds[:, 0], [True, True])
 
 
 def test_fused_gradient_matches_central_differences():
-  inputs = _inputs()
+  inputs = _inputs(bounded=True)
   loss = jax.jit(lambda w: _fused_loss(CONFIG, "xla", w, inputs))
   grad = jax.jit(jax.grad(lambda w: _fused_loss(CONFIG, "xla", w, inputs)))
   wrt = {"gains": inputs["gains"], "fault": inputs["fault"], "plant": inputs["plant"]}
   g = grad(wrt)
   picks = [("gains", lambda t: t.alpha, (0, 1)), ("gains", lambda t: t.boundary, (1, 0)),
            ("gains", lambda t: t.psi0, (0, 0)), ("gains", lambda t: t.delta, (1, 1)),
+           ("gains", lambda t: t.psi_max, (0, 0)), ("gains", lambda t: t.psi_max, (1, 0)),
            ("fault", lambda t: t.phi, (0, 0)), ("plant", lambda t: t.mass, (0, 1)),
            ("plant", lambda t: t.dh_a, (1, 0))]
   for group, field, index in picks:
@@ -137,33 +153,8 @@ def test_fused_gradient_matches_central_differences():
         lambda leaf: leaf.at[index].add(d) if leaf is field(wrt[group]) else leaf, wrt[group])}
     numeric = (float(loss(shift(h))) - float(loss(shift(-h)))) / (2 * h)
     analytic = float(field(g[group])[index])
+    assert analytic != 0.0, (group, index)
     assert analytic == pytest.approx(numeric, rel=FD_RTOL, abs=1e-9), (group, index)
-
-
-def test_bounded_adaptive_law_on_both_engines_and_its_gradient():
-  """psi_hat <= psi_max (``Gains.psi_max``): the bound binds on some joints, the
-  fused engine's metrics and adjoint equal the XLA engine's, and d/d psi_max equals
-  central differences."""
-  inputs = _inputs()
-  psi_max = jnp.array([[45.0, 1e3], [12.0, 22.0]])
-  bounded = dict(inputs, gains=inputs["gains"]._replace(psi_max=psi_max))
-  free = aj.simulate(**inputs, config=CONFIG).metrics.final_psi_hat
-  capped = aj.simulate(**bounded, config=CONFIG).metrics.final_psi_hat
-  np.testing.assert_array_equal(capped, np.minimum(free, psi_max))
-  assert np.sum(np.asarray(free) > np.asarray(psi_max)) >= 2  # the bound binds
-  wrt = {"gains": bounded["gains"]}
-  xla = jax.jit(jax.grad(functools.partial(_xla_loss, CONFIG)))(wrt, bounded)
-  got = jax.jit(jax.grad(functools.partial(_fused_loss, CONFIG, "xla")))(wrt, bounded)
-  _assert_trees_close(got, xla, RTOL)
-  loss = jax.jit(lambda cap: _xla_loss(CONFIG, {"gains": bounded["gains"]._replace(
-      psi_max=cap)}, inputs))
-  for index in [(0, 0), (1, 0)]:
-    h = 1e-6 * float(psi_max[index])
-    numeric = (float(loss(psi_max.at[index].add(h)))
-               - float(loss(psi_max.at[index].add(-h)))) / (2 * h)
-    analytic = float(got["gains"].psi_max[index])
-    assert analytic != 0.0
-    assert analytic == pytest.approx(numeric, rel=FD_RTOL), index
 
 
 @pytest.mark.parametrize("bounded, backward_form", [(False, "one_kernel"), (True, "one_kernel"),
@@ -217,8 +208,8 @@ def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
 
 def test_xla_reverse_mode_with_rematerialised_blocks_equals_plain_reverse_mode():
   """``checkpoint_every > 0`` (blocks of ``jax.checkpoint``) changes memory, not the gradient."""
-  plain = _xla_grad(dataclasses.replace(CONFIG, checkpoint_every=0))
-  _assert_trees_close(_xla_grad(CONFIG), plain, 1e-12)
+  _, plain = _xla_value_and_grad(dataclasses.replace(MIXED, checkpoint_every=0))
+  _assert_trees_close(_xla_value_and_grad(MIXED)[1], plain, 1e-12)
 
 
 # --- Batch buckets: B = 5 runs padded to 8 -----------------------------------------
@@ -245,17 +236,7 @@ def test_bucket_size_is_a_power_of_two_then_a_multiple_of_the_bucket():
   assert fused.bucket_size(5, 16384, minimum=32) == 32
   assert fused.bucket_size(40000, 16384, minimum=32) == 49152
   assert fused.bucket_size(5, 0) == 5
-
-
-def test_padded_batch_gives_the_unpadded_metrics():
-  inputs = _batch_of(5)
   assert fused.bucket_size(5, fused.DEFAULT_BATCH_BUCKET["xla"]) == 8
-  padded = fused.simulate_fused(**inputs, config=CONFIG, backend="xla").metrics
-  exact = fused.simulate_fused(**inputs, config=CONFIG, backend="xla", batch_bucket=0).metrics
-  for name in aj.Metrics._fields:
-    a, b = np.asarray(getattr(padded, name)), np.asarray(getattr(exact, name))
-    assert a.shape == b.shape, name
-    np.testing.assert_allclose(a, b, rtol=BUCKET_RTOL, atol=0.0, err_msg=name)
 
 
 def test_padded_rows_pass_no_cotangent():
@@ -274,52 +255,51 @@ def test_padded_rows_pass_no_cotangent():
     assert np.all(np.abs(np.asarray(leaf[:5])) > 0)
 
 
-def test_gradients_through_padded_batch_match_unpadded():
-  """Per-rollout gains (alpha, psi0: (B, n)) and shared ones (boundary, delta:
-  (n,)) and a shared reference, broadcast by ``simulate``: the padding rows
-  add to none of them. (Fused against XLA: the tests above.)"""
-  inputs = _batch_of(5)
-  gains = inputs["gains"]
-  wrt = {"gains": gains._replace(boundary=gains.boundary[1], delta=gains.delta[1]),
-         "reference": jax.tree.map(lambda x: x[0], inputs["reference"])}
-
-  def loss(batch_bucket, wrt):
-    return _loss(aj.simulate(**dict(inputs, **wrt), config=CONFIG, engine="fused",
-                             batch_bucket=batch_bucket).metrics)
-
-  padded = jax.grad(functools.partial(loss, None))(wrt)
-  exact = jax.grad(functools.partial(loss, 0))(wrt)
-  assert padded["gains"].alpha.shape == (5, 2) and padded["gains"].delta.shape == (2,)
-  _assert_trees_close(padded, exact, BUCKET_RTOL)
-  for leaf in jax.tree.leaves(padded["gains"]):
-    assert np.all(np.abs(np.asarray(leaf)) > 0)
-
-
-def _fused_batch_compiles(caplog, fn) -> int:
-  """How many programs of the fused engine's jit ``fn()`` compiles."""
+def _fused_batch_compiles(caplog, fn):
+  """``fn()`` and how many programs of the fused engine's jit it compiles."""
   caplog.clear()
   with jax.log_compiles(), caplog.at_level(logging.WARNING):
-    fn()
-  return sum(r.getMessage().startswith("Compiling jit(_fused_batch)") for r in caplog.records)
+    result = fn()
+  compiles = sum(r.getMessage().startswith("Compiling jit(_fused_batch)")
+                 for r in caplog.records)
+  return result, compiles
 
 
-def test_batches_of_one_bucket_compile_once(caplog):
+def test_batch_buckets_compile_once_and_change_no_result(caplog):
   """B = 5 then 7 (one bucket, 8): one compile, or two (the forward with
-  checkpoints, the backward) for an eager ``jax.grad``; without buckets, one per B."""
+  checkpoints, the backward) for an eager ``jax.grad``; without buckets, one per B.
+  B = 5 padded to 8 gives the metrics and the gradients of B = 5 run as it is, for
+  per-rollout gains (alpha, psi0: (B, n)), shared ones (boundary, delta: (n,)) and a
+  shared reference broadcast by ``simulate``: the padding rows add to none of them."""
   config = dataclasses.replace(CONFIG, horizon=0.02)  # a program no other test compiled
 
   def forward(batch, bucket=None):
     return lambda: fused.simulate_fused(**_batch_of(batch), config=config, backend="xla",
-                                        batch_bucket=bucket)
+                                        batch_bucket=bucket).metrics
 
-  def gradient(batch):
+  def gradient(batch, bucket=None):
     inputs = _batch_of(batch)
-    loss = lambda gains: _loss(fused.simulate_fused(**dict(inputs, gains=gains), config=config,
-                                                    backend="xla").metrics)
-    return lambda: jax.grad(loss)(inputs["gains"])
+    gains = inputs["gains"]
+    wrt = {"gains": gains._replace(boundary=gains.boundary[1], delta=gains.delta[1]),
+           "reference": jax.tree.map(lambda x: x[0], inputs["reference"])}
+    loss = lambda wrt: _loss(aj.simulate(**dict(inputs, **wrt), config=config, engine="fused",
+                                         batch_bucket=bucket).metrics)
+    return lambda: jax.grad(loss)(wrt)
 
-  calls = [forward(5), forward(7), gradient(5), gradient(7), forward(5, 0), forward(7, 0)]
-  assert [_fused_batch_compiles(caplog, call) for call in calls] == [1, 0, 2, 0, 1, 1]
+  calls = [forward(5), forward(7), gradient(5), gradient(7), forward(5, 0), forward(7, 0),
+           gradient(5, 0)]
+  results, compiles = zip(*[_fused_batch_compiles(caplog, call) for call in calls])
+  assert list(compiles) == [1, 0, 2, 0, 1, 1, 2]
+  padded, exact = results[0], results[4]
+  for name in aj.Metrics._fields:
+    a, b = np.asarray(getattr(padded, name)), np.asarray(getattr(exact, name))
+    assert a.shape == b.shape, name
+    np.testing.assert_allclose(a, b, rtol=BUCKET_RTOL, atol=0.0, err_msg=name)
+  padded, exact = results[2], results[6]
+  assert padded["gains"].alpha.shape == (5, 2) and padded["gains"].delta.shape == (2,)
+  _assert_trees_close(padded, exact, BUCKET_RTOL)
+  for leaf in jax.tree.leaves(padded["gains"]):
+    assert np.all(np.abs(np.asarray(leaf)) > 0)
 
 
 @pytest.mark.parametrize("backend", ["xla", "interpret"])
