@@ -279,12 +279,17 @@ def test_tuning_spec_types_of_good_values_pass():
 # ---------------------------------------------------------------- CLI
 
 
+def _this_cpu():
+  """``--cpu-devices`` as this process's JAX already runs (no re-split warning)."""
+  return ["--cpu-devices", str(len(jax.devices("cpu")))]
+
+
 def test_cli_sweep_refuses_a_bad_summary_json_before_running(tmp_path, capsys):
   (tmp_path / "tiny.toml").write_text(TINY_TOML)
   (tmp_path / "file").write_text("x")
   for bad in (tmp_path, tmp_path / "file" / "summary.json"):
     code = main(["sweep", str(tmp_path / "tiny.toml"), "--out", str(tmp_path / "o.zarr"),
-                 "--summary-json", str(bad), "--no-progress"])
+                 "--summary-json", str(bad), "--no-progress", *_this_cpu()])
     assert code == 2
     assert "--summary-json" in capsys.readouterr().err
   assert not (tmp_path / "o.zarr").exists()
@@ -294,7 +299,7 @@ def test_cli_dry_run_refuses_a_huge_sweep(tmp_path, capsys):
   big = TINY_TOML.replace("samples = 8", "samples = 1000000000000")
   (tmp_path / "big.toml").write_text(big)
   code = main(["sweep", str(tmp_path / "big.toml"), "--out", str(tmp_path / "o.zarr"),
-               "--dry-run"])
+               "--dry-run", *_this_cpu()])
   err = capsys.readouterr().err
   assert code == 2 and "rollouts" in err and "--allow-large" in err
   assert len([l for l in err.splitlines() if "error" in l]) == 1
