@@ -86,8 +86,10 @@ def fused_shared_gain_jvp(config, backend=None):
         getattr(gains, f)) for f in SHARED_GAINS}) for name in SHARED_GAINS]
     directions = jax.tree.map(lambda *x: jnp.stack(x), *directions)
     jvp = lambda d: jax.jvp(lambda g: loss(g, plant, model, fault, reference), (gains,), (d,))
-    values, tangents = jax.vmap(jvp, out_axes=(None, 0))(directions)
-    return values, tangents.T
+    # The primal does not depend on the direction, but a Pallas kernel's batching rule
+    # batches it anyway: take the first copy.
+    values, tangents = jax.vmap(jvp)(directions)
+    return values[0], tangents.T
   return jax.jit(run)
 
 

@@ -126,6 +126,20 @@ def test_short_tuning_run_lowers_validation_loss(tuned):
   np.testing.assert_array_equal(tuned.gains.psi0, tuned.initial_gains.psi0)
 
 
+def test_a_warm_start_given_the_first_runs_normalizers_minimises_the_same_loss(tuned):
+  """Scales default to the terms at the start, so a warm start from ``tuned.gains``
+  would weigh the terms differently; with the first run's scales its start is scored
+  exactly as the first run scored its best."""
+  spec = _spec("asmc")
+  warm = dataclasses.replace(spec, init=tuned.gains, loss=dataclasses.replace(
+      spec.loss, normalizers=tuple(np.asarray(tuned.normalizers).tolist())))
+  run = tuning.prepare_run(warm)
+  np.testing.assert_array_equal(run.normalizers, tuned.normalizers)
+  np.testing.assert_allclose(run.validate(run.init), tuned.best_val_loss, rtol=1e-12)
+  rescaled = tuning.prepare_run(dataclasses.replace(spec, init=tuned.gains)).normalizers
+  assert not np.allclose(rescaled, tuned.normalizers)
+
+
 def test_tuned_gains_give_nearly_the_same_loss_with_dt_halved(tuned):
   spec = _spec("asmc")
   model, reference = tuning.setup(spec)[:2]
@@ -355,6 +369,9 @@ def test_shipped_configs_load(name, quick):
     ({"init": {"psi0": 1.0, "psi_max": 300.0}, "params": {"tune": ["psi0", "psi_max"]}},
      "tune psi0 or psi_max, not both"),
     ({"init": {"psi0": 10.0, "psi_max": 5.0}}, "gains.psi_max"),
+    ({"loss": {"normalizers": [1.0] * 5}}, r"loss.normalizers=\[1.0, 1.0, 1.0, 1.0, 1.0\]"),
+    ({"loss": {"normalizers": [1.0] * 5 + [0.0]}}, "6 finite numbers > 0"),
+    ({"loss": {"normalizers": [1.0] * 5 + ["x"]}}, "loss.normalizers"),
 ])
 def test_bad_configs_raise(document, message):
   with pytest.raises(ValueError, match=message):

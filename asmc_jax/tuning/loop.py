@@ -214,7 +214,8 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
     zeros = place_shared(jnp.zeros(len(BUDGETED), dtype))
     (_, aux0), _ = loss_and_grad(init, train, model, reference, ones, config, loss_spec,
                                  engine, q0, zeros)
-  normalizers = place_shared(normalizers_for(aux0))
+  normalizers = place_shared(jnp.asarray(loss_spec.normalizers, dtype)
+                             if loss_spec.normalizers else normalizers_for(aux0))
 
   def train_grad(gains, batch, multipliers):
     return loss_and_grad(gains, batch, model, reference, normalizers, config, loss_spec,

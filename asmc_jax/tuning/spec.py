@@ -151,6 +151,13 @@ class LossSpec:
       limit a few rollouts' rows can be 1e5-1e6 times the median (the bounded
       law at dt psi_max / a = 1.8 on 32 scenarios of 4 s: 2 of 32), and after
       clipping the step follows them alone.
+    normalizers: the six terms' scales, in the order of ``WEIGHTS`` (ise,
+      soft_max, effort, chattering, max_error, band; each weighted term is
+      divided by its scale); empty (the default): the batch means of the raw
+      terms at the initial gains on the first training batch
+      (``normalizers_for``). The objective then depends on the start: a run
+      warm-started from another's gains, given that run's ``normalizers`` (in
+      its ``report.json``), minimises the same loss.
   """
 
   ise_weight: float = 1.0
@@ -174,6 +181,7 @@ class LossSpec:
   divergence_penalty: float = 10.0
   trust_ratio: float = 1.0
   outlier_factor: float = 0.0
+  normalizers: tuple[float, ...] = ()
 
   @property
   def budgets(self) -> tuple[float, ...]:
@@ -383,6 +391,12 @@ def check_spec(spec: TuneSpec) -> None:
   if l.outlier_factor != 0 and l.outlier_factor <= 1:
     raise ValueError(f"loss.outlier_factor={l.outlier_factor} is not allowed; it must be > 1 "
                      "(a multiple of the median row), or 0 (off)")
+  if l.normalizers and (len(l.normalizers) != len(WEIGHTS) or not all(
+      schema.is_number(x) and math.isfinite(x) and x > 0 for x in l.normalizers)):
+    schema.fail("loss.normalizers", list(l.normalizers),
+                f"it must be empty or {len(WEIGHTS)} finite numbers > 0, the scales of "
+                f"{', '.join(w.removesuffix('_weight') for w in WEIGHTS)} (a report.json's "
+                "normalizers)")
   o = spec.optimizer
   validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
   validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
@@ -586,6 +600,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   if "fields" in scen_kw:
     scen_kw["fields"] = schema.names("scenarios.fields", scen_kw["fields"])
   loss_kw = _section(config, "loss", _fields_of(LossSpec))
+  if isinstance(loss_kw.get("normalizers"), list):
+    loss_kw["normalizers"] = tuple(loss_kw["normalizers"])
   opt_kw = _section(config, "optimizer", _fields_of(OptimizerSpec))
   if steps is not None:
     opt_kw["steps"] = steps
