@@ -32,6 +32,14 @@ metrics get JAX's subgradients: ``max_abs_error`` and ``max_abs_tau`` that of
 and ``divergence_time`` have zero derivative. A diverged rollout's frozen
 state passes no cotangent past its divergence.
 
+Backends: the forward and the adjoint may run in different code forms. The
+default (``"auto"``) on a GPU runs the forward as the Triton kernel where its
+compile is known to finish (a standard-DH arm of up to 6 joints: 100-180 s on
+an H100) and the adjoint as XLA vector code: the Triton adjoint's kernels (2.2
+to 3.3 times the forward's code) did not compile within 9.5 minutes on an H100,
+in either backward form, and the Panda's forward kernel not within 7 minutes
+on an H200 (``benchmarks/results/``). Off a GPU both are XLA vector code.
+
 A call pads its batch up to a bucket (``bucket_size``: powers of two, then
 multiples of a chunk) and slices the results back, so callers whose B varies
 compile once per bucket rather than once per B.
@@ -78,15 +86,39 @@ class _Settings(NamedTuple):
   kind: object = None  # fused_step.arm_type, or a fused_step.ChainStructure
   gains_given: tuple = fused_step.PAPER_GAIN_FIELDS  # fused_step.gain_fields
   backward_form: str = "one_kernel"  # one of BACKWARD_FORMS (Pallas backends only)
+  adjoint_backend: str = ""  # the checkpointing forward's and the backward's; "": backend
+
+  def for_adjoint(self) -> "_Settings":
+    """These settings with the adjoint's backend in place of the forward's."""
+    return self._replace(backend=self.adjoint_backend or self.backend)
 
   @property
   def num_segments(self) -> int:
     return -(-self.config.num_steps // self.checkpoint_every)
 
 
-def default_backend() -> str:
-  """``simulate_fused``'s backend when none is given: ``"triton"`` on a GPU, else ``"xla"``."""
-  return "triton" if jax.default_backend() == "gpu" else "xla"
+TRITON_FORWARD_MAX_JOINTS = 6  # standard-DH arms whose forward kernel compiles (H100)
+
+
+def default_backend(model=None) -> str:
+  """The forward's backend of ``"auto"``: ``"triton"`` on a GPU for a standard-DH
+  ``Robot`` of at most ``TRITON_FORWARD_MAX_JOINTS`` joints (or when ``model`` is
+  None), else ``"xla"``."""
+  if jax.default_backend() != "gpu":
+    return "xla"
+  compiles = model is None or (isinstance(model, Robot)
+                               and model.num_joints <= TRITON_FORWARD_MAX_JOINTS)
+  return "triton" if compiles else "xla"
+
+
+def resolve_backends(requested: str, model=None) -> tuple[str, str]:
+  """(forward, adjoint) backends of ``simulate_fused(backend=requested)``.
+
+  ``"auto"``: (``default_backend(model)``, ``"xla"``); any other choice runs both.
+  """
+  if requested == "auto":
+    return default_backend(model), "xla"
+  return requested, requested
 
 
 def _next_pow2(x: int) -> int:
@@ -406,6 +438,7 @@ _run = jax.custom_vjp(_forward, nondiff_argnums=(0,))
 
 
 def _run_fwd(s: _Settings, columns):
+  s = s.for_adjoint()
   values = {name: primal.value for name, primal in columns.items()}
   names = tuple(sorted(name for name, primal in columns.items() if primal.perturbed))
   checkpointed = (_xla_forward_checkpointed if s.backend == "xla"
@@ -416,6 +449,7 @@ def _run_fwd(s: _Settings, columns):
 
 
 def _run_bwd(s: _Settings, residuals, ct_out):
+  s = s.for_adjoint()
   values, final, checkpoints, differentiated = residuals
   names = tuple(differentiated)
   zeros = {name: jnp.zeros_like(v) for name, v in values.items()}
@@ -442,10 +476,11 @@ _run.defvjp(_run_fwd, _run_bwd, symbolic_zeros=True)
 
 @functools.partial(jax.jit, static_argnames=("config", "block", "num_warps", "stage_form",
                                              "backend", "checkpoint_every", "structure",
-                                             "backward_form", "derivatives"))
+                                             "backward_form", "derivatives",
+                                             "adjoint_backend"))
 def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, num_warps,
                  stage_form, backend, checkpoint_every=0, structure=None,
-                 backward_form="one_kernel", derivatives="reverse"):
+                 backward_form="one_kernel", derivatives="reverse", adjoint_backend=""):
   n = model.num_joints
   dtype = np.dtype(model.mass.dtype)
   columns = jax.vmap(functools.partial(fused_step.columns, structure=structure))(
@@ -454,9 +489,10 @@ def _fused_batch(plant, model, gains, fault, reference, q0, qd0, config, block, 
   settings = _Settings(config, n, dtype, block, num_warps, stage_form, backend,
                        checkpoint_every or default_checkpoint_every(config),
                        structure or fused_step.arm_type(model), fused_step.gain_fields(gains),
-                       backward_form)
-  run = _run if derivatives == "reverse" else _forward
-  return _unpack_metrics(run(settings, columns), n, dtype)
+                       backward_form, adjoint_backend)
+  if derivatives == "forward":  # JAX's forward mode runs in the adjoint's code form
+    return _unpack_metrics(_forward(settings.for_adjoint(), columns), n, dtype)
+  return _unpack_metrics(_run(settings, columns), n, dtype)
 
 
 def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
@@ -549,7 +585,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       ``"xla"``: the same straight-line step as ordinary XLA operations on
       (B,) arrays, one per per-joint scalar (fast on CPU); ``"interpret"``:
       the Pallas kernel in Pallas' interpreter (slow; checks the kernel's
-      plumbing without a GPU). None: ``"triton"`` on a GPU, else ``"xla"``.
+      plumbing without a GPU); ``"auto"``: ``resolve_backends`` (on a GPU the
+      Triton forward where it compiles, the adjoint and forward mode as XLA
+      vector code; off a GPU ``"xla"``). None: ``config.fused_backend``.
     validate: check the inputs as ``simulate`` does (phi in [0, 1], positive
       alpha and a, finite parameters, shapes); False for traced inputs that
       were checked upstream (``asmc_jax.sweep.run``).
@@ -583,9 +621,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   if block < 1 or block & (block - 1):
     raise ValueError(f"block={block} must be a power of two")
   if backend is None:
-    backend = default_backend()
-  if backend not in BACKENDS:
-    raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS)}")
+    backend = config.fused_backend
+  if backend not in BACKENDS + ("auto",):
+    raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS) + ['auto']}")
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
@@ -594,12 +632,13 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"backward_form={backward_form!r} must be one of {list(BACKWARD_FORMS)}")
   if derivatives not in DERIVATIVES:
     raise ValueError(f"derivatives={derivatives!r} must be one of {list(DERIVATIVES)}")
-  if batch_bucket is None:
-    batch_bucket = DEFAULT_BATCH_BUCKET[backend]
-  validation.check_int("batch_bucket", batch_bucket, minimum=0)
   batch = gains.alpha.shape[0]
   if type(plant) is not type(model):  # one prepared form for the kernel's columns
     plant, model = chain_lib.as_chain(plant), chain_lib.as_chain(model)
+  backend, adjoint_backend = resolve_backends(backend, model)
+  if batch_bucket is None:
+    batch_bucket = DEFAULT_BATCH_BUCKET[backend]
+  validation.check_int("batch_bucket", batch_bucket, minimum=0)
   n = model.num_joints
   dtype = model.mass.dtype
   q0 = jnp.zeros((batch, n), dtype) if q0 is None else q0
@@ -624,7 +663,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   metrics = _fused_batch(*inputs, config=config, block=block, num_warps=num_warps,
                          stage_form=stage_form, backend=backend,
                          checkpoint_every=checkpoint_every, structure=structure,
-                         backward_form=backward_form, derivatives=derivatives)
+                         backward_form=backward_form, derivatives=derivatives,
+                         adjoint_backend=adjoint_backend)
   if size > batch:
     metrics = _take_batch(metrics, batch)
   return RolloutResult(metrics=metrics, series=None)

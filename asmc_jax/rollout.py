@@ -30,6 +30,7 @@ from asmc_jax.robot import Robot
 from asmc_jax.trajectory import Sinusoid
 
 BACKWARD_FORMS = ("one_kernel", "split")  # the fused engine's GPU adjoint
+FUSED_BACKENDS = ("auto", "triton", "xla", "interpret")  # the fused engine's code form
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +60,14 @@ class RolloutConfig:
       (``"one_kernel"``) or two per segment (``"split"``: smaller kernels for
       Triton to compile); same values (``fused.simulate_fused``). The XLA
       engine ignores it.
+    fused_backend: the fused engine's code form (``fused.simulate_fused``'s
+      ``backend``): ``"triton"`` (one GPU thread per rollout, forward and
+      adjoint), ``"xla"`` (the same step as XLA vector code, both), or
+      ``"interpret"``; ``"auto"`` (``fused.resolve_backends``): on a GPU the
+      Triton forward for standard-DH arms of up to 6 joints (else XLA vector
+      code) and the adjoint as XLA vector code, which compiles in about a
+      minute where the Triton adjoint did not in 9.5; off a GPU ``"xla"``.
+      The XLA engine ignores it.
   """
 
   dt: float = 1e-3
@@ -73,6 +82,7 @@ class RolloutConfig:
   velocity_limit: float = 1e4
   checkpoint_every: int = 0
   backward_form: str = "one_kernel"
+  fused_backend: str = "auto"
 
   def __post_init__(self):
     validation.check_positive_scalar("dt", self.dt)
@@ -90,6 +100,7 @@ class RolloutConfig:
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
     validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)
     validation.check_choice("backward_form", self.backward_form, BACKWARD_FORMS)
+    validation.check_choice("fused_backend", self.fused_backend, FUSED_BACKENDS)
     validation.check_rollout_config(self)
     validation.check_window(self)
 

@@ -27,12 +27,15 @@
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in another process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process;
+#     GRAD_BACKEND=xla takes the main value-and-grad (and so its GPU agreement check) as
+#     XLA vector code, the form that compiles;
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
 #     TUNE_SPEC=tuning/asmc_bounded.toml tunes the bounded adaptive law instead;
-#     BACKWARD_FORM=split takes the adjoint as two kernels per segment;
+#     BACKWARD_FORM=split takes the adjoint as two kernels per segment; FUSED_BACKEND=xla
+#     runs both on the fused step as XLA vector code; TUNE_LIMIT caps each run [s];
 #   PART=heldout: the held-out Monte-Carlo (sweeps/monte_carlo.toml, 10,000, float64,
 #     fused) with the paper's gains and with those of a PART=tune run carried back in
 #     runs/device_tune/ (adam/, cmaes/: gains.json, log.jsonl, report.json), then
@@ -166,7 +169,7 @@ case "${PART:-fused}" in
         --steps xla_grad --xla-batch ${XLA_BATCH:-$BATCHES} --name xla_gradient \
         --out-dir "$RES" $LOCK >/dev/null) &
     step ${GRAD_LIMIT:-540} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
-      --steps ${steps/ forward / } --out-dir "$RES" \
+      --steps ${steps/ forward / } ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --out-dir "$RES" \
       --cache-dir "$CACHE" $LOCK
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
@@ -183,10 +186,13 @@ case "${PART:-fused}" in
     T=${TUNE_SECONDS:-150}
     SPEC=${TUNE_SPEC:-tuning/asmc_band.toml}
     FORM=${BACKWARD_FORM:-one_kernel}  # split: if only the two-kernel adjoint compiles
-    step 270 tune_adam python3 -m asmc_jax.cli.main tune "$SPEC" \
-      --out "$RES/adam" --no-progress --max-seconds $T --set rollout.backward_form=$FORM
-    step 270 tune_cmaes python3 -m asmc_jax.cli.main tune "$SPEC" \
-      --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T
+    FB=${FUSED_BACKEND:-auto}  # xla: the fused step as XLA vector code (its adjoint compiles)
+    step ${TUNE_LIMIT:-270} tune_adam python3 -m asmc_jax.cli.main tune "$SPEC" \
+      --out "$RES/adam" --no-progress --max-seconds $T --set rollout.backward_form=$FORM \
+      --set rollout.fused_backend=$FB
+    step ${TUNE_LIMIT:-270} tune_cmaes python3 -m asmc_jax.cli.main tune "$SPEC" \
+      --out "$RES/cmaes" --no-progress --optimizer cmaes --max-seconds $T \
+      --set rollout.fused_backend=$FB
     ;;
   heldout)
     TUNED=${TUNED:-runs/device_tune}  # or this machine's own PART=tune results, if warm

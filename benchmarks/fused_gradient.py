@@ -227,7 +227,7 @@ def main():
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
       compiled, timing = _timed(
-          fused_value_and_grad(config, k, args.backend, args.backward_form), inputs, args.repeats, lock=lock,
+          fused_value_and_grad(config, k, backend, args.backward_form), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="grad_compiled", batch=batch, **t)))
       loss, grads = compiled(*inputs)
       record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
@@ -251,14 +251,14 @@ def main():
                      for name in aj.Gains._fields if getattr(grads, name) is not None}))
     if "forward" in args.steps:
       compiled, timing = _timed(
-          fused_forward(config, args.backend), inputs, args.repeats, lock=lock,
+          fused_forward(config, backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="forward_compiled", batch=batch, **t)))
       record(dict(step="forward", batch=batch, num_steps=steps,
                   backend=backend,
                   robot_steps_per_s=batch * steps / timing["median_s"], **timing))
     if "jvp" in args.steps:
       compiled, timing = _timed(
-          fused_shared_gain_jvp(config, args.backend), inputs, args.repeats, lock=lock,
+          fused_shared_gain_jvp(config, backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="jvp_compiled", batch=batch, **t)))
       _, tangents = compiled(*inputs)
       record(dict(step="jvp", batch=batch, num_steps=steps, backend=backend, directions=4,

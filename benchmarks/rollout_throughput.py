@@ -54,6 +54,7 @@ def _runner(impl: str, config: aj.RolloutConfig, inputs):
   if impl == "fused":
     from asmc_jax import fused  # pylint: disable=import-outside-toplevel
     fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, validate=False,
+                                                 backend=fused.default_backend(),  # any arm
                                                  **FUSED_OPTIONS).metrics)
     return fn, inputs
   if impl == "mjx":

@@ -22,10 +22,16 @@ SECONDS = (10, 30, 60, 120, 150, 300)
 
 
 def load_run(folder: Path) -> dict:
-  """The step lines of ``log.jsonl`` and ``report.json`` of one ``asmc tune`` run."""
+  """The step lines of ``log.jsonl`` and ``report.json`` of one ``asmc tune`` run; a run
+  stopped during its checks has no ``report.json``: its ``gains.json`` metadata stand in
+  (no wall time, no validation rows)."""
   lines = [json.loads(line) for line in (folder / "log.jsonl").read_text().splitlines()
            if line.strip()]
-  report = json.loads((folder / "report.json").read_text())
+  if (folder / "report.json").exists():
+    report = json.loads((folder / "report.json").read_text())
+  else:
+    metadata = json.loads((folder / "gains.json").read_text())["metadata"]
+    report = dict(metadata=metadata, wall_seconds=None, validation={})
   return dict(steps=lines, report=report)
 
 
@@ -67,7 +73,8 @@ def curves_table(runs: dict, seconds=SECONDS) -> str:
     elapsed = steps[-1]["elapsed"] if steps else 0.0
     initial = report["metadata"]["initial_val_loss"]
     rows.append(f"| {name} | {len(steps)} | {steps[-1]['rollouts'] if steps else 0} | "
-                f"{elapsed:.1f} | {report['wall_seconds'] - elapsed:.1f} | {_fmt(initial)} | "
+                f"{elapsed:.1f} | {_fmt(_minus(report['wall_seconds'], elapsed))} | "
+                f"{_fmt(initial)} | "
                 + " | ".join(_fmt(best_until(steps, "elapsed", t, initial)) for t in seconds) + " |")
   budgets = sorted({10**k for k in range(3, 9)})
   rows += ["", "| method | " + " | ".join(f"best val @ {b:.0e} rollouts" for b in budgets)
@@ -77,6 +84,10 @@ def curves_table(runs: dict, seconds=SECONDS) -> str:
     rows.append(f"| {name} | " + " | ".join(
         _fmt(best_until(run["steps"], "rollouts", b, initial)) for b in budgets) + " |")
   return "\n".join(rows)
+
+
+def _minus(a, b):
+  return None if a is None else a - b
 
 
 def curves_figure(runs: dict):

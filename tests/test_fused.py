@@ -77,6 +77,23 @@ def test_fused_rejects_unsupported_config():
       fused.simulate_fused(*inputs, config=config, **kwargs)
 
 
+@pytest.mark.parametrize("fused_backend, expected", [("auto", "xla"), ("interpret", "interpret"),
+                                                     ("xla", "xla")])
+def test_simulate_takes_the_fused_backend_from_the_config(monkeypatch, fused_backend, expected):
+  """``RolloutConfig.fused_backend`` reaches the kernel (``"auto"``: ``"xla"`` off a GPU)."""
+  seen = []
+  real = fused._fused_batch
+  monkeypatch.setattr(fused, "_fused_batch",
+                      lambda *a, **kw: seen.append(kw["backend"]) or real(*a, **kw))
+  config = aj.RolloutConfig(horizon=0.005, transient=0.0, record_every=0,
+                            fused_backend=fused_backend)
+  metrics = aj.simulate(*_inputs(2), config=config, engine="fused", batch_bucket=0).metrics
+  assert seen == [expected]
+  assert np.all(np.isfinite(np.asarray(metrics.iae)))
+  with pytest.raises(ValueError, match="fused_backend='cuda'"):
+    aj.RolloutConfig(fused_backend="cuda")
+
+
 @pytest.mark.parametrize("stage_form", sorted(fused.STAGE_FORMS))
 def test_fused_kernel_lowers_to_triton_for_cuda(stage_form):
   """The GPU form (not the interpreter) lowers: Triton rejects some scalar ops."""

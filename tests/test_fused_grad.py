@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
+from asmc_jax import chain as chain_lib
 from asmc_jax import fused
 
 RTOL = 1e-8  # float64, fused adjoint vs XLA reverse mode
@@ -340,3 +341,35 @@ def test_forward_mode_lowers_to_one_triton_kernel_for_cuda():
   text = jax.jit(lambda g: jax.jvp(loss, (g,), (ones,))).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()
   assert text.count('ir = "') == 1  # primal and tangent in one kernel
+
+
+def test_auto_backend_runs_the_adjoint_as_xla_vector_code_beside_a_kernel_forward(monkeypatch):
+  """``backend="auto"`` on a GPU: the Triton forward where it compiles, the adjoint as XLA
+  vector code. The choice is checked with a GPU faked, the plumbing of a kernel forward
+  with an XLA adjoint on this CPU (the interpreter standing in for Triton): the forward is
+  the kernel's, the gradient the XLA adjoint's, with no kernel in its program."""
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  irb120 = aj.irb120()
+  seven_joints = jax.tree.map(lambda x: x if x.ndim == 0 else jnp.concatenate([x, x[:1]]),
+                              irb120)
+  assert seven_joints.num_joints == 7
+  assert fused.resolve_backends("auto", irb120) == ("triton", "xla")
+  assert fused.resolve_backends("auto", seven_joints) == ("xla", "xla")
+  assert fused.resolve_backends("auto", chain_lib.as_chain(irb120)) == ("xla", "xla")
+  assert fused.resolve_backends("triton", seven_joints) == ("triton", "triton")
+  monkeypatch.undo()
+
+  inputs = _inputs()
+  run = lambda gains: fused._fused_batch(
+      inputs["plant"], inputs["model"], gains, inputs["fault"], inputs["reference"],
+      jnp.zeros((2, 2)), jnp.zeros((2, 2)), config=CONFIG, block=2, num_warps=1,
+      stage_form="loop", backend="interpret", adjoint_backend="xla")
+  loss = lambda gains: _loss(run(gains))
+  assert "pallas_call" in str(jax.make_jaxpr(run)(inputs["gains"]))
+  assert "pallas_call" not in str(jax.make_jaxpr(jax.grad(loss))(inputs["gains"]))
+  value, grad = jax.value_and_grad(loss)(inputs["gains"])
+  expected_value, expected_grad = jax.value_and_grad(
+      lambda g: _fused_loss(CONFIG, "xla", {"gains": g}, inputs))(inputs["gains"])
+  np.testing.assert_allclose(float(loss(inputs["gains"])), float(expected_value), rtol=1e-12)
+  np.testing.assert_allclose(float(value), float(expected_value), rtol=1e-12)
+  _assert_trees_close(grad, expected_grad, 1e-12)

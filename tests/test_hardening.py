@@ -258,6 +258,7 @@ def test_a_scale_level_that_overflows_float32_is_refused_by_the_plan():
     ({"rollout": {"horizon": 0.5}}, "rollout.transient=1.0"),
     ({"rollout": {"horizon": 1e308}}, "horizon=1e+308"),
     ({"rollout": {"backward_form": "two"}}, "rollout.backward_form='two'"),
+    ({"rollout": {"fused_backend": "cuda"}}, "rollout.fused_backend='cuda'"),
     ({"loss": {"outlier_factor": 0.5}}, "loss.outlier_factor=0.5"),
     ({"seed": 1.5}, "seed=1.5"),
     ({"scenarios": {"phi": "list", "phi_list": [["a"] * 6]}}, "scenarios.phi_list[0]"),
@@ -271,9 +272,9 @@ def test_tuning_specs_with_wrong_types_are_refused(document, fragment):
 def test_tuning_spec_types_of_good_values_pass():
   spec = tuning.spec_from_dict({"optimizer": {"resample": True, "steps": 3},
                                 "init": {"alpha": 10}, "loss": {"cvar_fraction": 1},
-                                "rollout": {"backward_form": "split"}})
+                                "rollout": {"backward_form": "split", "fused_backend": "xla"}})
   assert spec.optimizer.resample is True and spec.loss.cvar_fraction == 1
-  assert spec.rollout.backward_form == "split"
+  assert spec.rollout.backward_form == "split" and spec.rollout.fused_backend == "xla"
 
 
 # ---------------------------------------------------------------- CLI

@@ -156,6 +156,8 @@ def run(args) -> int:
     log.close()
   compiling.stop()  # stopped at the first step, unless there were none
   tuning_s = time.perf_counter() - started
+  metadata = tuning.run_metadata(spec, result, args.config, args.quick)
+  gains_io.save_gains(out / "gains.json", {spec.controller: result.gains}, metadata)
   checking = Ticker("evaluating the gains: validation batch, dt/2, the paper's cases",
                     enabled=not args.no_progress).begin()
   comparison = tuning.compare(spec, result)
@@ -165,8 +167,6 @@ def run(args) -> int:
         f"{time.perf_counter() - run_started:.1f} s wall so far")
   _print_comparison(spec, comparison)
 
-  metadata = tuning.run_metadata(spec, result, args.config, args.quick)
-  gains_io.save_gains(out / "gains.json", {spec.controller: result.gains}, metadata)
   plotting.save_png(plotting.tuning_history_figure(result.history, result.initial_val_loss),
                     out / "loss_curve.png", dpi=120)
   report = tuning.run_report(spec, result, comparison, metadata, tuning_s,

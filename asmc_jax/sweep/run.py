@@ -130,8 +130,7 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
 
   ``asmc_jax.fused.simulate_fused`` under ``shard_map`` (the kernel is not
   partitioned by XLA, so each device runs its own block of rollouts).
-  ``backend`` as for ``simulate_fused`` (None: the GPU kernel on a GPU, the
-  same step as XLA vector code elsewhere).
+  ``backend`` as for ``simulate_fused`` (None: ``config.fused_backend``).
   """
   from asmc_jax import fused  # pylint: disable=import-outside-toplevel
 

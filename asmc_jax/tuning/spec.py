@@ -513,7 +513,7 @@ _SECTIONS = ("rollout", "init", "reference", "params", "scenarios", "loss", "opt
 _TOP = ("controller", "dtype", "seed", "engine", "robot")
 _ROLLOUT_KEYS = ("dt", "horizon", "integrator", "plant_substeps", "switching",
                  "plant", "transient", "position_limit", "velocity_limit",
-                 "checkpoint_every", "backward_form")
+                 "checkpoint_every", "backward_form", "fused_backend")
 
 
 def _section(config: Mapping, name: str, allowed) -> dict:
