@@ -64,7 +64,7 @@ from asmc_jax import fused_step
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
 from asmc_jax.robot import Robot
-from asmc_jax.rollout import BACKWARD_FORMS, RolloutConfig, RolloutResult
+from asmc_jax.rollout import BACKWARD_FORMS, FUSED_BACKENDS, RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
 
 BACKENDS = ("triton", "interpret", "xla")
@@ -622,8 +622,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"block={block} must be a power of two")
   if backend is None:
     backend = config.fused_backend
-  if backend not in BACKENDS + ("auto",):
-    raise ValueError(f"backend={backend!r} must be one of {list(BACKENDS) + ['auto']}")
+  if backend not in FUSED_BACKENDS:
+    raise ValueError(f"backend={backend!r} must be one of {list(FUSED_BACKENDS)}")
   if stage_form not in STAGE_FORMS:
     raise ValueError(f"stage_form={stage_form!r} must be one of {sorted(STAGE_FORMS)}")
   validation.check_int("checkpoint_every", checkpoint_every, minimum=0)
