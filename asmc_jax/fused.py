@@ -67,7 +67,7 @@ from asmc_jax.robot import Robot
 from asmc_jax.rollout import BACKWARD_FORMS, FUSED_BACKENDS, RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
 
-BACKENDS = ("triton", "interpret", "xla")
+BACKENDS = tuple(b for b in FUSED_BACKENDS if b != "auto")  # the concrete code forms
 DERIVATIVES = ("reverse", "forward")
 STAGE_FORMS = fused_step.STAGE_FORMS
 
