@@ -20,16 +20,25 @@
 #     (MJX_LIMIT > 0) the MJX peer's value-and-grad (MJX_BATCH rollouts over 50 steps;
 #     needs the MuJoCo and MJX wheels);
 #     ROBOT_LIMIT (default 480; 0: off) adds GRAD_ROBOT's (default panda; needs .whl/) fused
-#     and XLA forwards in another process;
+#     and XLA forwards in another process (ROBOT_BACKEND: the fused one's backend,
+#     ROBOT_BATCHES its batches);
 #     JVP_LIMIT (default 480; 0: off) adds forward mode for shared gains (--steps jvp);
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in another process;
-#     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process;
-#     GRAD_BACKEND=xla takes the main value-and-grad (and so its GPU agreement check) as
-#     XLA vector code, the form that compiles;
+#     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process
+#     (FORWARD_BATCHES: its batches); MAIN_FORWARD=1 times the forward in the main process
+#     too, on GRAD_BACKEND; BIG_BATCHES: the main steps again at these batches after the
+#     warm start, with the time left;
+#     GRAD_BACKEND=xla takes the main value-and-grad (and so its GPU agreement check) and the
+#     warm start's as XLA vector code, the form that compiles (WARM_BATCHES: the warm
+#     start's batches);
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
+#   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
+#     same persistent cache (does the cache keep a Pallas kernel?);
+#   PART=ptxas_O0: the fused forward and the one-kernel Triton adjoint compiled with ptxas at
+#     -O0, side by side (FORWARD_LIMIT, GRAD_LIMIT), to see whether ptxas sets the compile time;
 #   PART=tune: tuning/asmc_band.toml at full size (4,096 scenarios x 4 s), Adam on the
 #     fused gradient, then CMA-ES on the fused forward, each for TUNE_SECONDS of tuning
 #     (compile not counted); gains, logs and reports land in $OUT/results.tgz;
@@ -130,7 +139,8 @@ case "${PART:-fused}" in
     steps=" ${GRAD_STEPS:-grad check forward} "
     LOCK="--device-lock /tmp/asmc_device.lock"
     [[ $steps == *" forward "* ]] && \
-      (step ${FORWARD_LIMIT:-330} fused_forward python3 fused_gradient.py --batches ${BATCHES} \
+      (step ${FORWARD_LIMIT:-330} fused_forward python3 fused_gradient.py \
+        --batches ${FORWARD_BATCHES:-$BATCHES} \
         --steps forward ${XLA_FORWARD:+xla_forward} --repeats 5 --name fused_forward \
         --out-dir "$RES" \
         --cache-dir "$CACHE" $LOCK >/dev/null) &
@@ -144,8 +154,8 @@ case "${PART:-fused}" in
     # Another arm's fused and XLA forwards (issue of other robots), if MuJoCo can read its file.
     [ "${ROBOT_LIMIT:-480}" -gt 0 ] && python3 -c "import mujoco" 2>/dev/null && \
       (step ${ROBOT_LIMIT:-480} forward_${GRAD_ROBOT:-panda} python3 fused_gradient.py \
-        --robot ${GRAD_ROBOT:-panda} --batches ${BATCHES} --steps forward xla_forward \
-        --repeats 5 --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
+        --robot ${GRAD_ROBOT:-panda} --batches ${ROBOT_BATCHES:-$BATCHES} \
+        --steps forward xla_forward ${ROBOT_BACKEND:+--backend $ROBOT_BACKEND} --repeats 5 --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
         --cache-dir "$CACHE.${GRAD_ROBOT:-panda}" $LOCK >/dev/null) &
     # Forward mode for shared gains (4 tangent directions), beside the reverse pass.
     [ "${JVP_LIMIT:-480}" -gt 0 ] && \
@@ -168,17 +178,49 @@ case "${PART:-fused}" in
       (step ${XLA_GRAD_LIMIT} xla_gradient python3 fused_gradient.py --batches ${BATCHES} \
         --steps xla_grad --xla-batch ${XLA_BATCH:-$BATCHES} --name xla_gradient \
         --out-dir "$RES" $LOCK >/dev/null) &
+    main_steps="${steps/ forward / } ${MAIN_FORWARD:+forward}"
     step ${GRAD_LIMIT:-540} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
-      --steps ${steps/ forward / } ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --out-dir "$RES" \
+      --steps $main_steps ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --out-dir "$RES" \
       --cache-dir "$CACHE" $LOCK
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
-      fused_gradient_warm python3 fused_gradient.py --batches ${BATCHES} --steps grad \
-      --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE" $LOCK
+      fused_gradient_warm python3 fused_gradient.py --batches ${WARM_BATCHES:-$BATCHES} \
+      --steps grad ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE" $LOCK
+    left=$(( ${CALL_LIMIT:-570} - SECONDS ))
+    [ -n "${BIG_BATCHES:-}" ] && [ $left -gt 60 ] && step $left fused_gradient_big \
+      python3 fused_gradient.py --batches $BIG_BATCHES --steps grad ${MAIN_FORWARD:+forward} \
+      ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 2 --name fused_gradient_big \
+      --out-dir "$RES" $LOCK
     wait
     [ "${MJX_LIMIT:-0}" -gt 0 ] && step ${MJX_LIMIT} mjx_gradient python3 fused_gradient.py \
       --batches ${MJX_BATCH:-1024} --steps mjx_grad --mjx-batch ${MJX_BATCH:-1024} \
       --mjx-horizon 0.05 --repeats 3 --name mjx_gradient --out-dir "$RES"
+    pack
+    cd ..
+    ;;
+  warm_forward)
+    # Does JAX's persistent compilation cache keep the Triton forward kernel? The fused
+    # forward compiled in one process, then run in a second with the same cache folder.
+    cd benchmarks
+    for run in cold warm; do
+      step ${WARM_LIMIT:-240} forward_$run python3 fused_gradient.py --steps forward \
+        --backend triton --batches $BATCHES --repeats 3 --name forward_$run --out-dir "$RES" \
+        --cache-dir /tmp/asmc_forward_cache
+    done
+    cd ..
+    ;;
+  ptxas_O0)
+    # Where the Triton compile spends its time: the fused forward and the one-kernel adjoint
+    # with ptxas at -O0, each in its own process (compiling side by side, timed alone).
+    export XLA_FLAGS=--xla_gpu_disable_gpuasm_optimizations=true XLA_PYTHON_CLIENT_PREALLOCATE=false
+    cd benchmarks
+    LOCK="--device-lock /tmp/asmc_device.lock"
+    (step ${FORWARD_LIMIT:-330} forward_ptxas_O0 python3 fused_gradient.py --steps forward \
+      --backend triton --batches $BATCHES --repeats 3 --name forward_ptxas_O0 --out-dir "$RES" \
+      $LOCK >/dev/null) &
+    step ${GRAD_LIMIT:-520} grad_ptxas_O0 python3 fused_gradient.py --steps grad \
+      --backend triton --batches $BATCHES --repeats 2 --name grad_ptxas_O0 --out-dir "$RES" $LOCK
+    wait
     pack
     cd ..
     ;;

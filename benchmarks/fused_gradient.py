@@ -10,8 +10,8 @@ soon as it finishes (so a run cut short keeps what it measured):
 
 * ``grad``: fused value-and-grad (``jax.value_and_grad`` through
   ``simulate_fused``): compile (lower + compile) and run time, peak memory;
-* ``check``: the fused gradient of the first ``--check-batch`` rollouts
-  against the XLA path's (``vmap`` of ``value_and_grad`` through
+* ``check`` (at the first batch only): the fused gradient of the first
+  ``--check-batch`` rollouts against the XLA path's (``vmap`` of ``value_and_grad`` through
   ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
 * ``forward``: the fused forward alone, for the ratio;
 * ``jvp``: forward mode for shared gains (``fused_shared_gain_jvp``: every
@@ -237,7 +237,7 @@ def main():
                       np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))),
                   peak_bytes_before=peak_before, peak_bytes=common.device_peak_bytes(),
                   memory=common.compiled_memory(compiled), **timing))
-    if "check" in args.steps and grads is not None:
+    if "check" in args.steps and grads is not None and batch == args.batches[0]:
       m = min(args.check_batch, batch)
       head = jax.tree.map(lambda x: x[:m], inputs)
       reference_fn = xla_value_and_grad(common.paper_config(horizon=args.horizon,

@@ -1,0 +1,43 @@
+"""The benchmark table scripts read stored results correctly."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import gradient_table  # pylint: disable=import-error,wrong-import-position
+
+
+def _write(path, rows):
+  path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_batch(tmp_path):
+  info = dict(step="info", robot="irb120", device="GPU X")
+  _write(tmp_path / "main.jsonl", [
+      info,
+      dict(step="grad", batch=8, backend="xla", median_s=6.0, robot_steps_per_s=1.0,
+           compile_s=40.0, lower_s=4.0, peak_bytes=2e9, device="GPU X"),
+      dict(step="forward", batch=8, backend="xla", median_s=1.5, robot_steps_per_s=4.0),
+      dict(step="forward", batch=16, backend="xla", median_s=0.5, robot_steps_per_s=9.0),
+      dict(step="check", batch=8, rel_alpha=dict(median=1e-7, p95=2e-5, max=3e-3)),
+  ])
+  _write(tmp_path / "kernel.jsonl", [
+      info, dict(step="forward", batch=8, backend="triton", median_s=0.25,
+                 robot_steps_per_s=32.0)])
+  rows = gradient_table.load_rows(tmp_path)
+  table = gradient_table.throughput_table(rows).splitlines()
+  grad = next(line for line in table if "value-and-grad" in line)
+  # 6.0 s against the Triton forward's 0.25 s at batch 8, not the batch-16 forward's 0.5 s.
+  assert "| 24 |" in grad and "| 2.00 |" in grad and "main.jsonl" in grad
+  assert "| 1.5 |" not in grad
+  assert "| 8 | alpha | 1e-07 | 2e-05 | 0.003 |" in gradient_table.check_table(rows)
+
+
+def test_gradient_table_refuses_an_empty_folder(tmp_path, capsys):
+  with pytest.raises(SystemExit) as error:
+    gradient_table.main([str(tmp_path)])
+  assert error.value.code != 0
+  assert str(tmp_path) in capsys.readouterr().err
