@@ -155,7 +155,8 @@ case "${PART:-fused}" in
     [ "${ROBOT_LIMIT:-480}" -gt 0 ] && python3 -c "import mujoco" 2>/dev/null && \
       (step ${ROBOT_LIMIT:-480} forward_${GRAD_ROBOT:-panda} python3 fused_gradient.py \
         --robot ${GRAD_ROBOT:-panda} --batches ${ROBOT_BATCHES:-$BATCHES} \
-        --steps forward xla_forward ${ROBOT_BACKEND:+--backend $ROBOT_BACKEND} --repeats 5 --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
+        --steps forward xla_forward ${ROBOT_BACKEND:+--backend $ROBOT_BACKEND} --repeats 5 \
+        --name forward_${GRAD_ROBOT:-panda} --out-dir "$RES" \
         --cache-dir "$CACHE.${GRAD_ROBOT:-panda}" $LOCK >/dev/null) &
     # Forward mode for shared gains (4 tangent directions), beside the reverse pass.
     [ "${JVP_LIMIT:-480}" -gt 0 ] && \
@@ -185,7 +186,8 @@ case "${PART:-fused}" in
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
       fused_gradient_warm python3 fused_gradient.py --batches ${WARM_BATCHES:-$BATCHES} \
-      --steps grad ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 1 --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE" $LOCK
+      --steps grad ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 1 \
+      --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE" $LOCK
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ -n "${BIG_BATCHES:-}" ] && [ $left -gt 60 ] && step $left fused_gradient_big \
       python3 fused_gradient.py --batches $BIG_BATCHES --steps grad ${MAIN_FORWARD:+forward} \
@@ -212,7 +214,8 @@ case "${PART:-fused}" in
   ptxas_O0)
     # Where the Triton compile spends its time: the fused forward and the one-kernel adjoint
     # with ptxas at -O0, each in its own process (compiling side by side, timed alone).
-    export XLA_FLAGS=--xla_gpu_disable_gpuasm_optimizations=true XLA_PYTHON_CLIENT_PREALLOCATE=false
+    export XLA_FLAGS=--xla_gpu_disable_gpuasm_optimizations=true
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
     cd benchmarks
     LOCK="--device-lock /tmp/asmc_device.lock"
     (step ${FORWARD_LIMIT:-330} forward_ptxas_O0 python3 fused_gradient.py --steps forward \
