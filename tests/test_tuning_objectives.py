@@ -108,6 +108,18 @@ def test_chattering_window_picks_the_metric_of_the_tracking_window(problem):
   assert np.all(np.asarray(steady.chattering) > 0)
 
 
+def test_chattering_budget_counts_over_the_chattering_window(problem):
+  model, reference, scenarios, _, aux = problem
+  steady_loss = dataclasses.replace(LOSS, chattering_window="transient")
+  ones = jnp.ones(len(tuning.Terms._fields))
+  _, steady = tuning.evaluate(_gains(), scenarios, model, reference, ones, CONFIG, steady_loss)
+  steady_mean = float(jnp.mean(jnp.sum(steady.metrics.steady_tau_variation, axis=-1)))
+  assert float(steady.violation[0]) == pytest.approx(
+      steady_mean / LOSS.chattering_budget - 1.0, rel=1e-12)
+  assert float(steady.violation[0]) < float(aux.violation[0])
+  assert float(steady.violation[1]) == pytest.approx(float(aux.violation[1]), rel=1e-12)
+
+
 def test_assembled_gradient_with_budgets_and_multipliers_is_the_loss_gradient(problem):
   """Rows from one reverse pass with the risk's and the budgets' cotangents sum to
   ``grad(batch_loss)`` when no rollout is dropped (the fused engine's assembly is

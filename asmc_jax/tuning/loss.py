@@ -185,9 +185,11 @@ def updated_multipliers(multipliers: jax.Array, violation: jax.Array,
   return jax.nn.relu(multipliers + loss.constraint_weight * violation)
 
 
-def _budgeted(parts) -> jax.Array:
-  """(B, 2) per-rollout chattering and effort, the order of ``BUDGETED``."""
-  return jnp.stack([getattr(cost_terms(parts.metrics), name) for name in BUDGETED], axis=-1)
+def _budgeted(parts, loss: LossSpec) -> jax.Array:
+  """(B, 2) per-rollout chattering (over ``loss.chattering_window``) and effort, the
+  order of ``BUDGETED``."""
+  terms = cost_terms(parts.metrics, loss)
+  return jnp.stack([getattr(terms, name) for name in BUDGETED], axis=-1)
 
 
 class RolloutCost(NamedTuple):
@@ -240,7 +242,7 @@ def _multipliers(multipliers, dtype) -> jax.Array:
 
 def _loss_from_parts(parts: RolloutCost, loss: LossSpec, multipliers, dropped=None
                      ) -> tuple[jax.Array, LossAux]:
-  violation = budget_violation(_budgeted(parts), loss)
+  violation = budget_violation(_budgeted(parts, loss), loss)
   constraint = constraint_term(violation, multipliers, loss)
   value = _risk(parts.cost, loss) + constraint
   performance = _risk(parts.performance, loss)
@@ -349,7 +351,7 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
   def outputs(tiled):
     costs, parts = _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config,
                                       loss, engine, q0)
-    return ((costs, _budgeted(parts)) if budgeted_too else costs), parts
+    return ((costs, _budgeted(parts, loss)) if budgeted_too else costs), parts
 
   if engine == "xla" and not budgeted_too:
     # The same rows as below, weighted after: vmap of value_and_grad compiles faster on a
