@@ -20,7 +20,10 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   its first, summing the inputs' cotangents. On a GPU the whole backward is
   one kernel (one thread per rollout), as the forward is, or, with
   ``backward_form="split"``, two kernels per segment (the replay, then the
-  reverse), each smaller for Triton to compile.
+  reverse), each smaller for Triton to compile, or, with
+  ``backward_form="staged"``, a replay kernel per segment and two kernels per
+  sample, the VJPs of the step's two parts (``fused_step.StepParts``: the
+  plant's ``advance``, then the controller's ``control``).
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
@@ -149,6 +152,28 @@ def _masked_row_step(s: _Settings, differentiable: bool):
     return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
 
   return row_step
+
+
+def _masked_row_parts(s: _Settings, differentiable: bool):
+  """``_masked_row_step`` in its two parts (``fused_step.StepParts``), on rows:
+  ``control(k, rows, get)`` -> the 3n controlled rows (tau_c, e, psi_hat_next) and
+  ``advance(k, rows, controlled, get)`` -> rows, which leaves rows with k >= T as
+  they are."""
+  control, advance, _ = fused_step.step_parts(s.config, s.n, s.dtype, s.stage_form,
+                                              differentiable, s.kind, s.gains_given)
+  num_steps = s.config.num_steps
+
+  def control_rows(k, rows, get):
+    return sum(control(k, fused_step.carry_from_rows(rows, s.n, s.dtype), get), ())
+
+  def advance_rows(k, rows, controlled, get):
+    n = s.n
+    parts = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
+    new = fused_step.carry_to_rows(
+        advance(k, fused_step.carry_from_rows(rows, n, s.dtype), parts, get), s.dtype)
+    return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
+
+  return control_rows, advance_rows
 
 
 def _output_rows(s: _Settings, rows) -> list:
@@ -316,6 +341,8 @@ def _pallas_forward_checkpointed(s: _Settings, columns):
 def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
   if s.backward_form == "split":
     return _pallas_backward_split(s, columns, checkpoints, ct_final, names)
+  if s.backward_form == "staged":
+    return _pallas_backward_staged(s, columns, checkpoints, ct_final, names)
   table, index, batch, padded = _table(columns, s.dtype, s.block)
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
   state_rows = _next_pow2(num_rows)
@@ -417,6 +444,112 @@ def _pallas_backward_split(s: _Settings, columns, checkpoints, ct_final, names):
                              [(_next_pow2(K), state_rows, padded)])
     return _pallas_call(s, reverse_kernel, [table, states, k0, *carry],
                         [(state_rows, padded), (value_rows, padded)])
+
+  carry = (_pad(ct_final, (state_rows,), padded), jnp.zeros((value_rows, padded), s.dtype))
+  ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, carry)
+  return (tuple(ct_rows[:num_rows, :batch]),
+          {name: ct_values[r, :batch] for r, name in enumerate(names)})
+
+
+def _with_values(get, values):
+  return lambda name: values[name] if name in values else get(name)
+
+
+def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names):
+  """``_pallas_backward`` with the step's VJP itself cut in two (``backward_form="staged"``).
+
+  Per segment (last to first) a replay kernel runs its K samples from the
+  checkpoint, writing each sample's state and its controlled rows (tau_c, e,
+  psi_hat_next: 3n) to device memory; then, per sample from the last to the
+  first, an XLA loop launches the VJP of ``advance`` (the fault, the RK4 plant
+  step, the metrics) and then the VJP of ``control`` (the control law and the
+  controller's RNEA), the cotangents of the state, of the controlled rows and of
+  the differentiated columns passing between launches through device memory. No
+  kernel holds more than one part's VJP: 2 T + T / K launches. Same values as
+  the one-kernel form.
+  """
+  table, index, batch, padded = _table(columns, s.dtype, s.block)
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  num_controlled = 3 * s.n
+  state_rows, controlled_rows = _next_pow2(num_rows), _next_pow2(num_controlled)
+  value_rows = _next_pow2(max(len(names), 1))
+  K = s.checkpoint_every
+  checkpoints = _pad(checkpoints, (s.num_segments, state_rows), padded)
+  read = lambda ref, count: tuple(ref[r, :] for r in range(count))
+
+  def write(ref, values):
+    for r, value in enumerate(values):
+      ref[r, :] = value
+
+  def replay_kernel(table_ref, start_ref, k0_ref, states_ref, controlled_ref):
+    get = lambda name: table_ref[index[name], :]
+    control, advance = _masked_row_parts(s, differentiable=False)
+    k0 = k0_ref[0, :]
+
+    def replay(j, rows):
+      controlled = control(k0 + j, rows, get)
+      for r, value in enumerate(rows):
+        states_ref[j, r, :] = value
+      for r, value in enumerate(controlled):
+        controlled_ref[j, r, :] = value
+      return advance(k0 + j, rows, controlled, get)
+
+    jax.lax.fori_loop(0, K, replay, read(start_ref, num_rows))
+
+  def advance_vjp_kernel(table_ref, rows_ref, controlled_ref, k_ref, ct_next_ref,
+                         ct_values_in_ref, ct_rows_ref, ct_controlled_ref, ct_values_ref):
+    get = lambda name: table_ref[index[name], :]
+    _, advance = _masked_row_parts(s, differentiable=True)
+    k = k_ref[0, :]
+
+    def f(rows, controlled, values):
+      return advance(k, rows, controlled, _with_values(get, values))
+
+    _, vjp = jax.vjp(f, read(rows_ref, num_rows), read(controlled_ref, num_controlled),
+                     {name: get(name) for name in names})
+    d_rows, d_controlled, d_values = vjp(read(ct_next_ref, num_rows))
+    write(ct_rows_ref, d_rows)
+    write(ct_controlled_ref, d_controlled)
+    write(ct_values_ref, [ct_values_in_ref[r, :] + d_values[name]
+                          for r, name in enumerate(names)])
+
+  def control_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, ct_rows_in_ref,
+                         ct_values_in_ref, ct_rows_ref, ct_values_ref):
+    get = lambda name: table_ref[index[name], :]
+    control, _ = _masked_row_parts(s, differentiable=True)
+    k = k_ref[0, :]
+
+    def f(rows, values):
+      return control(k, rows, _with_values(get, values))
+
+    _, vjp = jax.vjp(f, read(rows_ref, num_rows), {name: get(name) for name in names})
+    d_rows, d_values = vjp(read(ct_controlled_ref, num_controlled))
+    write(ct_rows_ref, [a + b for a, b in zip(read(ct_rows_in_ref, num_rows), d_rows)])
+    write(ct_values_ref, [ct_values_in_ref[r, :] + d_values[name]
+                          for r, name in enumerate(names)])
+
+  def segment(i, carry):
+    c = s.num_segments - 1 - i
+    k0 = jnp.full((1, padded), c * K, jnp.int32)
+    states, controlled = _pallas_call(
+        s, replay_kernel, [table, checkpoints[c], k0],
+        [(_next_pow2(K), state_rows, padded), (_next_pow2(K), controlled_rows, padded)])
+
+    def sample(i, carry):
+      j = K - 1 - i
+      ct_rows, ct_values = carry
+      rows_j = jax.lax.dynamic_index_in_dim(states, j, keepdims=False)
+      k = k0 + j
+      ct_partial, ct_controlled, ct_values = _pallas_call(
+          s, advance_vjp_kernel,
+          [table, rows_j, jax.lax.dynamic_index_in_dim(controlled, j, keepdims=False), k,
+           ct_rows, ct_values],
+          [(state_rows, padded), (controlled_rows, padded), (value_rows, padded)])
+      return _pallas_call(s, control_vjp_kernel,
+                          [table, rows_j, k, ct_controlled, ct_partial, ct_values],
+                          [(state_rows, padded), (value_rows, padded)])
+
+    return jax.lax.fori_loop(0, K, sample, carry)
 
   carry = (_pad(ct_final, (state_rows,), padded), jnp.zeros((value_rows, padded), s.dtype))
   ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, carry)
@@ -599,10 +732,12 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       gradients of the B real ones), so calls whose B varies compile once per
       bucket; None: ``DEFAULT_BATCH_BUCKET[backend]``; 0: at B, a compile per
       B (for a caller whose own jit fixes B, where padding only adds work).
-    backward_form: the GPU adjoint as one kernel (``"one_kernel"``) or, per
-      segment, a replay kernel and a reverse kernel (``"split"``: two smaller
-      kernels for Triton to compile, 2 T / K launches); same values. Pallas
-      backends only (``"xla"`` ignores it). None: ``config.backward_form``.
+    backward_form: the GPU adjoint as one kernel (``"one_kernel"``), per
+      segment a replay kernel and a reverse kernel (``"split"``: two smaller
+      kernels for Triton to compile, 2 T / K launches), or a replay kernel per
+      segment and the VJPs of ``advance`` and ``control`` per sample
+      (``"staged"``: 2 T + T / K launches, the smallest kernels); same values.
+      Pallas backends only (``"xla"`` ignores it). None: ``config.backward_form``.
     derivatives: ``"reverse"``: the discrete adjoint (``grad``, ``vjp``);
       ``"forward"``: no adjoint, so that ``jax.jvp`` and ``jax.jacfwd`` work
       (JAX's forward mode of the same step, in the same kernel form: a

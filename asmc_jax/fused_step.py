@@ -14,7 +14,7 @@ the model's ``dynamics.Arm`` (computed once per robot, ``_arm_rows``),
 gains, reference, fault and initial state.
 """
 
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -185,24 +185,51 @@ def gain_fields(gains: controllers.Gains) -> tuple[str, ...]:
 PAPER_GAIN_FIELDS = controllers.REQUIRED_GAINS
 
 
+class StepParts(NamedTuple):
+  """One control sample in two parts: ``step = advance(control)``.
+
+  ``control(k, carry, get) -> (tau_c, e, psi_hat_next)``, three (n,)-tuples:
+  the control law (``controllers.sliding_mode_law``, eqs. (6), (8), (11),
+  (25)) with the controller's inverse dynamics by ``rnea``.
+  ``advance(k, carry, controlled, get) -> carry``: the fault (eq. (2)), the
+  plant's integrator on ``forward_dynamics``, the divergence check and freeze
+  and ``metrics.update``. ``init(get)`` is the carry at k = 0.
+  """
+
+  control: Callable
+  advance: Callable
+  init: Callable
+
+
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
             differentiable: bool = False, kind: type = dynamics.Arm,
             gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS):
   """The scan body of ``rollout`` on per-joint scalars: ``(step, init)``.
 
-  ``step(k, carry, get) -> carry`` is control sample k: the control law
-  (``controllers.sliding_mode_law``, eqs. (6), (8), (11), (25)) with the
-  controller's inverse dynamics by ``rnea``, the fault (eq. (2)), the plant's
-  integrator on ``forward_dynamics``, the divergence check and freeze and
-  ``metrics.update``, as ``rollout``'s step does on arrays. ``get(name)``
-  reads one input column (see ``columns``) and ``init(get)`` is the carry at
-  k = 0. Every value is a scalar or an array of one shape (one per rollout).
+  ``step(k, carry, get) -> carry`` is control sample k, ``step_parts``'
+  ``advance`` after its ``control``, as ``rollout``'s step does on arrays.
+  """
+  control, advance, init = step_parts(config, n, dtype, stage_form, differentiable, kind,
+                                      gains_given)
 
-  ``differentiable`` swaps ``looped_rk4`` for ``looped_rk4_adjoint`` (same
-  values; a reverse mode that Pallas' Triton lowering takes). ``kind`` is the
-  robots' prepared form (``arm_type``: ``dynamics.Arm`` for a DH ``Robot``,
-  ``dynamics.ChainArm`` for a ``SerialChain``) or a ``ChainStructure``.
-  ``gains_given`` names the gain columns (``gain_fields``).
+  def step(k, carry, get):
+    return advance(k, carry, control(k, carry, get), get)
+
+  return step, init
+
+
+def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
+               differentiable: bool = False, kind: type = dynamics.Arm,
+               gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS) -> StepParts:
+  """The two parts of ``step_fn``'s step on per-joint scalars (``StepParts``).
+
+  ``get(name)`` reads one input column (see ``columns``). Every value is a
+  scalar or an array of one shape (one per rollout). ``differentiable`` swaps
+  ``looped_rk4`` for ``looped_rk4_adjoint`` (same values; a reverse mode that
+  Pallas' Triton lowering takes). ``kind`` is the robots' prepared form
+  (``arm_type``: ``dynamics.Arm`` for a DH ``Robot``, ``dynamics.ChainArm``
+  for a ``SerialChain``) or a ``ChainStructure``. ``gains_given`` names the
+  gain columns (``gain_fields``).
   """
   dt = jnp.asarray(config.dt, dtype)
   layout = _metric_layout(n, dtype)
@@ -218,9 +245,9 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
       return substep(0, (q, qd))
     return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
 
-  def step(k, carry, get):
-    q, qd, psi_hat, acc = carry
-    plant, model = _arm(get, "plant", n, kind), _arm(get, "model", n, kind)
+  def control(k, carry, get):
+    q, qd, psi_hat, _ = carry
+    model = _arm(get, "model", n, kind)
     t = k.astype(dtype) * dt
     laws = []
     for i in range(n):
@@ -229,6 +256,14 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
       laws.append(controllers.sliding_mode_law(gains, psi_hat[i], q[i], qd[i], desired, dt,
                                                config.switching))
     tau = rnea(model, dynamics.placements(model, q), qd, [law.accel for law in laws])  # eqs. (8) / (25)
+    return (tuple(tau[i] for i in range(n)), tuple(law.error for law in laws),
+            tuple(law.psi_hat_next for law in laws))
+
+  def advance(k, carry, controlled, get):
+    q, qd, psi_hat, acc = carry
+    tau, error, psi_next = controlled
+    plant = _arm(get, "plant", n, kind)
+    t = k.astype(dtype) * dt
     fault = lambda i: faults_lib.Fault(get(f"phi{i}"), get("onset"))
     tau_a = JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
     q_next, qd_next = plant_step(plant, JointVector(q), JointVector(qd), tau_a)
@@ -244,7 +279,7 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     for i in range(n):
       joint_acc = metrics_lib.Accumulator(**{
           name: acc[name][i] if per_joint else acc[name] for name, per_joint, _ in layout})
-      updated = metrics_lib.update(joint_acc, t, laws[i].error, tau[i], dt, config.transient,
+      updated = metrics_lib.update(joint_acc, t, error[i], tau[i], dt, config.transient,
                                    k == 0, ~ok)
       for name, per_joint, _ in layout:
         if per_joint:
@@ -253,7 +288,6 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
           new_acc[name] = getattr(updated, name)
     new_acc = {name: tuple(v) if isinstance(v, list) else v for name, v in new_acc.items()}
     keep = lambda old, new: tuple(jnp.where(diverged, o, v) for o, v in zip(old, new))
-    psi_next = [law.psi_hat_next for law in laws]
     return (keep(q, q_next), keep(qd, qd_next), keep(psi_hat, psi_next), new_acc)
 
   def init(get):
@@ -266,7 +300,7 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     qd0 = tuple(get(f"qd0{i}") for i in range(n))
     return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
 
-  return step, init
+  return StepParts(control, advance, init)
 
 
 # --- The carry as rows of one dtype (checkpoints and the adjoint) ---------------

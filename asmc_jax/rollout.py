@@ -29,7 +29,7 @@ from asmc_jax import chain as chain_lib
 from asmc_jax.robot import Robot
 from asmc_jax.trajectory import Sinusoid
 
-BACKWARD_FORMS = ("one_kernel", "split")  # the fused engine's GPU adjoint
+BACKWARD_FORMS = ("one_kernel", "split", "staged")  # the fused engine's GPU adjoint
 FUSED_BACKENDS = ("auto", "triton", "xla", "interpret")  # the fused engine's code form
 
 
@@ -57,8 +57,10 @@ class RolloutConfig:
       num_steps; 0 disables it. The fused engine's adjoint takes it as its K
       (checkpoints every K samples; 0: ceil(sqrt(num_steps))).
     backward_form: the fused engine's adjoint on a GPU, one kernel
-      (``"one_kernel"``) or two per segment (``"split"``: smaller kernels for
-      Triton to compile); same values (``fused.simulate_fused``). The XLA
+      (``"one_kernel"``), two per segment (``"split"``: smaller kernels for
+      Triton to compile) or a replay kernel per segment and two per sample
+      (``"staged"``: the step's VJP cut into the plant's and the controller's,
+      the smallest kernels); same values (``fused.simulate_fused``). The XLA
       engine ignores it.
     fused_backend: the fused engine's code form (``fused.simulate_fused``'s
       ``backend``): ``"triton"`` (one GPU thread per rollout, forward and

@@ -1,7 +1,9 @@
 """Size of the fused engine's GPU kernels, measured on any machine.
 
 Lowers the fused forward and its value-and-grad (the adjoint as one kernel,
-and as ``backward_form="split"``'s replay and reverse kernels) for CUDA (Pallas' Triton
+as ``backward_form="split"``'s replay and reverse kernels, and as
+``backward_form="staged"``'s replay kernel and the VJPs of the step's two
+parts, ``advance`` and ``control``) for CUDA (Pallas' Triton
 lowering, no GPU needed) and reports each Triton kernel's serialized IR (the
 MLIR bytecode XLA hands to Triton, in the escaped form the StableHLO text
 carries). Triton's compile time grows faster than linearly in kernel size,
@@ -67,7 +69,9 @@ def main():
               ("value-and-grad", value_and_grad("one_kernel"),
                ["checkpointing forward", "backward"]),
               ("value-and-grad, split", value_and_grad("split"),
-               ["checkpointing forward", "replay", "reverse"])]
+               ["checkpointing forward", "replay", "reverse"]),
+              ("value-and-grad, staged", value_and_grad("staged"),
+               ["checkpointing forward", "replay", "advance VJP", "control VJP"])]
   for program, fn, kernels in programs:
     start = time.perf_counter()
     text = jax.jit(fn).trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()

@@ -106,7 +106,8 @@ def _assert_trees_close(got, expected, rtol):
 
 @pytest.mark.parametrize("backend, backward_form", [("xla", "one_kernel"),
                                                    ("interpret", "one_kernel"),
-                                                   ("interpret", "split")])
+                                                   ("interpret", "split"),
+                                                   ("interpret", "staged")])
 def test_fused_gradient_matches_xla_reverse_mode(backend, backward_form):
   """Bounded law, one rollout of the pair diverging: the value and the gradient."""
   inputs = _inputs(bounded=True)
@@ -159,7 +160,7 @@ def test_fused_gradient_matches_central_differences():
 
 
 @pytest.mark.parametrize("bounded, backward_form", [(False, "one_kernel"), (True, "one_kernel"),
-                                                   (False, "split")])
+                                                   (False, "split"), (False, "staged")])
 def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form):
   inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
   if bounded:  # the projected adaptive law, Gains.psi_max
@@ -174,8 +175,10 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form)
 
   text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()
-  # The checkpointing forward, and the backward kernel (split: replay and reverse).
-  assert text.count('ir = "') == (2 if backward_form == "one_kernel" else 3)
+  # The checkpointing forward, and the backward kernel (split: replay and reverse;
+  # staged: replay, the advance's VJP and the control's VJP).
+  kernels = {"one_kernel": 2, "split": 3, "staged": 4}[backward_form]
+  assert text.count('ir = "') == kernels
 
 
 def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
