@@ -21,9 +21,10 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   one kernel (one thread per rollout), as the forward is, or, with
   ``backward_form="split"``, two kernels per segment (the replay, then the
   reverse), each smaller for Triton to compile, or, with
-  ``backward_form="staged"``, a replay kernel per segment and two kernels per
-  sample, the VJPs of the step's two parts (``fused_step.StepParts``: the
-  plant's ``advance``, then the controller's ``control``).
+  ``backward_form="staged"``, a replay kernel per segment and, per sample,
+  the VJPs of the step's parts (``fused_step.StepParts``) as kernels of their
+  own: ``finish``, each RK4 stage's plant dynamics, the controller and fault;
+  every kernel is then smaller than the forward's.
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
@@ -64,8 +65,11 @@ from asmc_jax import chain as chain_lib
 from asmc_jax import controllers
 from asmc_jax import faults as faults_lib
 from asmc_jax import fused_step
+from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
+from asmc_jax.dynamics.recursions import forward_dynamics
+from asmc_jax.dynamics.vectors import JointVector
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import BACKWARD_FORMS, FUSED_BACKENDS, RolloutConfig, RolloutResult
 from asmc_jax.trajectory import Sinusoid
@@ -154,26 +158,72 @@ def _masked_row_step(s: _Settings, differentiable: bool):
   return row_step
 
 
-def _masked_row_parts(s: _Settings, differentiable: bool):
-  """``_masked_row_step`` in its two parts (``fused_step.StepParts``), on rows:
-  ``control(k, rows, get)`` -> the 3n controlled rows (tau_c, e, psi_hat_next) and
-  ``advance(k, rows, controlled, get)`` -> rows, which leaves rows with k >= T as
-  they are."""
-  control, advance, _ = fused_step.step_parts(s.config, s.n, s.dtype, s.stage_form,
-                                              differentiable, s.kind, s.gains_given)
-  num_steps = s.config.num_steps
+class _RowParts(NamedTuple):
+  """``fused_step.StepParts`` on rows, as the staged adjoint's kernels use them.
 
-  def control_rows(k, rows, get):
-    return sum(control(k, fused_step.carry_from_rows(rows, s.n, s.dtype), get), ())
+  ``record(k, rows, get) -> (record, rows')``: the step, masked (rows with k >= T
+  stay as they are), and its ``record``: the controlled rows (tau_c, e,
+  psi_hat_next: 3n), tau_a (n), (q_next, qd_next) (2n) and RK4's stage inputs
+  xs, vs (4n each), 14n values. ``finish(k, rows, controlled, integrated, get)``:
+  the masked rows' after the plant step. ``controller(k, rows, get)``: (tau_c,
+  tau_a, e, psi_hat_next, q, qd), n each. ``dynamics(get)``: the plant's
+  ``forward_dynamics`` as (q, qd, tau_a) -> qdd.
+  """
 
-  def advance_rows(k, rows, controlled, get):
-    n = s.n
-    parts = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
-    new = fused_step.carry_to_rows(
-        advance(k, fused_step.carry_from_rows(rows, n, s.dtype), parts, get), s.dtype)
+  record: object
+  finish: object
+  controller: object
+  dynamics: object
+
+
+_RECORD = ("controlled", 3), ("tau_a", 1), ("integrated", 2), ("xs", 4), ("vs", 4)
+
+
+def _record_offset(n: int, name: str) -> int:
+  """First row of ``name`` in a ``_RowParts.record`` of n joints."""
+  offset = 0
+  for field, count in _RECORD:
+    if field == name:
+      return offset
+    offset += count * n
+  raise KeyError(name)
+
+
+def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
+  parts = fused_step.step_parts(s.config, s.n, s.dtype, s.stage_form, differentiable,
+                                s.kind, s.gains_given)
+  n, num_steps, h = s.n, s.config.num_steps, s.config.dt
+  carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
+
+  def masked(k, new, rows):
     return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
 
-  return control_rows, advance_rows
+  def finish(k, rows, controlled, integrated, get):
+    parts_ = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
+    split = (JointVector(integrated[:n]), JointVector(integrated[n:]))
+    new = fused_step.carry_to_rows(parts.finish(k, carry(rows), parts_, split, get), s.dtype)
+    return masked(k, new, rows)
+
+  def record(k, rows, get):
+    controlled = parts.control(k, carry(rows), get)
+    tau_a = parts.actuate(k, controlled[0], get)
+    (q_next, qd_next), (xs, vs) = integrators.looped_rk4_stages(
+        forward_dynamics, parts.plant_arm(get), JointVector(rows[:n]),
+        JointVector(rows[n:2 * n]), tau_a, h)
+    flat = sum(controlled, ()) + tuple(tau_a) + tuple(q_next) + tuple(qd_next)
+    flat += sum((tuple(x) for x in xs), ()) + sum((tuple(v) for v in vs), ())
+    return flat, finish(k, rows, sum(controlled, ()), tuple(q_next) + tuple(qd_next), get)
+
+  def controller(k, rows, get):
+    tau, error, psi_next = parts.control(k, carry(rows), get)
+    tau_a = parts.actuate(k, tau, get)
+    return tau, tuple(tau_a), error, psi_next, tuple(rows[:n]), tuple(rows[n:2 * n])
+
+  def dynamics(get):
+    plant = parts.plant_arm(get)
+    return lambda q, qd, tau: forward_dynamics(plant, q, qd, tau)
+
+  return _RowParts(record, finish, controller, dynamics)
 
 
 def _output_rows(s: _Settings, rows) -> list:
@@ -456,102 +506,161 @@ def _with_values(get, values):
 
 
 def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names):
-  """``_pallas_backward`` with the step's VJP itself cut in two (``backward_form="staged"``).
+  """``_pallas_backward`` with the step's VJP itself cut up (``backward_form="staged"``).
 
   Per segment (last to first) a replay kernel runs its K samples from the
-  checkpoint, writing each sample's state and its controlled rows (tau_c, e,
-  psi_hat_next: 3n) to device memory; then, per sample from the last to the
-  first, an XLA loop launches the VJP of ``advance`` (the fault, the RK4 plant
-  step, the metrics) and then the VJP of ``control`` (the control law and the
-  controller's RNEA), the cotangents of the state, of the controlled rows and of
-  the differentiated columns passing between launches through device memory. No
-  kernel holds more than one part's VJP: 2 T + T / K launches. Same values as
-  the one-kernel form.
+  checkpoint, writing each sample's state and its ``_RowParts.record`` (the
+  controlled rows, tau_a, the plant step's result and RK4's stage inputs) to
+  device memory. Then, per sample from the last to the first, an XLA loop
+  launches the VJP of ``finish`` (divergence check, freeze, metrics), then one
+  kernel per RK4 stage, 3 to 0 (the VJP of the plant's dynamics at that
+  stage's inputs, ``integrators.looped_rk4_adjoint_stage``), then the VJP of
+  the controller and the fault; the cotangents pass between launches through
+  device memory. No kernel holds more than one part's VJP: 6 T + T / K
+  launches. Needs RK4 with ``stage_form="loop"`` and ``plant_substeps == 1``.
+  Same values as the one-kernel form.
   """
+  if (s.config.integrator != "rk4" or s.stage_form != "loop"
+      or s.config.plant_substeps != 1):
+    raise ValueError(
+        'backward_form="staged" needs integrator="rk4", stage_form="loop" and '
+        f"plant_substeps=1; got {s.config.integrator!r}, {s.stage_form!r}, "
+        f"{s.config.plant_substeps}")
+  n = s.n
   table, index, batch, padded = _table(columns, s.dtype, s.block)
-  num_rows = fused_step.num_state_rows(s.n, s.dtype)
-  num_controlled = 3 * s.n
-  state_rows, controlled_rows = _next_pow2(num_rows), _next_pow2(num_controlled)
-  value_rows = _next_pow2(max(len(names), 1))
+  num_rows = fused_step.num_state_rows(n, s.dtype)
+  num_record = sum(count for _, count in _RECORD) * n
+  rows_of = lambda count: _next_pow2(max(count, 1))
+  value_rows = rows_of(len(names))
   K = s.checkpoint_every
-  checkpoints = _pad(checkpoints, (s.num_segments, state_rows), padded)
-  read = lambda ref, count: tuple(ref[r, :] for r in range(count))
+  checkpoints = _pad(checkpoints, (s.num_segments, rows_of(num_rows)), padded)
+  read = lambda ref, count, first=0: tuple(ref[first + r, :] for r in range(count))
+  at = lambda name: _record_offset(n, name)
 
   def write(ref, values):
     for r, value in enumerate(values):
       ref[r, :] = value
 
-  def replay_kernel(table_ref, start_ref, k0_ref, states_ref, controlled_ref):
+  def add_values(ref, ct_values_in_ref, d_values):
+    write(ref, [ct_values_in_ref[r, :] + d_values[name] for r, name in enumerate(names)])
+
+  def replay_kernel(table_ref, start_ref, k0_ref, states_ref, record_ref):
     get = lambda name: table_ref[index[name], :]
-    control, advance = _masked_row_parts(s, differentiable=False)
+    record = _row_parts(s, differentiable=False).record
     k0 = k0_ref[0, :]
 
     def replay(j, rows):
-      controlled = control(k0 + j, rows, get)
+      recorded, new = record(k0 + j, rows, get)
       for r, value in enumerate(rows):
         states_ref[j, r, :] = value
-      for r, value in enumerate(controlled):
-        controlled_ref[j, r, :] = value
-      return advance(k0 + j, rows, controlled, get)
+      for r, value in enumerate(recorded):
+        record_ref[j, r, :] = value
+      return new
 
     jax.lax.fori_loop(0, K, replay, read(start_ref, num_rows))
 
-  def advance_vjp_kernel(table_ref, rows_ref, controlled_ref, k_ref, ct_next_ref,
-                         ct_values_in_ref, ct_rows_ref, ct_controlled_ref, ct_values_ref):
+  def finish_vjp_kernel(table_ref, rows_ref, record_ref, k_ref, ct_next_ref, ct_values_in_ref,
+                        ct_rows_ref, ct_controlled_ref, ct_integrated_ref, ct_values_ref):
     get = lambda name: table_ref[index[name], :]
-    _, advance = _masked_row_parts(s, differentiable=True)
+    finish = _row_parts(s, differentiable=True).finish
     k = k_ref[0, :]
 
-    def f(rows, controlled, values):
-      return advance(k, rows, controlled, _with_values(get, values))
+    def f(rows, controlled, integrated, values):
+      return finish(k, rows, controlled, integrated, _with_values(get, values))
 
-    _, vjp = jax.vjp(f, read(rows_ref, num_rows), read(controlled_ref, num_controlled),
+    _, vjp = jax.vjp(f, read(rows_ref, num_rows), read(record_ref, 3 * n, at("controlled")),
+                     read(record_ref, 2 * n, at("integrated")),
                      {name: get(name) for name in names})
-    d_rows, d_controlled, d_values = vjp(read(ct_next_ref, num_rows))
+    d_rows, d_controlled, d_integrated, d_values = vjp(read(ct_next_ref, num_rows))
     write(ct_rows_ref, d_rows)
     write(ct_controlled_ref, d_controlled)
-    write(ct_values_ref, [ct_values_in_ref[r, :] + d_values[name]
-                          for r, name in enumerate(names)])
+    write(ct_integrated_ref, d_integrated)
+    add_values(ct_values_ref, ct_values_in_ref, d_values)
 
-  def control_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, ct_rows_in_ref,
-                         ct_values_in_ref, ct_rows_ref, ct_values_ref):
+  def stage_vjp_kernel(table_ref, stage_ref, record_ref, s_ref, ct_integrated_ref,
+                       stage_carry_in_ref, ct_values_in_ref, stage_carry_ref, ct_values_ref):
     get = lambda name: table_ref[index[name], :]
-    control, _ = _masked_row_parts(s, differentiable=True)
+    dynamics = _row_parts(s, differentiable=True).dynamics
+    tau_a = JointVector(read(record_ref, n, at("tau_a")))
+
+    def dynamics_vjp(x, v, ct_a):
+      def f(values, x, v, tau):
+        return dynamics(_with_values(get, values))(x, v, tau)
+      _, vjp = jax.vjp(f, {name: get(name) for name in names}, x, v, tau_a)
+      return vjp(ct_a)
+
+    vector = lambda first: JointVector(read(stage_carry_in_ref, n, first * n))
+    carry = (vector(0), vector(1), vector(2), vector(3), vector(4),
+             {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
+    cotangent = (JointVector(read(ct_integrated_ref, n)),
+                 JointVector(read(ct_integrated_ref, n, n)))
+    *stage_carry, ct_values = integrators.looped_rk4_adjoint_stage(
+        s_ref[0, :], s.config.dt, dynamics_vjp, JointVector(read(stage_ref, n)),
+        JointVector(read(stage_ref, n, n)), cotangent, tuple(carry))
+    write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
+    write(ct_values_ref, [ct_values[name] for name in names])
+
+  def controller_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, stage_carry_ref,
+                            ct_rows_in_ref, ct_values_in_ref, ct_rows_ref, ct_values_ref):
+    get = lambda name: table_ref[index[name], :]
+    controller = _row_parts(s, differentiable=True).controller
     k = k_ref[0, :]
 
     def f(rows, values):
-      return control(k, rows, _with_values(get, values))
+      return controller(k, rows, _with_values(get, values))
 
     _, vjp = jax.vjp(f, read(rows_ref, num_rows), {name: get(name) for name in names})
-    d_rows, d_values = vjp(read(ct_controlled_ref, num_controlled))
+    cts = (read(ct_controlled_ref, n), read(stage_carry_ref, n, 4 * n),
+           read(ct_controlled_ref, n, n), read(ct_controlled_ref, n, 2 * n),
+           read(stage_carry_ref, n, 2 * n), read(stage_carry_ref, n, 3 * n))
+    d_rows, d_values = vjp(cts)
     write(ct_rows_ref, [a + b for a, b in zip(read(ct_rows_in_ref, num_rows), d_rows)])
-    write(ct_values_ref, [ct_values_in_ref[r, :] + d_values[name]
-                          for r, name in enumerate(names)])
+    add_values(ct_values_ref, ct_values_in_ref, d_values)
+
+  def rows_block(x):
+    return _pad(x, (rows_of(x.shape[0]),), padded)
+
+  def sample(states, record, k0, j, carry):
+    ct_rows, ct_values = carry
+    rows_j = jax.lax.dynamic_index_in_dim(states, j, keepdims=False)
+    record_j = jax.lax.dynamic_index_in_dim(record, j, keepdims=False)
+    k = k0 + j
+    ct_partial, ct_controlled, ct_integrated, ct_values = _pallas_call(
+        s, finish_vjp_kernel, [table, rows_j, record_j, k, ct_rows, ct_values],
+        [(rows_of(num_rows), padded), (rows_of(3 * n), padded), (rows_of(2 * n), padded),
+         (value_rows, padded)])
+    # (ct_a, ct_v, ct_q, ct_qd, ct_tau_a) before stage 3: ct_q, ct_qd from the plant step.
+    zeros = jnp.zeros((n, padded), s.dtype)
+    stage_carry = rows_block(jnp.concatenate([zeros, zeros, ct_integrated[:2 * n], zeros]))
+
+    def stage(r, carry):
+      stage_carry, ct_values = carry
+      index_s = 3 - r
+      stage_inputs = rows_block(jnp.concatenate([
+          jax.lax.dynamic_slice_in_dim(record_j, at("xs") + index_s * n, n),
+          jax.lax.dynamic_slice_in_dim(record_j, at("vs") + index_s * n, n)]))
+      return _pallas_call(
+          s, stage_vjp_kernel,
+          [table, stage_inputs, record_j, jnp.full((1, padded), index_s, jnp.int32),
+           ct_integrated, stage_carry, ct_values],
+          [(stage_carry.shape[0], padded), (value_rows, padded)])
+
+    stage_carry, ct_values = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_values))
+    return _pallas_call(s, controller_vjp_kernel,
+                        [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
+                        [(rows_of(num_rows), padded), (value_rows, padded)])
 
   def segment(i, carry):
     c = s.num_segments - 1 - i
     k0 = jnp.full((1, padded), c * K, jnp.int32)
-    states, controlled = _pallas_call(
+    states, record = _pallas_call(
         s, replay_kernel, [table, checkpoints[c], k0],
-        [(_next_pow2(K), state_rows, padded), (_next_pow2(K), controlled_rows, padded)])
+        [(_next_pow2(K), rows_of(num_rows), padded), (_next_pow2(K), rows_of(num_record),
+                                                      padded)])
+    return jax.lax.fori_loop(0, K, lambda i, carry: sample(states, record, k0, K - 1 - i,
+                                                           carry), carry)
 
-    def sample(i, carry):
-      j = K - 1 - i
-      ct_rows, ct_values = carry
-      rows_j = jax.lax.dynamic_index_in_dim(states, j, keepdims=False)
-      k = k0 + j
-      ct_partial, ct_controlled, ct_values = _pallas_call(
-          s, advance_vjp_kernel,
-          [table, rows_j, jax.lax.dynamic_index_in_dim(controlled, j, keepdims=False), k,
-           ct_rows, ct_values],
-          [(state_rows, padded), (controlled_rows, padded), (value_rows, padded)])
-      return _pallas_call(s, control_vjp_kernel,
-                          [table, rows_j, k, ct_controlled, ct_partial, ct_values],
-                          [(state_rows, padded), (value_rows, padded)])
-
-    return jax.lax.fori_loop(0, K, sample, carry)
-
-  carry = (_pad(ct_final, (state_rows,), padded), jnp.zeros((value_rows, padded), s.dtype))
+  carry = (_pad(ct_final, (rows_of(num_rows),), padded), jnp.zeros((value_rows, padded), s.dtype))
   ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, carry)
   return (tuple(ct_rows[:num_rows, :batch]),
           {name: ct_values[r, :batch] for r, name in enumerate(names)})
@@ -735,8 +844,8 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     backward_form: the GPU adjoint as one kernel (``"one_kernel"``), per
       segment a replay kernel and a reverse kernel (``"split"``: two smaller
       kernels for Triton to compile, 2 T / K launches), or a replay kernel per
-      segment and the VJPs of ``advance`` and ``control`` per sample
-      (``"staged"``: 2 T + T / K launches, the smallest kernels); same values.
+      segment and per sample the VJPs of the step's parts (``"staged"``: 6 T + T / K
+      launches, the smallest kernels; RK4 only); same values.
       Pallas backends only (``"xla"`` ignores it). None: ``config.backward_form``.
     derivatives: ``"reverse"``: the discrete adjoint (``grad``, ``vjp``);
       ``"forward"``: no adjoint, so that ``jax.jvp`` and ``jax.jacfwd`` work

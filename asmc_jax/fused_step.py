@@ -186,19 +186,25 @@ PAPER_GAIN_FIELDS = controllers.REQUIRED_GAINS
 
 
 class StepParts(NamedTuple):
-  """One control sample in two parts: ``step = advance(control)``.
+  """One control sample in parts; ``step_fn``'s step is, with c = control(k, carry, get),
+  ``finish(k, carry, c, integrate(k, carry, actuate(k, c[0], get), get), get)``.
 
-  ``control(k, carry, get) -> (tau_c, e, psi_hat_next)``, three (n,)-tuples:
-  the control law (``controllers.sliding_mode_law``, eqs. (6), (8), (11),
-  (25)) with the controller's inverse dynamics by ``rnea``.
-  ``advance(k, carry, controlled, get) -> carry``: the fault (eq. (2)), the
-  plant's integrator on ``forward_dynamics``, the divergence check and freeze
-  and ``metrics.update``. ``init(get)`` is the carry at k = 0.
+  ``control(k, carry, get) -> (tau_c, e, psi_hat_next)``, three (n,)-tuples: the
+  control law (``controllers.sliding_mode_law``, eqs. (6), (8), (11), (25)) with
+  the controller's inverse dynamics by ``rnea``. ``actuate(k, tau_c, get) ->
+  tau_a``: the fault (eq. (2)). ``integrate(k, carry, tau_a, get) -> (q_next,
+  qd_next)``: the plant's integrator on ``forward_dynamics``. ``finish(k, carry,
+  controlled, (q_next, qd_next), get) -> carry``: the divergence check and
+  freeze and ``metrics.update``. ``init(get)`` is the carry at k = 0;
+  ``plant_arm(get)`` the plant as ``forward_dynamics`` takes it.
   """
 
   control: Callable
-  advance: Callable
+  actuate: Callable
+  integrate: Callable
+  finish: Callable
   init: Callable
+  plant_arm: Callable
 
 
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
@@ -206,16 +212,17 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
             gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS):
   """The scan body of ``rollout`` on per-joint scalars: ``(step, init)``.
 
-  ``step(k, carry, get) -> carry`` is control sample k, ``step_parts``'
-  ``advance`` after its ``control``, as ``rollout``'s step does on arrays.
+  ``step(k, carry, get) -> carry`` is control sample k, ``step_parts``' four
+  parts in turn (``StepParts``), as ``rollout``'s step does on arrays.
   """
-  control, advance, init = step_parts(config, n, dtype, stage_form, differentiable, kind,
-                                      gains_given)
+  parts = step_parts(config, n, dtype, stage_form, differentiable, kind, gains_given)
 
   def step(k, carry, get):
-    return advance(k, carry, control(k, carry, get), get)
+    controlled = parts.control(k, carry, get)
+    tau_a = parts.actuate(k, controlled[0], get)
+    return parts.finish(k, carry, controlled, parts.integrate(k, carry, tau_a, get), get)
 
-  return step, init
+  return step, parts.init
 
 
 def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
@@ -236,11 +243,11 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
   rk4 = STAGE_FORMS[stage_form]
   if differentiable and stage_form == "loop":
     rk4 = integrators.looped_rk4_adjoint
-  integrate = dict(INTEGRATORS, rk4=rk4)[config.integrator]
+  integrator = dict(INTEGRATORS, rk4=rk4)[config.integrator]
   h = config.dt / config.plant_substeps
 
   def plant_step(plant, q, qd, tau_a):
-    substep = lambda _, s: integrate(forward_dynamics, plant, s[0], s[1], tau_a, h)
+    substep = lambda _, s: integrator(forward_dynamics, plant, s[0], s[1], tau_a, h)
     if config.plant_substeps == 1:
       return substep(0, (q, qd))
     return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))
@@ -259,14 +266,25 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     return (tuple(tau[i] for i in range(n)), tuple(law.error for law in laws),
             tuple(law.psi_hat_next for law in laws))
 
-  def advance(k, carry, controlled, get):
-    q, qd, psi_hat, acc = carry
-    tau, error, psi_next = controlled
-    plant = _arm(get, "plant", n, kind)
+  def actuate(k, tau, get):
     t = k.astype(dtype) * dt
     fault = lambda i: faults_lib.Fault(get(f"phi{i}"), get("onset"))
-    tau_a = JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
-    q_next, qd_next = plant_step(plant, JointVector(q), JointVector(qd), tau_a)
+    return JointVector(faults_lib.actuator_torque(fault(i), t, tau[i]) for i in range(n))
+
+  def plant_arm(get):
+    return _arm(get, "plant", n, kind)
+
+  def integrate(k, carry, tau_a, get):
+    del k
+    q, qd, _, _ = carry
+    return plant_step(plant_arm(get), JointVector(q), JointVector(qd), JointVector(tau_a))
+
+  def finish(k, carry, controlled, integrated, get):
+    del get
+    q, qd, psi_hat, acc = carry
+    tau, error, psi_next = controlled
+    q_next, qd_next = integrated
+    t = k.astype(dtype) * dt
     ok = None
     for i in range(n):
       ok_i = (jnp.isfinite(q_next[i]) & jnp.isfinite(qd_next[i]) & jnp.isfinite(tau[i])
@@ -300,7 +318,7 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     qd0 = tuple(get(f"qd0{i}") for i in range(n))
     return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
 
-  return StepParts(control, advance, init)
+  return StepParts(control, actuate, integrate, finish, init, plant_arm)
 
 
 # --- The carry as rows of one dtype (checkpoints and the adjoint) ---------------

@@ -146,22 +146,44 @@ def _looped_rk4_adjoint_fwd(dynamics, params, q, qd, tau, dt):
   return out, (params, tau, xs, vs)
 
 
+def looped_rk4_stages(dynamics: Dynamics, params, q, qd, tau, dt):
+  """``looped_rk4``'s (q_next, qd_next) and its four stage inputs (xs, vs), 4-tuples,
+  stage s evaluating the dynamics at (xs[s], vs[s]) (what its adjoint needs)."""
+  out, (_, _, xs, vs) = _looped_rk4_adjoint_fwd(dynamics, params, q, qd, tau, dt)
+  return out, (xs, vs)
+
+
+def looped_rk4_adjoint_stage(s, dt, dynamics_vjp, x_s, v_s, cotangent, carry):
+  """Stage s of ``looped_rk4``'s adjoint, run for s = 3, 2, 1, 0.
+
+  ``dynamics_vjp(x_s, v_s, ct_a) -> (d_params, d_x, d_v, d_tau)`` is the VJP of
+  the dynamics at stage s's inputs; ``cotangent`` = (ct_q_next, ct_qd_next);
+  ``carry`` = (ct_a, ct_v, ct_q, ct_qd, ct_tau, ct_params): the cotangents of
+  a_s and v_s passed down from stage s + 1 (zero before stage 3) and the sums
+  of the inputs' cotangents (ct_q_next, ct_qd_next and zeros before stage 3).
+  """
+  carry_a, carry_v, ct_q, ct_qd, ct_tau, ct_params = carry
+  ct_q_next, ct_qd_next = cotangent
+  offset, weight = _stage_coefficients(s, 0.5 * dt)
+  sixth = dt / 6.0
+  d_params, d_x, d_v, d_tau = dynamics_vjp(x_s, v_s, weight * sixth * ct_qd_next + carry_a)
+  ct_v = weight * sixth * ct_q_next + carry_v + d_v
+  # x_s = q + c_s v_{s-1} and v_s = qd + c_s a_{s-1}.
+  return (offset * ct_v, offset * d_x, ct_q + d_x, ct_qd + ct_v, ct_tau + d_tau,
+          _tree_add(ct_params, d_params))
+
+
 def _looped_rk4_adjoint_bwd(dynamics, dt, residuals, cotangent):
   params, tau, xs, vs = residuals
   ct_q_next, ct_qd_next = cotangent
-  half, sixth = 0.5 * dt, dt / 6.0
+
+  def dynamics_vjp(x, v, ct_a):
+    return jax.vjp(dynamics, params, x, v, tau)[1](ct_a)
 
   def stage(r, carry):
-    # Stage s = 3 - r; carry_a, carry_v: cotangents of a_s and v_s from stage s + 1.
-    carry_a, carry_v, ct_q, ct_qd, ct_tau, ct_params = carry
     s = 3 - r
-    offset, weight = _stage_coefficients(s, half)
-    _, dynamics_vjp = jax.vjp(dynamics, params, _pick(xs, s), _pick(vs, s), tau)
-    d_params, d_x, d_v, d_tau = dynamics_vjp(weight * sixth * ct_qd_next + carry_a)
-    ct_v = weight * sixth * ct_q_next + carry_v + d_v
-    # x_s = q + c_s v_{s-1} and v_s = qd + c_s a_{s-1}.
-    return (offset * ct_v, offset * d_x, ct_q + d_x, ct_qd + ct_v, ct_tau + d_tau,
-            _tree_add(ct_params, d_params))
+    return looped_rk4_adjoint_stage(s, dt, dynamics_vjp, _pick(xs, s), _pick(vs, s),
+                                    cotangent, carry)
 
   zero = 0.0 * ct_q_next
   zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)

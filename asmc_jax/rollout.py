@@ -59,9 +59,9 @@ class RolloutConfig:
     backward_form: the fused engine's adjoint on a GPU, one kernel
       (``"one_kernel"``), two per segment (``"split"``: smaller kernels for
       Triton to compile) or a replay kernel per segment and two per sample
-      (``"staged"``: the step's VJP cut into the plant's and the controller's,
-      the smallest kernels); same values (``fused.simulate_fused``). The XLA
-      engine ignores it.
+      (``"staged"``: the step's VJP cut into its parts, finish, each RK4 stage
+      and the controller, the smallest kernels); same values
+      (``fused.simulate_fused``). The XLA engine ignores it.
     fused_backend: the fused engine's code form (``fused.simulate_fused``'s
       ``backend``): ``"triton"`` (one GPU thread per rollout, forward and
       adjoint), ``"xla"`` (the same step as XLA vector code, both), or

@@ -25,7 +25,7 @@
 #     JVP_LIMIT (default 480; 0: off) adds forward mode for shared gains (--steps jvp);
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process; STAGED_LIMIT (default 0: off) the same
-#     for backward_form="staged" (a replay kernel per segment, two VJP kernels per sample);
+#     for backward_form="staged" (a replay kernel per segment, six VJP launches per sample);
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in another process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process
@@ -170,8 +170,8 @@ case "${PART:-fused}" in
         --batches ${BATCHES} --steps grad --backward-form split --repeats 3 \
         --name fused_gradient_split --out-dir "$RES" --cache-dir "$CACHE.split" $LOCK \
         >/dev/null) &
-    # The adjoint with the step's VJP cut in two (backward_form="staged"; largest kernel 1.6x
-    # the forward's).
+    # The adjoint with the step's VJP cut into its parts (backward_form="staged"; VJP kernels
+    # 0.65-0.85x the forward's Triton IR, the replay 1.2x).
     [ "${STAGED_LIMIT:-0}" -gt 0 ] && \
       (step ${STAGED_LIMIT} fused_gradient_staged python3 fused_gradient.py \
         --batches ${BATCHES} --steps grad --backward-form staged --repeats 3 \

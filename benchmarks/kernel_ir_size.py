@@ -2,8 +2,8 @@
 
 Lowers the fused forward and its value-and-grad (the adjoint as one kernel,
 as ``backward_form="split"``'s replay and reverse kernels, and as
-``backward_form="staged"``'s replay kernel and the VJPs of the step's two
-parts, ``advance`` and ``control``) for CUDA (Pallas' Triton
+``backward_form="staged"``'s replay kernel and the VJPs of the step's parts:
+``finish``, one RK4 stage's dynamics, the controller) for CUDA (Pallas' Triton
 lowering, no GPU needed) and reports each Triton kernel's serialized IR (the
 MLIR bytecode XLA hands to Triton, in the escaped form the StableHLO text
 carries). Triton's compile time grows faster than linearly in kernel size,
@@ -71,7 +71,8 @@ def main():
               ("value-and-grad, split", value_and_grad("split"),
                ["checkpointing forward", "replay", "reverse"]),
               ("value-and-grad, staged", value_and_grad("staged"),
-               ["checkpointing forward", "replay", "advance VJP", "control VJP"])]
+               ["checkpointing forward", "replay", "finish VJP", "RK4 stage VJP",
+                "controller VJP"])]
   for program, fn, kernels in programs:
     start = time.perf_counter()
     text = jax.jit(fn).trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()

@@ -176,8 +176,8 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form)
   text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()
   # The checkpointing forward, and the backward kernel (split: replay and reverse;
-  # staged: replay, the advance's VJP and the control's VJP).
-  kernels = {"one_kernel": 2, "split": 3, "staged": 4}[backward_form]
+  # staged: replay and the VJPs of finish, of one RK4 stage and of the controller).
+  kernels = {"one_kernel": 2, "split": 3, "staged": 5}[backward_form]
   assert text.count('ir = "') == kernels
 
 
