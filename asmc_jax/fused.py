@@ -55,7 +55,7 @@ stacks residuals, which the Triton lowering rejects; ``"xla"`` takes any).
 
 import functools
 import math
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -153,9 +153,14 @@ def _masked_row_step(s: _Settings, differentiable: bool):
   def row_step(k, rows, get):
     new = fused_step.carry_to_rows(
         step(k, fused_step.carry_from_rows(rows, s.n, s.dtype), get), s.dtype)
-    return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
+    return _masked(num_steps, k, new, rows)
 
   return row_step
+
+
+def _masked(num_steps: int, k, new, rows) -> tuple:
+  """``new`` for samples k < T, ``rows`` (an identity step) past the horizon."""
+  return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
 
 
 class _RowParts(NamedTuple):
@@ -170,10 +175,10 @@ class _RowParts(NamedTuple):
   ``forward_dynamics`` as (q, qd, tau_a) -> qdd.
   """
 
-  record: object
-  finish: object
-  controller: object
-  dynamics: object
+  record: Callable
+  finish: Callable
+  controller: Callable
+  dynamics: Callable
 
 
 _RECORD = ("controlled", 3), ("tau_a", 1), ("integrated", 2), ("xs", 4), ("vs", 4)
@@ -195,14 +200,11 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
   n, num_steps, h = s.n, s.config.num_steps, s.config.dt
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
 
-  def masked(k, new, rows):
-    return tuple(jnp.where(k < num_steps, a, b) for a, b in zip(new, rows))
-
   def finish(k, rows, controlled, integrated, get):
     parts_ = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
     split = (JointVector(integrated[:n]), JointVector(integrated[n:]))
     new = fused_step.carry_to_rows(parts.finish(k, carry(rows), parts_, split, get), s.dtype)
-    return masked(k, new, rows)
+    return _masked(num_steps, k, new, rows)
 
   def record(k, rows, get):
     controlled = parts.control(k, carry(rows), get)
@@ -235,13 +237,18 @@ def _init_rows(s: _Settings, get) -> tuple:
   return fused_step.carry_to_rows(init(get), s.dtype)
 
 
+def _with_values(get, values):
+  """``get`` with the columns in ``values`` read from there (the differentiated ones)."""
+  return lambda name: values[name] if name in values else get(name)
+
+
 def _step_vjp(s: _Settings, k, rows, ct_rows, get, names):
   """Cotangents (rows, {name: column}) of one masked step at ``rows``."""
   row_step = _masked_row_step(s, differentiable=True)
   values = {name: get(name) for name in names}
 
   def f(rows, values):
-    return row_step(k, rows, lambda name: values[name] if name in values else get(name))
+    return row_step(k, rows, _with_values(get, values))
 
   _, vjp = jax.vjp(f, tuple(rows), values)
   return vjp(tuple(ct_rows))
@@ -501,10 +508,6 @@ def _pallas_backward_split(s: _Settings, columns, checkpoints, ct_final, names):
           {name: ct_values[r, :batch] for r, name in enumerate(names)})
 
 
-def _with_values(get, values):
-  return lambda name: values[name] if name in values else get(name)
-
-
 def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names):
   """``_pallas_backward`` with the step's VJP itself cut up (``backward_form="staged"``).
 
@@ -704,7 +707,7 @@ def _run_bwd(s: _Settings, residuals, ct_out):
   get = values.__getitem__
 
   def init_rows(chosen):
-    return _init_rows(s, lambda name: chosen[name] if name in chosen else get(name))
+    return _init_rows(s, _with_values(get, chosen))
 
   _, init_vjp = jax.vjp(init_rows, {name: values[name] for name in names})
   (ct_init,) = init_vjp(tuple(ct_rows))
