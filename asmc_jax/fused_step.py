@@ -228,7 +228,7 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
 def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
                differentiable: bool = False, kind: type = dynamics.Arm,
                gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS) -> StepParts:
-  """The two parts of ``step_fn``'s step on per-joint scalars (``StepParts``).
+  """The parts of ``step_fn``'s step on per-joint scalars (``StepParts``).
 
   ``get(name)`` reads one input column (see ``columns``). Every value is a
   scalar or an array of one shape (one per rollout). ``differentiable`` swaps
