@@ -201,9 +201,10 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
 
   def finish(k, rows, controlled, integrated, get):
-    parts_ = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
-    split = (JointVector(integrated[:n]), JointVector(integrated[n:]))
-    new = fused_step.carry_to_rows(parts.finish(k, carry(rows), parts_, split, get), s.dtype)
+    by_kind = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
+    q_next, qd_next = JointVector(integrated[:n]), JointVector(integrated[n:])
+    new = fused_step.carry_to_rows(
+        parts.finish(k, carry(rows), by_kind, (q_next, qd_next), get), s.dtype)
     return _masked(num_steps, k, new, rows)
 
   def record(k, rows, get):
@@ -212,9 +213,10 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
     (q_next, qd_next), (xs, vs) = integrators.looped_rk4_stages(
         forward_dynamics, parts.plant_arm(get), JointVector(rows[:n]),
         JointVector(rows[n:2 * n]), tau_a, h)
-    flat = sum(controlled, ()) + tuple(tau_a) + tuple(q_next) + tuple(qd_next)
-    flat += sum((tuple(x) for x in xs), ()) + sum((tuple(v) for v in vs), ())
-    return flat, finish(k, rows, sum(controlled, ()), tuple(q_next) + tuple(qd_next), get)
+    controlled, integrated = sum(controlled, ()), tuple(q_next) + tuple(qd_next)
+    flat = (controlled + tuple(tau_a) + integrated + sum((tuple(x) for x in xs), ())
+            + sum((tuple(v) for v in vs), ()))
+    return flat, finish(k, rows, controlled, integrated, get)
 
   def controller(k, rows, get):
     tau, error, psi_next = parts.control(k, carry(rows), get)
@@ -520,15 +522,9 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   stage's inputs, ``integrators.looped_rk4_adjoint_stage``), then the VJP of
   the controller and the fault; the cotangents pass between launches through
   device memory. No kernel holds more than one part's VJP: 6 T + T / K
-  launches. Needs RK4 with ``stage_form="loop"`` and ``plant_substeps == 1``.
-  Same values as the one-kernel form.
+  launches. Needs RK4 with ``stage_form="loop"`` and ``plant_substeps == 1``
+  (``simulate_fused`` checks). Same values as the one-kernel form.
   """
-  if (s.config.integrator != "rk4" or s.stage_form != "loop"
-      or s.config.plant_substeps != 1):
-    raise ValueError(
-        'backward_form="staged" needs integrator="rk4", stage_form="loop" and '
-        f"plant_substeps=1; got {s.config.integrator!r}, {s.stage_form!r}, "
-        f"{s.config.plant_substeps}")
   n = s.n
   table, index, batch, padded = _table(columns, s.dtype, s.block)
   num_rows = fused_step.num_state_rows(n, s.dtype)
@@ -883,6 +879,12 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
   if type(plant) is not type(model):  # one prepared form for the kernel's columns
     plant, model = chain_lib.as_chain(plant), chain_lib.as_chain(model)
   backend, adjoint_backend = resolve_backends(backend, model)
+  if (backward_form == "staged" and adjoint_backend != "xla"
+      and (config.integrator, stage_form, config.plant_substeps) != ("rk4", "loop", 1)):
+    raise ValueError(
+        "backward_form='staged' needs integrator='rk4', stage_form='loop' and "
+        f"plant_substeps=1; got integrator={config.integrator!r}, "
+        f"stage_form={stage_form!r}, plant_substeps={config.plant_substeps}")
   if batch_bucket is None:
     batch_bucket = DEFAULT_BATCH_BUCKET[backend]
   validation.check_int("batch_bucket", batch_bucket, minimum=0)

@@ -75,6 +75,15 @@ def test_fused_rejects_unsupported_config():
   for kwargs, message in bad:
     with pytest.raises(ValueError, match=message):
       fused.simulate_fused(*inputs, config=config, **kwargs)
+  # The staged adjoint is cut at RK4's stages: other integrators are refused where it runs.
+  euler = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0,
+                           integrator="semi_implicit_euler", backward_form="staged")
+  for kwargs, message in [(dict(config=euler), "integrator='semi_implicit_euler'"),
+                          (dict(config=config, stage_form="unrolled"), "stage_form='unrolled'")]:
+    with pytest.raises(ValueError, match=f"backward_form='staged' needs .*{message}"):
+      fused.simulate_fused(*inputs, **dict(dict(backend="interpret", backward_form="staged"),
+                                           **kwargs))
+  fused.simulate_fused(*inputs, config=euler, backend="xla")  # XLA's adjoint takes any
 
 
 @pytest.mark.parametrize("fused_backend, expected", [("auto", "xla"), ("interpret", "interpret"),
