@@ -17,15 +17,18 @@
 #     compiles in a fourth process meanwhile unless O0_LIMIT=0; processes compile side by
 #     side and run one at a time, --device-lock; XLA_GRAD_LIMIT > 0 adds the XLA path's
 #     value-and-grad at XLA_BATCH, checkpoint_every = 64, in a fifth process), then
-#     (MJX_LIMIT > 0) the MJX peer's value-and-grad (MJX_BATCH rollouts over 50 steps;
-#     needs the MuJoCo and MJX wheels);
+#     MJX_LIMIT > 0 adds the MJX peer's value-and-grad in another process (MJX_BATCH
+#     rollouts over MJX_HORIZON, default 0.05 s; needs the MuJoCo and MJX wheels);
 #     ROBOT_LIMIT (default 480; 0: off) adds GRAD_ROBOT's (default panda; needs .whl/) fused
 #     and XLA forwards in another process (ROBOT_BACKEND: the fused one's backend,
 #     ROBOT_BATCHES its batches);
-#     JVP_LIMIT (default 480; 0: off) adds forward mode for shared gains (--steps jvp);
+#     JVP_LIMIT (default 480; 0: off) adds forward mode for shared gains (--steps jvp;
+#     JVP_BACKEND: its backend);
 #     SPLIT_LIMIT (default 540; 0: off) adds the adjoint as two kernels per segment
 #     (backward_form="split") in another process; STAGED_LIMIT (default 0: off) the same
-#     for backward_form="staged" (a replay kernel per segment, six VJP launches per sample);
+#     for backward_form="staged" (a replay kernel per segment, six VJP launches per sample),
+#     with its GPU agreement check and XLA's "Generating: <kernel>" log lines (when each
+#     Triton kernel's compile starts) in $RES/fused_gradient_staged.kernels.txt;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in another process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process
@@ -84,8 +87,13 @@ step() {  # step SECONDS NAME COMMAND...
   local limit=$1 name=$2; shift 2
   echo "=== $name ($(date +%T), limit ${limit}s)" | tee -a "$log"
   local t0=$SECONDS
-  timeout "$limit" "$@" 2>&1 | grep -v "^W0\|^I0\|^E0000" | tee -a "$log" "$RES/$name.log"
-  echo "=== $name: rc ${PIPESTATUS[0]}, $((SECONDS - t0)) s" | tee -a "$log"
+  timeout "$limit" "$@" 2>&1 | tee "/tmp/raw_$name.log" | grep -v "^W0\|^I0\|^E0000" \
+    | tee -a "$log" "$RES/$name.log"
+  local rc=${PIPESTATUS[0]}
+  # XLA's "Generating: <kernel>" lines (TF_CPP_VMODULE=thunk_emitter=3), with their times.
+  grep -a "Generating: " "/tmp/raw_$name.log" > "$RES/$name.kernels.txt" \
+    || rm -f "$RES/$name.kernels.txt"
+  echo "=== $name: rc $rc, $((SECONDS - t0)) s" | tee -a "$log"
   pack
 }
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv \
@@ -162,8 +170,8 @@ case "${PART:-fused}" in
     # Forward mode for shared gains (4 tangent directions), beside the reverse pass.
     [ "${JVP_LIMIT:-480}" -gt 0 ] && \
       (step ${JVP_LIMIT:-480} fused_jvp python3 fused_gradient.py --batches ${BATCHES} \
-        --steps jvp --repeats 3 --name fused_jvp --out-dir "$RES" --cache-dir "$CACHE.jvp" \
-        $LOCK >/dev/null) &
+        --steps jvp ${JVP_BACKEND:+--backend $JVP_BACKEND} --repeats 3 --name fused_jvp \
+        --out-dir "$RES" --cache-dir "$CACHE.jvp" $LOCK >/dev/null) &
     # The adjoint as a replay kernel and a reverse kernel per segment (smaller kernels).
     [ "${SPLIT_LIMIT:-540}" -gt 0 ] && \
       (step ${SPLIT_LIMIT:-540} fused_gradient_split python3 fused_gradient.py \
@@ -173,8 +181,9 @@ case "${PART:-fused}" in
     # The adjoint with the step's VJP cut into its parts (backward_form="staged"; VJP kernels
     # 0.65-0.85x the forward's Triton IR, the replay 1.2x).
     [ "${STAGED_LIMIT:-0}" -gt 0 ] && \
-      (step ${STAGED_LIMIT} fused_gradient_staged python3 fused_gradient.py \
-        --batches ${BATCHES} --steps grad --backward-form staged --repeats 3 \
+      (TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3,ir_emitter_unnested=3 \
+        step ${STAGED_LIMIT} fused_gradient_staged python3 fused_gradient.py \
+        --batches ${BATCHES} --steps grad check --backward-form staged --repeats 3 \
         --name fused_gradient_staged --out-dir "$RES" --cache-dir "$CACHE.staged" $LOCK \
         >/dev/null) &
     # The fused step and its adjoint as XLA vector code on (B,) arrays (backend xla), in
@@ -187,6 +196,11 @@ case "${PART:-fused}" in
       (step ${XLA_GRAD_LIMIT} xla_gradient python3 fused_gradient.py --batches ${BATCHES} \
         --steps xla_grad --xla-batch ${XLA_BATCH:-$BATCHES} --name xla_gradient \
         --out-dir "$RES" $LOCK >/dev/null) &
+    # MJX's value-and-grad through the same closed loop (the peer an MJX user would write).
+    [ "${MJX_LIMIT:-0}" -gt 0 ] && python3 -c "import mujoco.mjx" 2>/dev/null && \
+      (step ${MJX_LIMIT} mjx_gradient python3 fused_gradient.py --batches ${MJX_BATCH:-1024} \
+        --steps mjx_grad --mjx-batch ${MJX_BATCH:-1024} --mjx-horizon ${MJX_HORIZON:-0.05} \
+        --repeats 3 --name mjx_gradient --out-dir "$RES" $LOCK >/dev/null) &
     main_steps="${steps/ forward / } ${MAIN_FORWARD:+forward}"
     step ${GRAD_LIMIT:-540} fused_gradient python3 fused_gradient.py --batches ${BATCHES} \
       --steps $main_steps ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --out-dir "$RES" \
@@ -202,9 +216,6 @@ case "${PART:-fused}" in
       ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 2 --name fused_gradient_big \
       --out-dir "$RES" $LOCK
     wait
-    [ "${MJX_LIMIT:-0}" -gt 0 ] && step ${MJX_LIMIT} mjx_gradient python3 fused_gradient.py \
-      --batches ${MJX_BATCH:-1024} --steps mjx_grad --mjx-batch ${MJX_BATCH:-1024} \
-      --mjx-horizon 0.05 --repeats 3 --name mjx_gradient --out-dir "$RES"
     pack
     cd ..
     ;;
