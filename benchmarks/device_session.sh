@@ -37,7 +37,8 @@
 #     warm start, with the time left;
 #     GRAD_BACKEND=xla takes the main value-and-grad (and so its GPU agreement check) and the
 #     warm start's as XLA vector code, the form that compiles (WARM_BATCHES: the warm
-#     start's batches);
+#     start's batches; WARM_STEPS: its steps, e.g. "grad_cached grad", where GRAD_STEPS
+#     had grad_cached too);
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
@@ -208,7 +209,7 @@ case "${PART:-fused}" in
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ $left -gt 30 ] && step $(( left < ${WARM_LIMIT:-120} ? left : ${WARM_LIMIT:-120} )) \
       fused_gradient_warm python3 fused_gradient.py --batches ${WARM_BATCHES:-$BATCHES} \
-      --steps grad ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 1 \
+      --steps ${WARM_STEPS:-grad} ${GRAD_BACKEND:+--backend $GRAD_BACKEND} --repeats 1 \
       --name fused_gradient_warm --out-dir "$RES" --cache-dir "$CACHE" $LOCK
     left=$(( ${CALL_LIMIT:-570} - SECONDS ))
     [ -n "${BIG_BATCHES:-}" ] && [ $left -gt 60 ] && step $left fused_gradient_big \

@@ -10,6 +10,11 @@ soon as it finishes (so a run cut short keeps what it measured):
 
 * ``grad``: fused value-and-grad (``jax.value_and_grad`` through
   ``simulate_fused``): compile (lower + compile) and run time, peak memory;
+* ``grad_cached``: the same value-and-grad through ``program_cache.cached_jit``
+  (its traced program kept beside the compilation cache): the first call's
+  time (tracing or reading the program, compiling or loading it, one run) and
+  the runs after; run it in a second process with the same ``--cache-dir`` to
+  see the warm start a tuning run gets;
 * ``check`` (at the first batch only): the fused gradient of the first
   ``--check-batch`` rollouts against the XLA path's (``vmap`` of ``value_and_grad`` through
   ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
@@ -35,6 +40,7 @@ Robot-steps/s = batch x steps / run time. Run twice with the same
 import argparse
 import contextlib
 import fcntl
+import functools
 import json
 import math
 import os
@@ -48,7 +54,7 @@ import numpy as np
 import common  # pylint: disable=import-error
 from common import aj  # pylint: disable=import-error
 
-from asmc_jax import fused  # pylint: disable=wrong-import-order
+from asmc_jax import fused, program_cache  # pylint: disable=wrong-import-order
 
 
 def tuning_loss(metrics) -> jax.Array:
@@ -58,14 +64,31 @@ def tuning_loss(metrics) -> jax.Array:
   return jnp.sum(per_joint, axis=-1)
 
 
+GRAD_STATIC = ("config", "checkpoint_every", "backend", "backward_form")
+
+
+def fused_loss(gains, plant, model, fault, reference, config, checkpoint_every, backend,
+               backward_form):
+  """The batch's summed ``tuning_loss`` through the fused engine."""
+  result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
+                                validate=False, checkpoint_every=checkpoint_every,
+                                backend=backend, backward_form=backward_form)
+  return jnp.sum(tuning_loss(result.metrics))
+
+
+def fused_loss_and_grad(gains, plant, model, fault, reference, config, checkpoint_every,
+                        backend, backward_form):
+  """``value_and_grad`` of ``fused_loss`` with respect to the gains; a module-level
+  function of its arguments alone, as ``program_cache.cached_jit`` needs."""
+  return jax.value_and_grad(fused_loss)(gains, plant, model, fault, reference, config,
+                                        checkpoint_every, backend, backward_form)
+
+
 def fused_value_and_grad(config, checkpoint_every: int, backend=None,
                          backward_form="one_kernel"):
-  def loss(gains, plant, model, fault, reference):
-    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False, checkpoint_every=checkpoint_every,
-                                  backend=backend, backward_form=backward_form)
-    return jnp.sum(tuning_loss(result.metrics))
-  return jax.jit(jax.value_and_grad(loss))
+  return jax.jit(functools.partial(fused_loss_and_grad, config=config,
+                                   checkpoint_every=checkpoint_every, backend=backend,
+                                   backward_form=backward_form))
 
 
 SHARED_GAINS = ("alpha", "boundary", "psi0", "delta")
@@ -156,6 +179,14 @@ def _timed(fn, args, repeats: int, on_compiled=None, lock: str | None = None) ->
                         lock_wait_s=waited_s, **timing)
 
 
+def _stored_programs() -> int:
+  """How many traced programs ``program_cache`` keeps in the compilation cache folder."""
+  folder = program_cache.programs_folder()
+  if folder is None or not folder.exists():
+    return 0
+  return len(list(folder.glob("*" + program_cache.ENTRY_SUFFIX)))
+
+
 def _relative(a, b) -> dict:
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-12 * np.max(np.abs(b)) + 1e-30)
@@ -172,7 +203,7 @@ def main():
   parser.add_argument("--checkpoint-every", type=int, default=0,
                       help="K of the adjoint; 0: ceil(sqrt(steps))")
   parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
-                      choices=["grad", "check", "forward", "jvp", "xla_forward", "xla_grad",
+                      choices=["grad", "grad_cached", "check", "forward", "jvp", "xla_forward", "xla_grad",
                                "mjx_grad"])
   parser.add_argument("--check-batch", type=int, default=256)
   parser.add_argument("--xla-batch", type=int, default=1024)
@@ -224,6 +255,23 @@ def main():
                                                                robot=args.robot)
     inputs = (gains, plant, model, fault, reference)
     grads = None
+    if "grad_cached" in args.steps:
+      cached = program_cache.cached_jit(fused_loss_and_grad, static_argnames=GRAD_STATIC)
+      statics = dict(config=config, checkpoint_every=k, backend=backend,
+                     backward_form=args.backward_form)
+      run = lambda *a: cached(*a, **statics)
+      stored_before = _stored_programs()
+      with _device_alone(lock) as waited_s:
+        start = time.perf_counter()
+        jax.block_until_ready(run(*inputs))
+        first_s = time.perf_counter() - start
+        timing = common.time_median(run, *inputs, repeats=args.repeats, warmup=0)
+      record(dict(step="grad_cached", batch=batch, num_steps=steps, checkpoint_every=k,
+                  backend=backend, backward_form=args.backward_form,
+                  robot_steps_per_s=batch * steps / timing["median_s"],
+                  first_call_s=first_s, startup_s=first_s - timing["median_s"],
+                  programs_stored_before=stored_before,
+                  programs_stored_after=_stored_programs(), lock_wait_s=waited_s, **timing))
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
       compiled, timing = _timed(
