@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asmc_jax import controllers
+from asmc_jax import controllers, program_cache
 from asmc_jax.faults import Fault
 from asmc_jax.metrics import Metrics
 from asmc_jax.plants import plant_params
@@ -391,13 +391,14 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
   return _loss_from_parts(parts, loss, multipliers, dropped), grad
 
 
-evaluate = jax.jit(batch_loss, static_argnames=("config", "loss", "engine"))
+evaluate = program_cache.cached_jit(batch_loss, static_argnames=("config", "loss", "engine"))
 evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only).
 
 Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 ``jnp.asarray(x, dtype)``): weakly typed leaves compile a second program."""
 
-loss_and_grad = jax.jit(_batch_loss_and_grad, static_argnames=("config", "loss", "engine"))
+loss_and_grad = program_cache.cached_jit(_batch_loss_and_grad,
+                                         static_argnames=("config", "loss", "engine"))
 loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
                          "jit-compiled; gradients for every ``Gains`` field. Rollouts "
                          "past ``loss.trust_ratio`` or with a non-finite gradient count "
@@ -430,7 +431,8 @@ def _population_loss(population: controllers.Gains, scenarios: Scenarios, model,
   return jax.vmap(lambda p: _loss_from_parts(p, loss, zeros))(parts)
 
 
-population_loss = jax.jit(_population_loss, static_argnames=("config", "loss", "engine"))
+population_loss = program_cache.cached_jit(_population_loss,
+                                           static_argnames=("config", "loss", "engine"))
 population_loss.__doc__ = _population_loss.__doc__
 
 
