@@ -10,7 +10,8 @@ reads it back in milliseconds and lowers only the call around it, and its
 compile is a hit in JAX's cache.
 
 Without a compilation cache folder (``jax_compilation_cache_dir`` unset;
-``asmc_jax.configure`` sets one), a ``cached_jit`` function is its ``jax.jit``.
+``asmc_jax.configure`` sets one), or with ``ASMC_PROGRAM_CACHE=0`` in the
+environment, a ``cached_jit`` function is its ``jax.jit``.
 An entry is found again under the digest of:
 - the function's module, name and bytecode;
 - its static arguments' ``repr``;
@@ -38,6 +39,7 @@ import jax
 from jax.sharding import NamedSharding
 
 PROGRAMS_FOLDER = "asmc_programs"
+SWITCH_ENV = "ASMC_PROGRAM_CACHE"
 ENTRY_SUFFIX = ".jaxprogram"
 # Pallas' Triton kernels are not a stable export format; the entries never leave the
 # machine (and JAX's version is part of their key), so that does not matter here.
@@ -46,9 +48,12 @@ _PACKAGE_ROOT = Path(__file__).resolve().parent
 
 
 def programs_folder() -> Optional[Path]:
-  """``<jax_compilation_cache_dir>/asmc_programs``, or None when JAX has no cache folder."""
+  """``<jax_compilation_cache_dir>/asmc_programs``, or None when JAX has no cache folder
+  or ``$ASMC_PROGRAM_CACHE`` is ``0`` (the programs are then traced in every process)."""
   cache_dir = jax.config.jax_compilation_cache_dir
-  return Path(cache_dir) / PROGRAMS_FOLDER if cache_dir else None
+  if not cache_dir or os.environ.get(SWITCH_ENV, "1") == "0":
+    return None
+  return Path(cache_dir) / PROGRAMS_FOLDER
 
 
 @functools.cache
