@@ -29,6 +29,8 @@
 #     for backward_form="staged" (a replay kernel per segment, six VJP launches per sample),
 #     with its GPU agreement check and XLA's "Generating: <kernel>" log lines (when each
 #     Triton kernel's compile starts) in $RES/fused_gradient_staged.kernels.txt;
+#     STAGED_PARALLEL_LIMIT (default 0: off) the staged value-and-grad again, with XLA
+#     compiling the LLVM module in parts on 8 threads;
 #     XLA_BACKEND_LIMIT (default 480; 0: off) adds the fused engine's backend="xla" (its step
 #     and adjoint as XLA vector code) value-and-grad and forward in another process;
 #     XLA_FORWARD=1 times the XLA engine's forward after the fused forward, in its process
@@ -187,6 +189,16 @@ case "${PART:-fused}" in
         --batches ${BATCHES} --steps grad check --backward-form staged --repeats 3 \
         --name fused_gradient_staged --out-dir "$RES" --cache-dir "$CACHE.staged" $LOCK \
         >/dev/null) &
+    # The same with XLA compiling the program's LLVM module in parts on several threads (the
+    # staged form's five kernels can compile side by side).
+    [ "${STAGED_PARALLEL_LIMIT:-0}" -gt 0 ] && \
+      (XLA_FLAGS="--xla_gpu_enable_llvm_module_compilation_parallelism=true \
+        --xla_gpu_force_compilation_parallelism=8" TF_CPP_MIN_LOG_LEVEL=0 \
+        TF_CPP_VMODULE=thunk_emitter=3,ir_emitter_unnested=3 \
+        step ${STAGED_PARALLEL_LIMIT} fused_gradient_staged_parallel python3 fused_gradient.py \
+        --batches ${BATCHES} --steps grad --backward-form staged --repeats 3 \
+        --name fused_gradient_staged_parallel --out-dir "$RES" \
+        --cache-dir "$CACHE.staged_parallel" $LOCK >/dev/null) &
     # The fused step and its adjoint as XLA vector code on (B,) arrays (backend xla), in
     # case neither Triton compile of the backward kernel finishes.
     [ "${XLA_BACKEND_LIMIT:-480}" -gt 0 ] && \
