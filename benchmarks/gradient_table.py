@@ -2,10 +2,11 @@
 
 Reads every ``*.jsonl`` that ``fused_gradient.py`` wrote into a folder (one GPU
 call: the main process, the warm start, the forwards in their own processes)
-and prints, per robot and batch, the rows measured: the value-and-grad and each
-forward (fused on its backend, the XLA engine), robot-steps/s, run and compile
-time, the value-and-grad's cost in forwards, and peak memory; then the warm
-starts and the gradient check. Rows keep the file they came from, so a reader
+and prints, per robot, batch and horizon, the rows measured: the value-and-grads
+(fused, in each adjoint form and through ``cached_jit``; the MJX peer's), forward
+mode and each forward (fused on its backend, the XLA engine), robot-steps/s, run
+and compile time, the cost in forwards, and peak memory; then each program's
+start-up, cold and warm, and the gradient checks. Rows keep the file they came from, so a reader
 can find the raw numbers.
 
   python benchmarks/gradient_table.py benchmarks/results/device_gradient_h100_2026-12-21c
@@ -30,45 +31,84 @@ def load_rows(folder: Path) -> list[dict]:
 
 
 def _label(row: dict) -> str:
-  if row["step"] == "xla_forward":
+  step = row["step"]
+  if step == "xla_forward":
     return "forward, XLA engine"
-  kind = "value-and-grad" if row["step"] == "grad" else row["step"]
-  return f"{kind}, fused ({row.get('backend', '?')})"
+  if step == "mjx_grad":
+    return "value-and-grad, MJX peer"
+  if step == "jvp":
+    return f"forward mode (4 shared gains), fused ({row.get('backend', '?')})"
+  kind = {"grad": "value-and-grad", "grad_cached": "value-and-grad (cached_jit)"}.get(step, step)
+  form = row.get("backward_form", "one_kernel")
+  code = row.get("backend", "?") + ("" if form == "one_kernel" or step == "forward"
+                                    else f", {form}")
+  return f"{kind}, fused ({code})"
+
+
+TIMED = ("grad", "grad_cached", "forward", "xla_forward", "jvp", "mjx_grad")
 
 
 def _sci(x) -> str:
   return "-" if x is None else f"{x:.3g}"
 
 
+def _num(x, spec: str) -> str:
+  return "-" if x is None else format(x, spec)
+
+
 def throughput_table(rows: list[dict]) -> str:
   """Markdown: one line per timed row; "x fastest forward" divides the row's run
-  time by the fastest forward's at the same robot and batch (from the folder)."""
-  timed = [r for r in rows if r["step"] in ("grad", "forward", "xla_forward", "jvp")]
-  out = ["| robot | batch | program | robot-steps/s | run [s] | compile [s] | lower [s] "
-         "| x fastest forward | peak [GB] | file |", "|" + " --- |" * 10]
-  for r in sorted(timed, key=lambda r: (r["robot"], r["batch"], r["step"] != "grad",
+  time by the fastest forward's at the same robot, batch and horizon (from the
+  folder)."""
+  timed = [r for r in rows if r["step"] in TIMED]
+  out = ["| robot | batch | steps | program | robot-steps/s | run [s] | compile [s] "
+         "| lower [s] | x fastest forward | peak [GB] | file |", "|" + " --- |" * 11]
+  for r in sorted(timed, key=lambda r: (r["robot"], r["batch"], r.get("num_steps", 0),
+                                        r["step"] not in ("grad", "grad_cached"),
                                         r["median_s"])):
     forwards = [f["median_s"] for f in timed if f["robot"] == r["robot"]
-                and f["batch"] == r["batch"] and f["step"] in ("forward", "xla_forward")]
+                and f["batch"] == r["batch"] and f.get("num_steps") == r.get("num_steps")
+                and f["step"] in ("forward", "xla_forward")]
     ratio = r["median_s"] / min(forwards) if forwards else None
     peak = r.get("peak_bytes")
-    out.append(f"| {r['robot']} | {r['batch']} | {_label(r)} | {_sci(r['robot_steps_per_s'])} "
-               f"| {r['median_s']:.3f} | {r.get('compile_s', 0):.3g} | {r.get('lower_s', 0):.2g} "
+    out.append(f"| {r['robot']} | {r['batch']} | {r.get('num_steps', '-')} | {_label(r)} "
+               f"| {_sci(r['robot_steps_per_s'])} | {r['median_s']:.3f} "
+               f"| {_num(r.get('compile_s'), '.3g')} | {_num(r.get('lower_s'), '.2g')} "
                f"| {_sci(ratio)} | {'-' if peak is None else f'{peak / 1e9:.2f}'} "
                f"| {r['file']} |")
   return "\n".join(out)
 
 
+def startup_table(rows: list[dict]) -> str:
+  """Markdown: each timed program's start-up in its process (tracing or reading the
+  program, lowering, compiling or loading it): lower + compile, or for ``grad_cached``
+  its first call less one run; files named ``*warm*`` ran after another process had
+  filled the same caches."""
+  out = ["| robot | batch | program | process | start-up [s] | programs kept before | file |",
+         "|" + " --- |" * 7]
+  for r in rows:
+    if r["step"] == "grad_cached":
+      startup, kept = r["startup_s"], r.get("programs_stored_before")
+    elif r["step"] in ("grad", "forward") and r.get("compile_s") is not None:
+      startup, kept = r.get("lower_s", 0.0) + r["compile_s"], None
+    else:
+      continue
+    process = "warm" if "warm" in r["file"] else "cold"
+    out.append(f"| {r['robot']} | {r['batch']} | {_label(r)} | {process} | {startup:.2f} "
+               f"| {'-' if kept is None else kept} | {r['file']} |")
+  return "\n".join(out)
+
+
 def check_table(rows: list[dict]) -> str:
   """Markdown: the fused gradient's relative difference from the XLA path's, per gain."""
-  out = ["| batch | gain | median | p95 | max |", "|" + " --- |" * 5]
+  out = ["| batch | gain | median | p95 | max | file |", "|" + " --- |" * 6]
   for r in rows:
     if r["step"] != "check":
       continue
     for key, stats in r.items():
       if key.startswith("rel_"):
         out.append(f"| {r['batch']} | {key[4:]} | {stats['median']:.2g} | {stats['p95']:.2g} "
-                   f"| {stats['max']:.2g} |")
+                   f"| {stats['max']:.2g} | {r['file']} |")
   return "\n".join(out)
 
 
@@ -80,8 +120,10 @@ def main(argv=None) -> int:
   if not rows:
     parser.error(f"no *.jsonl rows in {args.folder}")
   devices = sorted({r["device"] for r in rows if r.get("device")})
-  print(f"## Value-and-grad and forwards ({', '.join(devices)}, float32, 4 s at 1 ms)\n")
+  print(f"## Value-and-grad and forwards ({', '.join(devices)}, float32, 1 ms steps)\n")
   print(throughput_table(rows))
+  print("\n## Start-up in each process\n")
+  print(startup_table(rows))
   if any(r["step"] == "check" for r in rows):
     print("\n## The fused gradient against the XLA path's (relative difference per rollout)\n")
     print(check_table(rows))

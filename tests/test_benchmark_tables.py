@@ -27,13 +27,22 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   _write(tmp_path / "kernel.jsonl", [
       info, dict(step="forward", batch=8, backend="triton", median_s=0.25,
                  robot_steps_per_s=32.0)])
+  _write(tmp_path / "fused_gradient_warm.jsonl", [
+      info, dict(step="grad_cached", batch=8, backend="xla", backward_form="staged",
+                 median_s=3.0, robot_steps_per_s=2.0, startup_s=2.75,
+                 programs_stored_before=1)])
   rows = gradient_table.load_rows(tmp_path)
   table = gradient_table.throughput_table(rows).splitlines()
-  grad = next(line for line in table if "value-and-grad" in line)
+  grad = next(line for line in table if "value-and-grad, fused (xla)" in line)
   # 6.0 s against the Triton forward's 0.25 s at batch 8, not the batch-16 forward's 0.5 s.
   assert "| 24 |" in grad and "| 2.00 |" in grad and "main.jsonl" in grad
   assert "| 1.5 |" not in grad
-  assert "| 8 | alpha | 1e-07 | 2e-05 | 0.003 |" in gradient_table.check_table(rows)
+  cached = next(line for line in table if "cached_jit" in line)
+  assert "(xla, staged)" in cached and "| 12 |" in cached  # 3.0 s / 0.25 s
+  assert "| 8 | alpha | 1e-07 | 2e-05 | 0.003 | main.jsonl |" in gradient_table.check_table(rows)
+  startup = gradient_table.startup_table(rows).splitlines()
+  assert any("| cold | 44.00 | - | main.jsonl |" in line for line in startup)
+  assert any("| warm | 2.75 | 1 | fused_gradient_warm.jsonl |" in line for line in startup)
 
 
 def test_gradient_table_refuses_an_empty_folder(tmp_path, capsys):
