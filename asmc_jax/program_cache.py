@@ -144,6 +144,8 @@ class CachedJit:
     if loaded is None:
       try:
         stored = self._export(static, names, treedef, specs)
+      except _RaisedByFunction as raised:  # bad input: the error jax.jit would raise
+        raise raised.error from None
       except Exception as error:  # pylint: disable=broad-except
         warnings.warn(f"{self.fn.__qualname__}: its program cannot be kept on disk "
                       f"({type(error).__name__}: {error}); it is traced in every process",
@@ -159,7 +161,11 @@ class CachedJit:
 
     def flat(*leaves):
       values = jax.tree.unflatten(treedef, leaves)
-      out, out_tree = jax.tree.flatten(self.fn(**dict(zip(names, values)), **dict(static)))
+      try:
+        result = self.fn(**dict(zip(names, values)), **dict(static))
+      except Exception as error:
+        raise _RaisedByFunction(error) from error
+      out, out_tree = jax.tree.flatten(result)
       out_trees.append(out_tree)
       return out
 
@@ -170,6 +176,14 @@ class CachedJit:
         disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(_TRITON_CALL_TARGET)],
     )(*avals)
     return bytes(exported.serialize()), out_trees[-1]
+
+
+class _RaisedByFunction(Exception):
+  """What the wrapped function itself raised while it was traced for export."""
+
+  def __init__(self, error: Exception):
+    super().__init__(str(error))
+    self.error = error
 
 
 def cached_jit(fn: Optional[Callable] = None, *, static_argnames: Sequence[str] = ()):

@@ -2,6 +2,7 @@
 instance (what a second process does), against ``jax.jit`` of the same function."""
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -94,3 +95,20 @@ def test_without_a_cache_folder_or_under_a_transformation_it_is_jax_jit(tmp_path
 def test_a_function_with_hidden_inputs_is_refused(wrapped):
   with pytest.raises(ValueError, match="closes over"):
     program_cache.cached_jit(wrapped)
+
+
+
+def _negative_root(x, pair):
+  if x.shape[0] > 3:
+    raise ValueError(f"x has {x.shape[0]} entries; at most 3 are allowed")
+  return jnp.sqrt(-x) + pair[0]
+
+
+def test_the_functions_own_error_is_raised_as_jax_jit_raises_it(folder):
+  x, pair = _inputs()
+  fn = program_cache.cached_jit(_negative_root)
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")  # no "cannot be kept on disk" warning first
+    with pytest.raises(ValueError, match="x has 4 entries; at most 3"):
+      fn(x, pair)
+  assert not _entries(folder)
