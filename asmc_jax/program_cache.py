@@ -14,7 +14,8 @@ Without a compilation cache folder (``jax_compilation_cache_dir`` unset;
 environment, a ``cached_jit`` function is its ``jax.jit``.
 An entry is found again under the digest of:
 - the function's module, name and bytecode;
-- its static arguments' ``repr``;
+- its static arguments' ``repr`` (one that shows an address, `` at 0x``, keeps the
+  program off the disk);
 - the tree structure, shapes, dtypes, weak types and shardings of its other
   arguments;
 - the JAX and jaxlib versions, the devices, 64-bit mode;
@@ -122,7 +123,10 @@ class CachedJit:
     specs = tuple(_leaf_spec(x) for x in leaves)
     memo = (static, names, treedef, specs)
     if memo not in self._entries:
-      self._entries[memo] = self._entry(folder, static, names, treedef, specs)
+      # A static value whose repr names its address would make a new entry in every process.
+      keyable = " at 0x" not in repr(static)
+      self._entries[memo] = (self._entry(folder, static, names, treedef, specs) if keyable
+                             else None)
     entry = self._entries[memo]
     if entry is None:  # a program jax.export could not hold: traced in every process
       return self.jitted(*args, **kwargs)
@@ -221,12 +225,17 @@ def _load(stored):
 
 def _write(path: Path, stored) -> None:
   """Writes ``stored`` to ``path`` whole or not at all (another process may be writing the
-  same entry); a folder that cannot be written leaves the program in memory only."""
+  same entry); a folder that cannot be written, or an output tree that does not pickle,
+  leaves the program in memory only."""
+  temporary = None
   try:
+    data = pickle.dumps(stored)
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(handle, "wb") as f:
-      pickle.dump(stored, f)
+      f.write(data)
     os.replace(temporary, path)
-  except OSError as error:
+  except (OSError, pickle.PicklingError, AttributeError, TypeError) as error:
     warnings.warn(f"could not keep a traced program in {path.parent}: {error}", stacklevel=4)
+    if temporary is not None and os.path.exists(temporary):
+      os.remove(temporary)

@@ -112,3 +112,15 @@ def test_the_functions_own_error_is_raised_as_jax_jit_raises_it(folder):
     with pytest.raises(ValueError, match="x has 4 entries; at most 3"):
       fn(x, pair)
   assert not _entries(folder)
+
+
+def _apply(x, fn):
+  return fn(x)
+
+
+def test_a_static_value_shown_by_its_address_keeps_the_program_off_the_disk(folder):
+  x, _ = _inputs()
+  fn = program_cache.cached_jit(_apply, static_argnames=("fn",))
+  np.testing.assert_array_equal(fn(x, fn=jnp.sin), np.sin(x))
+  np.testing.assert_array_equal(fn(x, fn=lambda v: 2 * v), 2 * x)
+  assert not _entries(folder)
