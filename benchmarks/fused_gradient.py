@@ -203,8 +203,8 @@ def main():
   parser.add_argument("--checkpoint-every", type=int, default=0,
                       help="K of the adjoint; 0: ceil(sqrt(steps))")
   parser.add_argument("--steps", nargs="+", default=["grad", "check", "forward"],
-                      choices=["grad", "grad_cached", "check", "forward", "jvp", "xla_forward", "xla_grad",
-                               "mjx_grad"])
+                      choices=["grad", "grad_cached", "check", "forward", "jvp", "xla_forward",
+                               "xla_grad", "mjx_grad"])
   parser.add_argument("--check-batch", type=int, default=256)
   parser.add_argument("--xla-batch", type=int, default=1024)
   parser.add_argument("--xla-checkpoint-every", type=int, nargs="+", default=[64],

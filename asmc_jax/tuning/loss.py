@@ -392,7 +392,8 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
 
 
 evaluate = program_cache.cached_jit(batch_loss, static_argnames=("config", "loss", "engine"))
-evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only).
+evaluate.__doc__ = """``batch_loss``, jit-compiled (forward only), its traced program kept
+beside the compilation cache (``program_cache.cached_jit``).
 
 Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 ``jnp.asarray(x, dtype)``): weakly typed leaves compile a second program."""
@@ -400,7 +401,8 @@ Pass gains of the model's dtype, strongly typed (``paper_gains``, or
 loss_and_grad = program_cache.cached_jit(_batch_loss_and_grad,
                                          static_argnames=("config", "loss", "engine"))
 loss_and_grad.__doc__ = ("((loss, aux), d loss / d gains) of ``batch_loss``, "
-                         "jit-compiled; gradients for every ``Gains`` field. Rollouts "
+                         "jit-compiled (``program_cache.cached_jit``); gradients for "
+                         "every ``Gains`` field. Rollouts "
                          "past ``loss.trust_ratio`` or with a non-finite gradient count "
                          "only through their stability penalty (``aux.dropped``; see "
                          "``_batch_loss_and_grad``).")
