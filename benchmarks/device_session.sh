@@ -182,23 +182,22 @@ case "${PART:-fused}" in
         --name fused_gradient_split --out-dir "$RES" --cache-dir "$CACHE.split" $LOCK \
         >/dev/null) &
     # The adjoint with the step's VJP cut into its parts (backward_form="staged"; VJP kernels
-    # 0.65-0.85x the forward's Triton IR, the replay 1.2x).
+    # 0.65-0.85x the forward's Triton IR, the replay 1.2x), with XLA's kernel-compile log.
+    staged() {  # staged LIMIT NAME STEPS...
+      local limit=$1 name=$2; shift 2
+      TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3,ir_emitter_unnested=3 \
+        step $limit $name python3 fused_gradient.py --batches ${BATCHES} --steps "$@" \
+        --backward-form staged --repeats 3 --name $name --out-dir "$RES" \
+        --cache-dir "$CACHE.$name" $LOCK >/dev/null
+    }
     [ "${STAGED_LIMIT:-0}" -gt 0 ] && \
-      (TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3,ir_emitter_unnested=3 \
-        step ${STAGED_LIMIT} fused_gradient_staged python3 fused_gradient.py \
-        --batches ${BATCHES} --steps grad check --backward-form staged --repeats 3 \
-        --name fused_gradient_staged --out-dir "$RES" --cache-dir "$CACHE.staged" $LOCK \
-        >/dev/null) &
+      (staged ${STAGED_LIMIT} fused_gradient_staged grad check) &
     # The same with XLA compiling the program's LLVM module in parts on several threads (the
     # staged form's five kernels can compile side by side).
     [ "${STAGED_PARALLEL_LIMIT:-0}" -gt 0 ] && \
       (XLA_FLAGS="--xla_gpu_enable_llvm_module_compilation_parallelism=true \
-        --xla_gpu_force_compilation_parallelism=8" TF_CPP_MIN_LOG_LEVEL=0 \
-        TF_CPP_VMODULE=thunk_emitter=3,ir_emitter_unnested=3 \
-        step ${STAGED_PARALLEL_LIMIT} fused_gradient_staged_parallel python3 fused_gradient.py \
-        --batches ${BATCHES} --steps grad --backward-form staged --repeats 3 \
-        --name fused_gradient_staged_parallel --out-dir "$RES" \
-        --cache-dir "$CACHE.staged_parallel" $LOCK >/dev/null) &
+        --xla_gpu_force_compilation_parallelism=8" \
+        staged ${STAGED_PARALLEL_LIMIT} fused_gradient_staged_parallel grad) &
     # The fused step and its adjoint as XLA vector code on (B,) arrays (backend xla), in
     # case neither Triton compile of the backward kernel finishes.
     [ "${XLA_BACKEND_LIMIT:-480}" -gt 0 ] && \
