@@ -47,6 +47,10 @@
 #     65536) through program_cache.cached_jit, compiled cold (STAGED_LIMIT, default 540 s),
 #     then in a second process with the same caches (its warm start), each with XLA's
 #     kernel-compile log lines; its best batch, and its start-up from the kept program;
+#     STAGED_PARALLEL_LIMIT > 0 adds the cold compile with XLA compiling in parts on 8
+#     threads (--xla_gpu_force_compilation_parallelism=8) side by side, --device-lock;
+#     XLA_GRAD_LIMIT > 0 the XLA path's value-and-grad at XLA_BATCH after the warm start;
+#     a session longer than one call: benchmarks/device_detached.sh;
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
 #   PART=ptxas_O0: the fused forward and the one-kernel Triton adjoint compiled with ptxas at
@@ -238,13 +242,33 @@ case "${PART:-fused}" in
   staged)
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
     cd benchmarks
+    LOCK="--device-lock /tmp/asmc_device.lock"
+    # STAGED_PARALLEL_LIMIT > 0: the same cold compile side by side with XLA compiling the
+    # module in parts on 8 threads, its own caches (the flag is part of the cache key).
+    [ "${STAGED_PARALLEL_LIMIT:-0}" -gt 0 ] && \
+      (XLA_FLAGS="--xla_gpu_force_compilation_parallelism=8" TF_CPP_MIN_LOG_LEVEL=0 \
+        TF_CPP_VMODULE=thunk_emitter=3 ASMC_CACHE_DIR=/tmp/asmc_cache.parallel \
+        step ${STAGED_PARALLEL_LIMIT} staged_parallel python3 fused_gradient.py \
+        --batches ${STAGED_BATCHES:-65536} --steps grad_cached --backend triton \
+        --backward-form staged --repeats 3 --name staged_parallel --out-dir "$RES" \
+        --cache-dir "$PWD/../runs/asmc_cache.staged_parallel" $LOCK >/dev/null) &
     for run in cold warm; do
       TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 step \
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \
         python3 fused_gradient.py --batches ${STAGED_BATCHES:-65536} --steps grad_cached \
         --backend triton --backward-form staged --repeats 3 --name staged_$run \
-        --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" >/dev/null
+        --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" $LOCK >/dev/null
     done
+    # XLA_GRAD_LIMIT > 0: then the XLA path's own value-and-grad (jit(vmap(rollout)),
+    # checkpoint every 64 steps) at XLA_BATCH (default STAGED_BATCHES). Not side by side:
+    # grad_cached holds the device lock through its first call, compile included.
+    [ "${XLA_GRAD_LIMIT:-0}" -gt 0 ] && \
+      step ${XLA_GRAD_LIMIT} xla_gradient python3 fused_gradient.py \
+        --batches ${XLA_BATCH:-${STAGED_BATCHES:-65536}} --steps xla_grad \
+        --xla-batch ${XLA_BATCH:-${STAGED_BATCHES:-65536}} \
+        --name xla_gradient --out-dir "$RES" >/dev/null
+    wait
+    pack
     cd ..
     ;;
   warm_forward)

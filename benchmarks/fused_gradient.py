@@ -261,17 +261,20 @@ def main():
                      backward_form=args.backward_form)
       run = lambda *a: cached(*a, **statics)
       stored_before = _stored_programs()
+      # The first call (trace or read, compile or load, one run) outside the device lock,
+      # so that processes sharing the GPU compile side by side; its run may then share it.
+      start = time.perf_counter()
+      jax.block_until_ready(run(*inputs))
+      first_s = time.perf_counter() - start
       with _device_alone(lock) as waited_s:
-        start = time.perf_counter()
-        jax.block_until_ready(run(*inputs))
-        first_s = time.perf_counter() - start
         timing = common.time_median(run, *inputs, repeats=args.repeats, warmup=0)
       record(dict(step="grad_cached", batch=batch, num_steps=steps, checkpoint_every=k,
                   backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],
                   first_call_s=first_s, startup_s=first_s - timing["median_s"],
                   programs_stored_before=stored_before,
-                  programs_stored_after=_stored_programs(), lock_wait_s=waited_s, **timing))
+                  programs_stored_after=_stored_programs(), lock_wait_s=waited_s,
+                  peak_bytes=common.device_peak_bytes(), **timing))
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
       compiled, timing = _timed(

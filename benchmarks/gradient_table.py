@@ -36,6 +36,8 @@ def _label(row: dict) -> str:
     return "forward, XLA engine"
   if step == "mjx_grad":
     return "value-and-grad, MJX peer"
+  if step == "xla_grad":
+    return f"value-and-grad, XLA engine (K = {row.get('checkpoint_every', '?')})"
   if step == "jvp":
     return f"forward mode (4 shared gains), fused ({row.get('backend', '?')})"
   kind = {"grad": "value-and-grad", "grad_cached": "value-and-grad (cached_jit)"}.get(step, step)
@@ -45,7 +47,7 @@ def _label(row: dict) -> str:
   return f"{kind}, fused ({code})"
 
 
-TIMED = ("grad", "grad_cached", "forward", "xla_forward", "jvp", "mjx_grad")
+TIMED = ("grad", "grad_cached", "forward", "xla_forward", "jvp", "mjx_grad", "xla_grad")
 
 
 def _sci(x) -> str:
@@ -64,7 +66,7 @@ def throughput_table(rows: list[dict]) -> str:
   out = ["| robot | batch | steps | program | robot-steps/s | run [s] | compile [s] "
          "| lower [s] | x fastest forward | peak [GB] | file |", "|" + " --- |" * 11]
   for r in sorted(timed, key=lambda r: (r["robot"], r["batch"], r.get("num_steps", 0),
-                                        r["step"] not in ("grad", "grad_cached"),
+                                        r["step"] not in ("grad", "grad_cached", "xla_grad"),
                                         r["median_s"])):
     forwards = [f["median_s"] for f in timed if f["robot"] == r["robot"]
                 and f["batch"] == r["batch"] and f.get("num_steps") == r.get("num_steps")
@@ -83,13 +85,15 @@ def startup_table(rows: list[dict]) -> str:
   """Markdown: each timed program's start-up in its process (tracing or reading the
   program, lowering, compiling or loading it): lower + compile, or for ``grad_cached``
   its first call less one run; files named ``*warm*`` ran after another process had
-  filled the same caches."""
-  out = ["| robot | batch | program | process | start-up [s] | programs kept before | file |",
+  filled the same caches. "programs kept" counts ``cached_jit``'s stored programs
+  before and after the process: a rise means it traced the program afresh."""
+  out = ["| robot | batch | program | process | start-up [s] | programs kept | file |",
          "|" + " --- |" * 7]
   for r in rows:
     if r["step"] == "grad_cached":
-      startup, kept = r["startup_s"], r.get("programs_stored_before")
-    elif r["step"] in ("grad", "forward") and r.get("compile_s") is not None:
+      startup = r["startup_s"]
+      kept = f"{r.get('programs_stored_before', '?')} -> {r.get('programs_stored_after', '?')}"
+    elif r["step"] in ("grad", "forward", "xla_grad") and r.get("compile_s") is not None:
       startup, kept = r.get("lower_s", 0.0) + r["compile_s"], None
     else:
       continue

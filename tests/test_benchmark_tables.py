@@ -30,7 +30,10 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   _write(tmp_path / "fused_gradient_warm.jsonl", [
       info, dict(step="grad_cached", batch=8, backend="xla", backward_form="staged",
                  median_s=3.0, robot_steps_per_s=2.0, startup_s=2.75,
-                 programs_stored_before=1)])
+                 programs_stored_before=1, programs_stored_after=1)])
+  _write(tmp_path / "xla_gradient.jsonl", [
+      info, dict(step="xla_grad", batch=8, checkpoint_every=64, median_s=12.5,
+                 robot_steps_per_s=0.5, compile_s=30.0, lower_s=5.0)])
   rows = gradient_table.load_rows(tmp_path)
   table = gradient_table.throughput_table(rows).splitlines()
   grad = next(line for line in table if "value-and-grad, fused (xla)" in line)
@@ -39,10 +42,13 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   assert "| 1.5 |" not in grad
   cached = next(line for line in table if "cached_jit" in line)
   assert "(xla, staged)" in cached and "| 12 |" in cached  # 3.0 s / 0.25 s
+  xla_path = next(line for line in table if "XLA engine (K = 64)" in line)
+  assert "| 50 |" in xla_path  # 12.5 s / 0.25 s
   assert "| 8 | alpha | 1e-07 | 2e-05 | 0.003 | main.jsonl |" in gradient_table.check_table(rows)
   startup = gradient_table.startup_table(rows).splitlines()
   assert any("| cold | 44.00 | - | main.jsonl |" in line for line in startup)
-  assert any("| warm | 2.75 | 1 | fused_gradient_warm.jsonl |" in line for line in startup)
+  assert any("| warm | 2.75 | 1 -> 1 | fused_gradient_warm.jsonl |" in line for line in startup)
+  assert any("| cold | 35.00 | - | xla_gradient.jsonl |" in line for line in startup)
 
 
 def test_gradient_table_refuses_an_empty_folder(tmp_path, capsys):
