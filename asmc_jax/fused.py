@@ -26,7 +26,9 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   own: ``finish``, each RK4 stage's plant dynamics, the controller and fault;
   every kernel is then smaller than the forward's, and it is the one form
   measured to compile (430 s on an H200), so ``backward_form="auto"`` picks
-  it wherever it applies (RK4, ``stage_form="loop"``).
+  it wherever it applies (RK4, ``stage_form="loop"``). ``"staged_loop"`` runs
+  the four RK4 stages' VJPs as a loop in one kernel instead (3 launches per
+  sample instead of 6; not yet compiled on a GPU).
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
@@ -144,6 +146,9 @@ def resolve_backward_form(requested: str, config: RolloutConfig, stage_form: str
   if requested != "auto":
     return requested
   return "staged" if _staged_applies(config, stage_form) else "one_kernel"
+
+
+STAGED_FORMS = ("staged", "staged_loop")
 
 
 def _staged_applies(config: RolloutConfig, stage_form: str) -> bool:
@@ -423,7 +428,7 @@ def _pallas_forward_checkpointed(s: _Settings, columns):
 def _pallas_backward(s: _Settings, columns, checkpoints, ct_final, names):
   if s.backward_form == "split":
     return _pallas_backward_split(s, columns, checkpoints, ct_final, names)
-  if s.backward_form == "staged":
+  if s.backward_form in STAGED_FORMS:
     return _pallas_backward_staged(s, columns, checkpoints, ct_final, names)
   table, index, batch, padded = _table(columns, s.dtype, s.block)
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
@@ -545,8 +550,12 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   stage's inputs, ``integrators.looped_rk4_adjoint_stage``), then the VJP of
   the controller and the fault; the cotangents pass between launches through
   device memory. No kernel holds more than one part's VJP: 6 T + T / K
-  launches. Needs RK4 with ``stage_form="loop"`` and ``plant_substeps == 1``
-  (``simulate_fused`` checks). Same values as the one-kernel form.
+  launches. ``backward_form="staged_loop"``: the four stages in one kernel, a
+  loop from 3 to 0 (``integrators.looped_rk4_adjoint_stages``) whose body is
+  one stage's VJP, so the stage cotangents stay in registers and the
+  parameters are read once: 3 T + T / K launches. Needs RK4 with
+  ``stage_form="loop"`` and ``plant_substeps == 1`` (``simulate_fused``
+  checks). Same values as the one-kernel form.
   """
   n = s.n
   table, index, batch, padded = _table(columns, s.dtype, s.block)
@@ -622,6 +631,28 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
     write(ct_values_ref, [ct_values[name] for name in names])
 
+  def rk4_vjp_kernel(table_ref, record_ref, ct_integrated_ref, ct_values_in_ref,
+                     stage_carry_ref, ct_values_ref):
+    get = lambda name: table_ref[index[name], :]
+    dynamics = _row_parts(s, differentiable=True).dynamics
+    tau_a = JointVector(read(record_ref, n, at("tau_a")))
+
+    def dynamics_vjp(x, v, ct_a):
+      def f(values, x, v, tau):
+        return dynamics(_with_values(get, values))(x, v, tau)
+      _, vjp = jax.vjp(f, {name: get(name) for name in names}, x, v, tau_a)
+      return vjp(ct_a)
+
+    stages = lambda name: tuple(JointVector(read(record_ref, n, at(name) + j * n))
+                                for j in range(4))
+    cotangent = (JointVector(read(ct_integrated_ref, n)),
+                 JointVector(read(ct_integrated_ref, n, n)))
+    *stage_carry, ct_values = integrators.looped_rk4_adjoint_stages(
+        s.config.dt, dynamics_vjp, stages("xs"), stages("vs"), cotangent, 0.0 * tau_a,
+        {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
+    write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
+    write(ct_values_ref, [ct_values[name] for name in names])
+
   def controller_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, stage_carry_ref,
                             ct_rows_in_ref, ct_values_in_ref, ct_rows_ref, ct_values_ref):
     get = lambda name: table_ref[index[name], :]
@@ -667,7 +698,12 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
            ct_integrated, stage_carry, ct_values],
           [(stage_carry.shape[0], padded), (value_rows, padded)])
 
-    stage_carry, ct_values = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_values))
+    if s.backward_form == "staged_loop":
+      stage_carry, ct_values = _pallas_call(
+          s, rk4_vjp_kernel, [table, record_j, ct_integrated, ct_values],
+          [(stage_carry.shape[0], padded), (value_rows, padded)])
+    else:
+      stage_carry, ct_values = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_values))
     return _pallas_call(s, controller_vjp_kernel,
                         [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
                         [(rows_of(num_rows), padded), (value_rows, padded)])
@@ -867,7 +903,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       segment a replay kernel and a reverse kernel (``"split"``: two smaller
       kernels for Triton to compile, 2 T / K launches), or a replay kernel per
       segment and per sample the VJPs of the step's parts (``"staged"``: 6 T + T / K
-      launches, the smallest kernels; RK4 only); same values. ``"auto"``:
+      launches, the smallest kernels; RK4 only), or the same with the four RK4
+      stages' VJPs as a loop in one kernel (``"staged_loop"``: 3 T + T / K
+      launches); same values. ``"auto"``:
       ``resolve_backward_form`` (``"staged"`` where it applies, the one form
       measured to compile for Triton). Pallas backends only (``"xla"`` ignores
       it). None: ``config.backward_form``.
@@ -905,10 +943,10 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     plant, model = chain_lib.as_chain(plant), chain_lib.as_chain(model)
   backend, adjoint_backend = resolve_backends(backend, model)
   backward_form = resolve_backward_form(backward_form, config, stage_form)
-  if (backward_form == "staged" and adjoint_backend != "xla"
+  if (backward_form in STAGED_FORMS and adjoint_backend != "xla"
       and not _staged_applies(config, stage_form)):
     raise ValueError(
-        "backward_form='staged' needs integrator='rk4', stage_form='loop' and "
+        f"backward_form={backward_form!r} needs integrator='rk4', stage_form='loop' and "
         f"plant_substeps=1; got integrator={config.integrator!r}, "
         f"stage_form={stage_form!r}, plant_substeps={config.plant_substeps}")
   if batch_bucket is None:

@@ -173,12 +173,16 @@ def looped_rk4_adjoint_stage(s, dt, dynamics_vjp, x_s, v_s, cotangent, carry):
           _tree_add(ct_params, d_params))
 
 
-def _looped_rk4_adjoint_bwd(dynamics, dt, residuals, cotangent):
-  params, tau, xs, vs = residuals
-  ct_q_next, ct_qd_next = cotangent
+def looped_rk4_adjoint_stages(dt, dynamics_vjp, xs, vs, cotangent, ct_tau, ct_params):
+  """``looped_rk4``'s adjoint: ``looped_rk4_adjoint_stage`` for s = 3 to 0, a ``fori_loop``.
 
-  def dynamics_vjp(x, v, ct_a):
-    return jax.vjp(dynamics, params, x, v, tau)[1](ct_a)
+  ``xs``, ``vs``: the four stage inputs (``looped_rk4_stages``); ``cotangent`` =
+  (ct_q_next, ct_qd_next); ``ct_tau``, ``ct_params``: the sums the stages add their
+  cotangents to (zeros for the step's own). Returns the last stage's carry,
+  (ct_a, ct_v, ct_q, ct_qd, ct_tau, ct_params), of which the last four are the
+  cotangents of q, qd, tau and the parameters.
+  """
+  ct_q_next, ct_qd_next = cotangent
 
   def stage(r, carry):
     s = 3 - r
@@ -186,9 +190,18 @@ def _looped_rk4_adjoint_bwd(dynamics, dt, residuals, cotangent):
                                     cotangent, carry)
 
   zero = 0.0 * ct_q_next
+  return jax.lax.fori_loop(0, 4, stage, (zero, zero, ct_q_next, ct_qd_next, ct_tau, ct_params))
+
+
+def _looped_rk4_adjoint_bwd(dynamics, dt, residuals, cotangent):
+  params, tau, xs, vs = residuals
+
+  def dynamics_vjp(x, v, ct_a):
+    return jax.vjp(dynamics, params, x, v, tau)[1](ct_a)
+
   zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
-  _, _, ct_q, ct_qd, ct_tau, ct_params = jax.lax.fori_loop(
-      0, 4, stage, (zero, zero, ct_q_next, ct_qd_next, zeros(tau), zeros(params)))
+  _, _, ct_q, ct_qd, ct_tau, ct_params = looped_rk4_adjoint_stages(
+      dt, dynamics_vjp, xs, vs, cotangent, zeros(tau), zeros(params))
   return ct_params, ct_q, ct_qd, ct_tau
 
 

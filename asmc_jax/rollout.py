@@ -29,7 +29,8 @@ from asmc_jax import chain as chain_lib
 from asmc_jax.robot import Robot
 from asmc_jax.trajectory import Sinusoid
 
-BACKWARD_FORMS = ("auto", "one_kernel", "split", "staged")  # the fused engine's GPU adjoint
+# The fused engine's GPU adjoint.
+BACKWARD_FORMS = ("auto", "one_kernel", "split", "staged", "staged_loop")
 FUSED_BACKENDS = ("auto", "triton", "xla", "interpret")  # the fused engine's code form
 
 
@@ -60,7 +61,8 @@ class RolloutConfig:
       (``"one_kernel"``), two per segment (``"split"``: smaller kernels for
       Triton to compile) or a replay kernel per segment and six per sample
       (``"staged"``: the step's VJP cut into its parts, finish, each RK4 stage
-      and the controller, the smallest kernels); same values
+      and the controller, the smallest kernels), or three per sample
+      (``"staged_loop"``: the RK4 stages' VJPs as a loop in one kernel); same values
       (``fused.simulate_fused``). ``"auto"`` (``fused.resolve_backward_form``):
       ``"staged"`` where it applies (RK4, stage_form ``"loop"``, one plant
       sub-step), the only Triton adjoint measured to compile (430 s on an

@@ -43,7 +43,8 @@
 #     start's batches; WARM_STEPS: its steps, e.g. "grad_cached grad", where GRAD_STEPS
 #     had grad_cached too);
 #     GRAD_LIMIT, FORWARD_LIMIT, WARM_LIMIT, CALL_LIMIT and GRAD_STEPS set the limits;
-#   PART=staged: the staged Triton adjoint (backward_form="staged") at STAGED_BATCHES (default
+#   PART=staged: the staged Triton adjoint (backward_form=STAGED_FORM, default "staged";
+#     "staged_loop" has the RK4 stages' VJPs in one kernel) at STAGED_BATCHES (default
 #     65536) through program_cache.cached_jit, compiled cold (STAGED_LIMIT, default 540 s),
 #     then in a second process with the same caches (its warm start), each with XLA's
 #     kernel-compile log lines; its best batch, and its start-up from the kept program;
@@ -250,13 +251,14 @@ case "${PART:-fused}" in
         TF_CPP_VMODULE=thunk_emitter=3 ASMC_CACHE_DIR=/tmp/asmc_cache.parallel \
         step ${STAGED_PARALLEL_LIMIT} staged_parallel python3 fused_gradient.py \
         --batches ${STAGED_BATCHES:-65536} --steps grad_cached --backend triton \
-        --backward-form staged --repeats 3 --name staged_parallel --out-dir "$RES" \
+        --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_parallel \
+        --out-dir "$RES" \
         --cache-dir "$PWD/../runs/asmc_cache.staged_parallel" $LOCK >/dev/null) &
     for run in cold warm; do
       TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 step \
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \
         python3 fused_gradient.py --batches ${STAGED_BATCHES:-65536} --steps grad_cached \
-        --backend triton --backward-form staged --repeats 3 --name staged_$run \
+        --backend triton --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_$run \
         --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" $LOCK >/dev/null
     done
     # XLA_GRAD_LIMIT > 0: then the XLA path's own value-and-grad (jit(vmap(rollout)),

@@ -3,7 +3,8 @@
 Lowers the fused forward and its value-and-grad (the adjoint as one kernel,
 as ``backward_form="split"``'s replay and reverse kernels, and as
 ``backward_form="staged"``'s replay kernel and the VJPs of the step's parts:
-``finish``, one RK4 stage's dynamics, the controller) for CUDA (Pallas' Triton
+``finish``, one RK4 stage's dynamics, the controller; ``"staged_loop"``'s, with
+the four stages' VJPs as one kernel) for CUDA (Pallas' Triton
 lowering, no GPU needed) and reports each Triton kernel's serialized IR (the
 MLIR bytecode XLA hands to Triton, in the escaped form the StableHLO text
 carries). Triton's compile time grows faster than linearly in kernel size,
@@ -16,6 +17,7 @@ horizon and a small batch are used.
 """
 
 import argparse
+import re
 import time
 
 import jax
@@ -27,16 +29,34 @@ import fused_gradient  # pylint: disable=import-error
 from asmc_jax import fused  # pylint: disable=wrong-import-order
 
 
-def triton_kernel_sizes(text: str) -> list[int]:
-  """Lengths of the ``ir = "..."`` attributes of the Triton custom calls in ``text``."""
-  sizes, start = [], 0
+def triton_kernels(text: str) -> list[tuple[str, int]]:
+  """``(name, size)`` of the Triton custom calls in ``text``, in the order the text
+  holds them (not the program's): the kernel function's name and the length of its
+  ``ir = "..."`` attribute, which the name follows."""
+  kernels, start = [], 0
   while (start := text.find(' ir = "', start)) >= 0:
     end = start + len(' ir = "')
     while text[end] != '"':
       end += 2 if text[end] == "\\" else 1
-    sizes.append(end - start - len(' ir = "'))
+    name = re.search(r'name = "(\w+)"', text[end:end + 200])
+    kernels.append((name.group(1) if name else "?", end - start - len(' ir = "')))
     start = end
-  return sizes
+  return kernels
+
+
+def _match(found: list[tuple[str, int]], expected: list[tuple[str, str]]) -> list[tuple]:
+  """``(label, size)`` for each expected ``(kernel name, label)``, the found kernels of
+  one name taken in their order."""
+  left, out = list(found), []
+  for name, label in expected:
+    hit = next((k for k in left if k[0] == name), None)
+    if hit is None:
+      raise SystemExit(f"no Triton kernel {name!r} left among {[k[0] for k in left]}")
+    left.remove(hit)
+    out.append((label, hit[1]))
+  if left:
+    raise SystemExit(f"Triton kernels not expected: {[k[0] for k in left]}")
+  return out
 
 
 def main():
@@ -65,22 +85,25 @@ def main():
     return jax.value_and_grad(lambda *a: loss(*a, backward_form=backward_form))
 
   rows = []
-  programs = [("forward", forward, ["forward"]),
+  checkpointing = ("kernel", "checkpointing forward")
+  staged = [checkpointing, ("replay_kernel", "replay"), ("finish_vjp_kernel", "finish VJP")]
+  programs = [("forward", forward, [("kernel", "forward")]),
               ("value-and-grad", value_and_grad("one_kernel"),
-               ["checkpointing forward", "backward"]),
+               [checkpointing, ("kernel", "backward")]),
               ("value-and-grad, split", value_and_grad("split"),
-               ["checkpointing forward", "replay", "reverse"]),
+               [checkpointing, ("replay_kernel", "replay"), ("reverse_kernel", "reverse")]),
               ("value-and-grad, staged", value_and_grad("staged"),
-               ["checkpointing forward", "replay", "finish VJP", "RK4 stage VJP",
-                "controller VJP"])]
+               staged + [("stage_vjp_kernel", "RK4 stage VJP"),
+                         ("controller_vjp_kernel", "controller VJP")]),
+              ("value-and-grad, staged_loop", value_and_grad("staged_loop"),
+               staged + [("rk4_vjp_kernel", "RK4 VJP (4 stages)"),
+                         ("controller_vjp_kernel", "controller VJP")])]
+  rows = []
   for program, fn, kernels in programs:
     start = time.perf_counter()
     text = jax.jit(fn).trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()
     lower_s = time.perf_counter() - start
-    sizes = triton_kernel_sizes(text)
-    if len(sizes) != len(kernels):
-      raise SystemExit(f"{program}: expected {len(kernels)} Triton kernels, found {len(sizes)}")
-    for kernel, size in zip(kernels, sizes):
+    for kernel, size in _match(triton_kernels(text), kernels):
       rows.append(dict(program=program, kernel=kernel, ir_kB=size / 1e3, lower_s=lower_s))
   for row in rows:
     row["x_forward"] = row["ir_kB"] / rows[0]["ir_kB"]

@@ -56,3 +56,36 @@ def test_gradient_table_refuses_an_empty_folder(tmp_path, capsys):
     gradient_table.main([str(tmp_path)])
   assert error.value.code != 0
   assert str(tmp_path) in capsys.readouterr().err
+
+
+def test_kernel_op_count_weights_loops_and_launches():
+  """Ops per rollout: a scan's body times its length, a cond's dearer branch; a kernel
+  launched from an XLA loop counts once per trip."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
+  import kernel_op_count  # pylint: disable=import-error,import-outside-toplevel
+
+  def body(x, _):
+    return jnp.sin(x) * x + 1.0, None  # sin, mul, add
+
+  def dearer(x):
+    return jax.lax.cond(x[0] > 0, lambda y: y * y * y, lambda y: -y, x)  # 2 muls or 1 neg
+
+  def f(x):
+    return dearer(jax.lax.scan(body, x, None, length=5)[0])
+
+  counts = kernel_op_count.op_counts(jax.make_jaxpr(f)(jnp.ones(8)).jaxpr, rows=8)
+  assert counts["arithmetic"] == 5 * 3 + 2 and counts["transcendental"] == 5
+
+  def kernel(x_ref, o_ref):
+    o_ref[...] = x_ref[...] * 2.0
+
+  def launched(x):
+    step = lambda _, y: pl.pallas_call(kernel, out_shape=y, interpret=True)(y)
+    return jax.lax.fori_loop(0, 7, step, x)
+
+  found = list(kernel_op_count.kernel_launches(jax.make_jaxpr(launched)(jnp.ones(4)).jaxpr))
+  assert [launches for _, _, launches in found] == [7]
+  assert kernel_op_count.op_counts(found[0][0], rows=4)["arithmetic"] == 1
+  assert kernel_op_count.op_counts(found[0][0], rows=4)["memory"] == 2  # a load, a store

@@ -107,7 +107,8 @@ def _assert_trees_close(got, expected, rtol):
 @pytest.mark.parametrize("backend, backward_form", [("xla", "one_kernel"),
                                                    ("interpret", "one_kernel"),
                                                    ("interpret", "split"),
-                                                   ("interpret", "staged")])
+                                                   ("interpret", "staged"),
+                                                   ("interpret", "staged_loop")])
 def test_fused_gradient_matches_xla_reverse_mode(backend, backward_form):
   """Bounded law, one rollout of the pair diverging: the value and the gradient."""
   inputs = _inputs(bounded=True)
@@ -160,7 +161,8 @@ def test_fused_gradient_matches_central_differences():
 
 
 @pytest.mark.parametrize("bounded, backward_form", [(False, "one_kernel"), (True, "one_kernel"),
-                                                   (False, "split"), (False, "staged")])
+                                                   (False, "split"), (False, "staged"),
+                                                   (False, "staged_loop")])
 def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form):
   inputs = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _inputs())
   if bounded:  # the projected adaptive law, Gains.psi_max
@@ -176,8 +178,9 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form)
   text = jax.jit(jax.grad(loss)).trace(inputs["gains"]).lower(
       lowering_platforms=("cuda",)).as_text()
   # The checkpointing forward, and the backward kernel (split: replay and reverse;
-  # staged: replay and the VJPs of finish, of one RK4 stage and of the controller).
-  kernels = {"one_kernel": 2, "split": 3, "staged": 5}[backward_form]
+  # staged: replay and the VJPs of finish, of one RK4 stage and of the controller;
+  # staged_loop: the same with the VJP of all four stages as one kernel).
+  kernels = {"one_kernel": 2, "split": 3, "staged": 5, "staged_loop": 5}[backward_form]
   assert text.count('ir = "') == kernels
 
 
