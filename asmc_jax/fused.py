@@ -608,8 +608,8 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
     write(ct_integrated_ref, d_integrated)
     add_values(ct_values_ref, ct_values_in_ref, d_values)
 
-  def stage_vjp_kernel(table_ref, stage_ref, record_ref, s_ref, ct_integrated_ref,
-                       stage_carry_in_ref, ct_values_in_ref, stage_carry_ref, ct_values_ref):
+  def plant_vjp(table_ref, record_ref, ct_integrated_ref):
+    """The dynamics' VJP at a stage's inputs, and (ct_q_next, ct_qd_next)."""
     get = lambda name: table_ref[index[name], :]
     dynamics = _row_parts(s, differentiable=True).dynamics
     tau_a = JointVector(read(record_ref, n, at("tau_a")))
@@ -620,11 +620,16 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
       _, vjp = jax.vjp(f, {name: get(name) for name in names}, x, v, tau_a)
       return vjp(ct_a)
 
+    cotangent = (JointVector(read(ct_integrated_ref, n)),
+                 JointVector(read(ct_integrated_ref, n, n)))
+    return dynamics_vjp, cotangent
+
+  def stage_vjp_kernel(table_ref, stage_ref, record_ref, s_ref, ct_integrated_ref,
+                       stage_carry_in_ref, ct_values_in_ref, stage_carry_ref, ct_values_ref):
+    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
     vector = lambda first: JointVector(read(stage_carry_in_ref, n, first * n))
     carry = (vector(0), vector(1), vector(2), vector(3), vector(4),
              {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
-    cotangent = (JointVector(read(ct_integrated_ref, n)),
-                 JointVector(read(ct_integrated_ref, n, n)))
     *stage_carry, ct_values = integrators.looped_rk4_adjoint_stage(
         s_ref[0, :], s.config.dt, dynamics_vjp, JointVector(read(stage_ref, n)),
         JointVector(read(stage_ref, n, n)), cotangent, tuple(carry))
@@ -633,22 +638,11 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
 
   def rk4_vjp_kernel(table_ref, record_ref, ct_integrated_ref, ct_values_in_ref,
                      stage_carry_ref, ct_values_ref):
-    get = lambda name: table_ref[index[name], :]
-    dynamics = _row_parts(s, differentiable=True).dynamics
-    tau_a = JointVector(read(record_ref, n, at("tau_a")))
-
-    def dynamics_vjp(x, v, ct_a):
-      def f(values, x, v, tau):
-        return dynamics(_with_values(get, values))(x, v, tau)
-      _, vjp = jax.vjp(f, {name: get(name) for name in names}, x, v, tau_a)
-      return vjp(ct_a)
-
+    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
     stages = lambda name: tuple(JointVector(read(record_ref, n, at(name) + j * n))
                                 for j in range(4))
-    cotangent = (JointVector(read(ct_integrated_ref, n)),
-                 JointVector(read(ct_integrated_ref, n, n)))
     *stage_carry, ct_values = integrators.looped_rk4_adjoint_stages(
-        s.config.dt, dynamics_vjp, stages("xs"), stages("vs"), cotangent, 0.0 * tau_a,
+        s.config.dt, dynamics_vjp, stages("xs"), stages("vs"), cotangent, 0.0 * cotangent[0],
         {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
     write(ct_values_ref, [ct_values[name] for name in names])
