@@ -44,19 +44,49 @@ def triton_kernels(text: str) -> list[tuple[str, int]]:
   return kernels
 
 
-def _match(found: list[tuple[str, int]], expected: list[tuple[str, str]]) -> list[tuple]:
-  """``(label, size)`` for each expected ``(kernel name, label)``, the found kernels of
-  one name taken in their order."""
+def match_kernels(found: list[tuple], expected: list[tuple[str, str]]) -> list[tuple]:
+  """``(label, *rest)`` for each expected ``(kernel name, label)`` from ``found``'s
+  ``(name, *rest)``, the found kernels of one name taken in their order."""
   left, out = list(found), []
   for name, label in expected:
     hit = next((k for k in left if k[0] == name), None)
     if hit is None:
       raise SystemExit(f"no Triton kernel {name!r} left among {[k[0] for k in left]}")
     left.remove(hit)
-    out.append((label, hit[1]))
+    out.append((label, *hit[1:]))
   if left:
     raise SystemExit(f"Triton kernels not expected: {[k[0] for k in left]}")
   return out
+
+
+def fused_programs(config, checkpoint_every: int) -> list[tuple]:
+  """``(program, fn, [(kernel name, label), ...])``: the fused forward and its
+  value-and-grad in each adjoint form, Triton backend, ``fn(gains, plant, model,
+  fault, reference)`` -> the summed tuning loss (and its gradients)."""
+
+  def loss(gains, plant, model, fault, reference, backward_form="auto"):
+    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
+                                  validate=False, backend="triton",
+                                  checkpoint_every=checkpoint_every,
+                                  backward_form=backward_form)
+    return jnp.sum(fused_gradient.tuning_loss(result.metrics))
+
+  def value_and_grad(backward_form):
+    return jax.value_and_grad(lambda *a: loss(*a, backward_form=backward_form))
+
+  checkpointing = ("kernel", "checkpointing forward")
+  staged = [checkpointing, ("replay_kernel", "replay"), ("finish_vjp_kernel", "finish VJP")]
+  return [("forward", loss, [("kernel", "forward")]),
+          ("value-and-grad", value_and_grad("one_kernel"),
+           [checkpointing, ("kernel", "backward")]),
+          ("value-and-grad, split", value_and_grad("split"),
+           [checkpointing, ("replay_kernel", "replay"), ("reverse_kernel", "reverse")]),
+          ("value-and-grad, staged", value_and_grad("staged"),
+           staged + [("stage_vjp_kernel", "RK4 stage VJP"),
+                     ("controller_vjp_kernel", "controller VJP")]),
+          ("value-and-grad, staged_loop", value_and_grad("staged_loop"),
+           staged + [("rk4_vjp_kernel", "RK4 VJP (4 stages)"),
+                     ("controller_vjp_kernel", "controller VJP")])]
 
 
 def main():
@@ -68,42 +98,12 @@ def main():
   config = common.paper_config(horizon=0.01)
   plant, model, gains, fault, reference = common.paper_batch(128, jnp.float32, robot=args.robot)
   inputs = (gains, plant, model, fault, reference)
-
-  def forward(gains, plant, model, fault, reference):
-    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False, backend="triton")
-    return fused_gradient.tuning_loss(result.metrics)
-
-  def loss(gains, plant, model, fault, reference, backward_form):
-    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False, backend="triton",
-                                  checkpoint_every=args.checkpoint_every,
-                                  backward_form=backward_form)
-    return jnp.sum(fused_gradient.tuning_loss(result.metrics))
-
-  def value_and_grad(backward_form):
-    return jax.value_and_grad(lambda *a: loss(*a, backward_form=backward_form))
-
   rows = []
-  checkpointing = ("kernel", "checkpointing forward")
-  staged = [checkpointing, ("replay_kernel", "replay"), ("finish_vjp_kernel", "finish VJP")]
-  programs = [("forward", forward, [("kernel", "forward")]),
-              ("value-and-grad", value_and_grad("one_kernel"),
-               [checkpointing, ("kernel", "backward")]),
-              ("value-and-grad, split", value_and_grad("split"),
-               [checkpointing, ("replay_kernel", "replay"), ("reverse_kernel", "reverse")]),
-              ("value-and-grad, staged", value_and_grad("staged"),
-               staged + [("stage_vjp_kernel", "RK4 stage VJP"),
-                         ("controller_vjp_kernel", "controller VJP")]),
-              ("value-and-grad, staged_loop", value_and_grad("staged_loop"),
-               staged + [("rk4_vjp_kernel", "RK4 VJP (4 stages)"),
-                         ("controller_vjp_kernel", "controller VJP")])]
-  rows = []
-  for program, fn, kernels in programs:
+  for program, fn, kernels in fused_programs(config, args.checkpoint_every):
     start = time.perf_counter()
     text = jax.jit(fn).trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()
     lower_s = time.perf_counter() - start
-    for kernel, size in _match(triton_kernels(text), kernels):
+    for kernel, size in match_kernels(triton_kernels(text), kernels):
       rows.append(dict(program=program, kernel=kernel, ir_kB=size / 1e3, lower_s=lower_s))
   for row in rows:
     row["x_forward"] = row["ir_kB"] / rows[0]["ir_kB"]

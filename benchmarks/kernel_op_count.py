@@ -25,9 +25,7 @@ import jax
 import jax.numpy as jnp
 
 import common  # pylint: disable=import-error
-import fused_gradient  # pylint: disable=import-error
-
-from asmc_jax import fused  # pylint: disable=wrong-import-order
+import kernel_ir_size  # pylint: disable=import-error
 
 ARITHMETIC = frozenset({
     "add", "add_any", "sub", "mul", "div", "neg", "max", "min", "abs", "sign",
@@ -87,12 +85,14 @@ def op_counts(jaxpr, rows: int) -> collections.Counter:
 
 
 def kernel_launches(jaxpr, launches: int = 1) -> Iterator[tuple]:
-  """``(kernel jaxpr, grid, launches)`` for each ``pallas_call`` in ``jaxpr``, in order;
-  launches is the product of the lengths of the scans around it (a while loop's body
-  counts once)."""
+  """``(kernel function's name, kernel jaxpr, grid, launches)`` for each ``pallas_call``
+  in ``jaxpr``, in order; launches is the product of the lengths of the scans around it
+  (a while loop's body counts once)."""
   for eqn in jaxpr.eqns:
     if eqn.primitive.name == "pallas_call":
-      yield eqn.params["jaxpr"], eqn.params["grid_mapping"].grid, launches
+      kernel = eqn.params["jaxpr"]
+      yield (kernel.debug_info.func_name, kernel, eqn.params["grid_mapping"].grid,
+             launches)
     elif eqn.primitive.name == "scan":
       yield from kernel_launches(eqn.params["jaxpr"].jaxpr, launches * eqn.params["length"])
     else:
@@ -118,34 +118,10 @@ def main():
   plant, model, gains, fault, reference = common.paper_batch(batch, jnp.float32,
                                                              robot=args.robot)
   inputs = (gains, plant, model, fault, reference)
-
-  def loss(gains, plant, model, fault, reference, backward_form=None):
-    result = fused.simulate_fused(plant, model, gains, fault, reference, config=config,
-                                  validate=False, backend="triton",
-                                  checkpoint_every=args.checkpoint_every,
-                                  backward_form=backward_form or "auto")
-    return jnp.sum(fused_gradient.tuning_loss(result.metrics))
-
-  def value_and_grad(backward_form):
-    return jax.value_and_grad(lambda *a: loss(*a, backward_form=backward_form))
-
-  programs = [("forward", loss, ["forward"]),
-              ("value-and-grad", value_and_grad("one_kernel"),
-               ["checkpointing forward", "backward"]),
-              ("value-and-grad, split", value_and_grad("split"),
-               ["checkpointing forward", "replay", "reverse"]),
-              ("value-and-grad, staged", value_and_grad("staged"),
-               ["checkpointing forward", "replay", "finish VJP", "RK4 stage VJP",
-                "controller VJP"]),
-              ("value-and-grad, staged_loop", value_and_grad("staged_loop"),
-               ["checkpointing forward", "replay", "finish VJP", "RK4 VJP (4 stages)",
-                "controller VJP"])]
   rows = []
-  for program, fn, kernels in programs:
-    found = list(kernel_launches(jax.make_jaxpr(fn)(*inputs).jaxpr))
-    if len(found) != len(kernels):
-      raise SystemExit(f"{program}: expected {len(kernels)} kernels, found {len(found)}")
-    for kernel, (jaxpr, grid, launches) in zip(kernels, found):
+  for program, fn, kernels in kernel_ir_size.fused_programs(config, args.checkpoint_every):
+    found = kernel_launches(jax.make_jaxpr(fn)(*inputs).jaxpr)
+    for kernel, jaxpr, grid, launches in kernel_ir_size.match_kernels(list(found), kernels):
       counts = op_counts(jaxpr, batch // math.prod(grid))
       rows.append(dict(
           program=program, kernel=kernel, launches_per_sample=launches / args.samples,

@@ -86,6 +86,6 @@ def test_kernel_op_count_weights_loops_and_launches():
     return jax.lax.fori_loop(0, 7, step, x)
 
   found = list(kernel_op_count.kernel_launches(jax.make_jaxpr(launched)(jnp.ones(4)).jaxpr))
-  assert [launches for _, _, launches in found] == [7]
-  assert kernel_op_count.op_counts(found[0][0], rows=4)["arithmetic"] == 1
-  assert kernel_op_count.op_counts(found[0][0], rows=4)["memory"] == 2  # a load, a store
+  assert [(name, launches) for name, _, _, launches in found] == [("kernel", 7)]
+  assert kernel_op_count.op_counts(found[0][1], rows=4)["arithmetic"] == 1
+  assert kernel_op_count.op_counts(found[0][1], rows=4)["memory"] == 2  # a load, a store
