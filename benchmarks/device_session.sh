@@ -258,12 +258,12 @@ case "${PART:-fused}" in
       TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 step \
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \
         python3 fused_gradient.py --batches ${STAGED_BATCHES:-65536} --steps grad_cached \
-        --backend triton --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_$run \
-        --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" $LOCK >/dev/null
+        --backend triton --backward-form ${STAGED_FORM:-staged} --repeats 3 \
+        --name staged_$run --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" $LOCK >/dev/null
     done
     # XLA_GRAD_LIMIT > 0: then the XLA path's own value-and-grad (jit(vmap(rollout)),
-    # checkpoint every 64 steps) at XLA_BATCH (default STAGED_BATCHES). Not side by side:
-    # grad_cached holds the device lock through its first call, compile included.
+    # checkpoint every 64 steps) at XLA_BATCH (default STAGED_BATCHES), after the staged
+    # runs, whose timing it would otherwise share the GPU with for minutes.
     [ "${XLA_GRAD_LIMIT:-0}" -gt 0 ] && \
       step ${XLA_GRAD_LIMIT} xla_gradient python3 fused_gradient.py \
         --batches ${XLA_BATCH:-${STAGED_BATCHES:-65536}} --steps xla_grad \
