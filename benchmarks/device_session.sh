@@ -259,7 +259,8 @@ case "${PART:-fused}" in
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \
         python3 fused_gradient.py --batches ${STAGED_BATCHES:-65536} --steps grad_cached \
         --backend triton --backward-form ${STAGED_FORM:-staged} --repeats 3 \
-        --name staged_$run --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" $LOCK >/dev/null
+        --name staged_$run --out-dir "$RES" --cache-dir "$PWD/../runs/asmc_cache.staged" \
+        $LOCK >/dev/null
     done
     # XLA_GRAD_LIMIT > 0: then the XLA path's own value-and-grad (jit(vmap(rollout)),
     # checkpoint every 64 steps) at XLA_BATCH (default STAGED_BATCHES), after the staged
