@@ -676,9 +676,7 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
         s, finish_vjp_kernel, [table, rows_j, record_j, k, ct_rows, ct_values],
         [(rows_of(num_rows), padded), (rows_of(3 * n), padded), (rows_of(2 * n), padded),
          (value_rows, padded)])
-    # (ct_a, ct_v, ct_q, ct_qd, ct_tau_a) before stage 3: ct_q, ct_qd from the plant step.
-    zeros = jnp.zeros((n, padded), s.dtype)
-    stage_carry = rows_block(jnp.concatenate([zeros, zeros, ct_integrated[:2 * n], zeros]))
+    carry_rows = rows_of(5 * n)  # (ct_a, ct_v, ct_q, ct_qd, ct_tau_a) between stages
 
     def stage(r, carry):
       stage_carry, ct_values = carry
@@ -690,13 +688,16 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
           s, stage_vjp_kernel,
           [table, stage_inputs, record_j, jnp.full((1, padded), index_s, jnp.int32),
            ct_integrated, stage_carry, ct_values],
-          [(stage_carry.shape[0], padded), (value_rows, padded)])
+          [(carry_rows, padded), (value_rows, padded)])
 
     if s.backward_form == "staged_loop":
       stage_carry, ct_values = _pallas_call(
           s, rk4_vjp_kernel, [table, record_j, ct_integrated, ct_values],
-          [(stage_carry.shape[0], padded), (value_rows, padded)])
+          [(carry_rows, padded), (value_rows, padded)])
     else:
+      # Before stage 3: ct_q, ct_qd from the plant step, zeros elsewhere.
+      zeros = jnp.zeros((n, padded), s.dtype)
+      stage_carry = rows_block(jnp.concatenate([zeros, zeros, ct_integrated[:2 * n], zeros]))
       stage_carry, ct_values = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_values))
     return _pallas_call(s, controller_vjp_kernel,
                         [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
