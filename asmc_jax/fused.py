@@ -24,11 +24,13 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   ``backward_form="staged"``, a replay kernel per segment and, per sample,
   the VJPs of the step's parts (``fused_step.StepParts``) as kernels of their
   own: ``finish``, each RK4 stage's plant dynamics, the controller and fault;
-  every kernel is then smaller than the forward's, and it is the one form
-  measured to compile (430 s on an H200), so ``backward_form="auto"`` picks
-  it wherever it applies (RK4, ``stage_form="loop"``). ``"staged_loop"`` runs
-  the four RK4 stages' VJPs as a loop in one kernel instead (3 launches per
-  sample instead of 6; not yet compiled on a GPU).
+  every kernel is then smaller than the forward's (430 s to compile on an
+  H200). ``"staged_loop"`` runs the four RK4 stages' VJPs as a loop in one
+  kernel instead (3 launches per sample instead of 6; about 500 s to compile
+  on an H200, 1.5 times the staged form's speed at 65,536 rollouts), and
+  ``backward_form="auto"`` picks it wherever the cut applies (RK4,
+  ``stage_form="loop"``). The plant's dynamics are differentiated through the
+  RNEA (``forward_dynamics_adjoint``) rather than through M(q)^{-1}.
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
@@ -45,9 +47,10 @@ default (``"auto"``) on a GPU runs the forward as the Triton kernel where its
 compile is known to finish (a standard-DH arm of up to 6 joints: 100-180 s on
 an H100) and the adjoint as XLA vector code, which compiles in about a minute:
 the one-kernel and split adjoints (2.2 to 3.3 times the forward's code) did not
-compile within 9.5 minutes on an H100, and the staged one, 4.3 times faster than
-XLA vector code at 16,384 rollouts, took 430 s on an H200 (once per batch
-bucket; 0.07 s from the persistent cache), so it is asked for with
+compile within 9.5 minutes on an H100, and the staged ones, 4.3-4.5
+(``"staged"``) and 7.1 (``"staged_loop"``) times faster than XLA vector code
+at 16,384 rollouts, took 430-500 s on an H200 (once per batch bucket; under a
+second from the persistent cache), so they are asked for with
 ``backend="triton"``. The Panda's forward kernel did not compile within 7
 minutes on an H200 (``benchmarks/results/``). Off a GPU both are XLA vector
 code.
@@ -76,7 +79,7 @@ from asmc_jax import fused_step
 from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
-from asmc_jax.dynamics.recursions import forward_dynamics
+from asmc_jax.dynamics.recursions import forward_dynamics, forward_dynamics_adjoint
 from asmc_jax.dynamics.vectors import JointVector
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import BACKWARD_FORMS, FUSED_BACKENDS, RolloutConfig, RolloutResult
@@ -139,13 +142,13 @@ def resolve_backends(requested: str, model=None) -> tuple[str, str]:
 def resolve_backward_form(requested: str, config: RolloutConfig, stage_form: str) -> str:
   """The Pallas adjoint's form for ``simulate_fused(backward_form=requested)``.
 
-  ``"auto"``: ``"staged"`` where its cut applies (``integrator="rk4"``,
+  ``"auto"``: ``"staged_loop"`` where the staged cut applies (``integrator="rk4"``,
   ``stage_form="loop"``, ``plant_substeps=1``), else ``"one_kernel"``; any other
   choice as given.
   """
   if requested != "auto":
     return requested
-  return "staged" if _staged_applies(config, stage_form) else "one_kernel"
+  return "staged_loop" if _staged_applies(config, stage_form) else "one_kernel"
 
 
 STAGED_FORMS = ("staged", "staged_loop")
@@ -200,7 +203,8 @@ class _RowParts(NamedTuple):
   xs, vs (4n each), 14n values. ``finish(k, rows, controlled, integrated, get)``:
   the masked rows' after the plant step. ``controller(k, rows, get)``: (tau_c,
   tau_a, e, psi_hat_next, q, qd), n each. ``dynamics(get)``: the plant's
-  ``forward_dynamics`` as (q, qd, tau_a) -> qdd.
+  ``forward_dynamics`` (``forward_dynamics_adjoint`` if ``differentiable``) as
+  (q, qd, tau_a) -> qdd.
   """
 
   record: Callable
@@ -227,6 +231,7 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
                                 s.kind, s.gains_given)
   n, num_steps, h = s.n, s.config.num_steps, s.config.dt
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
+  plant_dynamics = forward_dynamics_adjoint if differentiable else forward_dynamics
 
   def finish(k, rows, controlled, integrated, get):
     by_kind = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
@@ -253,7 +258,7 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
 
   def dynamics(get):
     plant = parts.plant_arm(get)
-    return lambda q, qd, tau: forward_dynamics(plant, q, qd, tau)
+    return lambda q, qd, tau: plant_dynamics(plant, q, qd, tau)
 
   return _RowParts(record, finish, controller, dynamics)
 
@@ -265,6 +270,18 @@ def _output_rows(s: _Settings, rows) -> list:
 def _init_rows(s: _Settings, get) -> tuple:
   _, init = _step_and_init(s)
   return fused_step.carry_to_rows(init(get), s.dtype)
+
+
+def _names_read(read_by, names, dtype) -> tuple:
+  """The names in ``names`` (in order) whose columns ``read_by(get)`` reads."""
+  seen = set()
+
+  def get(name):
+    seen.add(name)
+    return jnp.zeros((1,), dtype)
+
+  jax.eval_shape(lambda: (read_by(get), jnp.zeros(()))[1])
+  return tuple(name for name in names if name in seen)
 
 
 def _with_values(get, values):
@@ -553,7 +570,9 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   launches. ``backward_form="staged_loop"``: the four stages in one kernel, a
   loop from 3 to 0 (``integrators.looped_rk4_adjoint_stages``) whose body is
   one stage's VJP, so the stage cotangents stay in registers and the
-  parameters are read once: 3 T + T / K launches. Needs RK4 with
+  parameters are read once: 3 T + T / K launches. The stage kernels
+  differentiate only the columns the plant's dynamics read (none when only
+  gains or the fault are), summing their cotangents apart. Needs RK4 with
   ``stage_form="loop"`` and ``plant_substeps == 1`` (``simulate_fused``
   checks). Same values as the one-kernel form.
   """
@@ -563,6 +582,11 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   num_record = sum(count for _, count in _RECORD) * n
   rows_of = lambda count: _next_pow2(max(count, 1))
   value_rows = rows_of(len(names))
+  # The stage kernels differentiate only the columns the plant's dynamics read and sum
+  # their cotangents apart (the finish and controller kernels sum the rest).
+  dynamics = _row_parts(s, differentiable=True).dynamics
+  plant_names = _names_read(dynamics, names, s.dtype)
+  plant_rows = rows_of(len(plant_names))
   K = s.checkpoint_every
   checkpoints = _pad(checkpoints, (s.num_segments, rows_of(num_rows)), padded)
   read = lambda ref, count, first=0: tuple(ref[first + r, :] for r in range(count))
@@ -611,41 +635,54 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   def plant_vjp(table_ref, record_ref, ct_integrated_ref):
     """The dynamics' VJP at a stage's inputs, and (ct_q_next, ct_qd_next)."""
     get = lambda name: table_ref[index[name], :]
-    dynamics = _row_parts(s, differentiable=True).dynamics
     tau_a = JointVector(read(record_ref, n, at("tau_a")))
 
     def dynamics_vjp(x, v, ct_a):
       def f(values, x, v, tau):
         return dynamics(_with_values(get, values))(x, v, tau)
-      _, vjp = jax.vjp(f, {name: get(name) for name in names}, x, v, tau_a)
+      _, vjp = jax.vjp(f, {name: get(name) for name in plant_names}, x, v, tau_a)
       return vjp(ct_a)
 
     cotangent = (JointVector(read(ct_integrated_ref, n)),
                  JointVector(read(ct_integrated_ref, n, n)))
     return dynamics_vjp, cotangent
 
+  def plant_cotangents(refs):
+    """The stage kernels' (ct_plant_in, outputs..., ct_plant) refs: no plant sums if
+    no differentiated column is the plant's."""
+    if plant_names:
+      return refs[0], refs[1:-1], refs[-1]
+    return None, refs, None
+
+  def read_plant(ref):
+    return {name: ref[r, :] for r, name in enumerate(plant_names)} if plant_names else {}
+
+  def write_plant(ref, ct_plant):
+    if plant_names:
+      write(ref, [ct_plant[name] for name in plant_names])
+
   def stage_vjp_kernel(table_ref, stage_ref, record_ref, s_ref, ct_integrated_ref,
-                       stage_carry_in_ref, ct_values_in_ref, stage_carry_ref, ct_values_ref):
+                       stage_carry_in_ref, *refs):
+    ct_plant_in_ref, (stage_carry_ref,), ct_plant_ref = plant_cotangents(refs)
     dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
     vector = lambda first: JointVector(read(stage_carry_in_ref, n, first * n))
-    carry = (vector(0), vector(1), vector(2), vector(3), vector(4),
-             {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
-    *stage_carry, ct_values = integrators.looped_rk4_adjoint_stage(
+    carry = (vector(0), vector(1), vector(2), vector(3), vector(4), read_plant(ct_plant_in_ref))
+    *stage_carry, ct_plant = integrators.looped_rk4_adjoint_stage(
         s_ref[0, :], s.config.dt, dynamics_vjp, JointVector(read(stage_ref, n)),
         JointVector(read(stage_ref, n, n)), cotangent, tuple(carry))
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
-    write(ct_values_ref, [ct_values[name] for name in names])
+    write_plant(ct_plant_ref, ct_plant)
 
-  def rk4_vjp_kernel(table_ref, record_ref, ct_integrated_ref, ct_values_in_ref,
-                     stage_carry_ref, ct_values_ref):
+  def rk4_vjp_kernel(table_ref, record_ref, ct_integrated_ref, *refs):
+    ct_plant_in_ref, (stage_carry_ref,), ct_plant_ref = plant_cotangents(refs)
     dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
     stages = lambda name: tuple(JointVector(read(record_ref, n, at(name) + j * n))
                                 for j in range(4))
-    *stage_carry, ct_values = integrators.looped_rk4_adjoint_stages(
+    *stage_carry, ct_plant = integrators.looped_rk4_adjoint_stages(
         s.config.dt, dynamics_vjp, stages("xs"), stages("vs"), cotangent, 0.0 * cotangent[0],
-        {name: ct_values_in_ref[r, :] for r, name in enumerate(names)})
+        read_plant(ct_plant_in_ref))
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
-    write(ct_values_ref, [ct_values[name] for name in names])
+    write_plant(ct_plant_ref, ct_plant)
 
   def controller_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, stage_carry_ref,
                             ct_rows_in_ref, ct_values_in_ref, ct_rows_ref, ct_values_ref):
@@ -667,8 +704,16 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   def rows_block(x):
     return _pad(x, (rows_of(x.shape[0]),), padded)
 
+  def stage_call(kernel, inputs, ct_plant):
+    """A stage kernel's (stage_carry, ct_plant), the plant sums passed through it."""
+    carry_rows = rows_of(5 * n)  # (ct_a, ct_v, ct_q, ct_qd, ct_tau_a) between stages
+    if not plant_names:
+      return _pallas_call(s, kernel, inputs, [(carry_rows, padded)])[0], ct_plant
+    return tuple(_pallas_call(s, kernel, inputs + [ct_plant],
+                              [(carry_rows, padded), (plant_rows, padded)]))
+
   def sample(states, record, k0, j, carry):
-    ct_rows, ct_values = carry
+    ct_rows, ct_values, ct_plant = carry
     rows_j = jax.lax.dynamic_index_in_dim(states, j, keepdims=False)
     record_j = jax.lax.dynamic_index_in_dim(record, j, keepdims=False)
     k = k0 + j
@@ -676,32 +721,30 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
         s, finish_vjp_kernel, [table, rows_j, record_j, k, ct_rows, ct_values],
         [(rows_of(num_rows), padded), (rows_of(3 * n), padded), (rows_of(2 * n), padded),
          (value_rows, padded)])
-    carry_rows = rows_of(5 * n)  # (ct_a, ct_v, ct_q, ct_qd, ct_tau_a) between stages
 
     def stage(r, carry):
-      stage_carry, ct_values = carry
+      stage_carry, ct_plant = carry
       index_s = 3 - r
       stage_inputs = rows_block(jnp.concatenate([
           jax.lax.dynamic_slice_in_dim(record_j, at("xs") + index_s * n, n),
           jax.lax.dynamic_slice_in_dim(record_j, at("vs") + index_s * n, n)]))
-      return _pallas_call(
-          s, stage_vjp_kernel,
-          [table, stage_inputs, record_j, jnp.full((1, padded), index_s, jnp.int32),
-           ct_integrated, stage_carry, ct_values],
-          [(carry_rows, padded), (value_rows, padded)])
+      return stage_call(stage_vjp_kernel,
+                        [table, stage_inputs, record_j, jnp.full((1, padded), index_s, jnp.int32),
+                         ct_integrated, stage_carry], ct_plant)
 
     if s.backward_form == "staged_loop":
-      stage_carry, ct_values = _pallas_call(
-          s, rk4_vjp_kernel, [table, record_j, ct_integrated, ct_values],
-          [(carry_rows, padded), (value_rows, padded)])
+      stage_carry, ct_plant = stage_call(rk4_vjp_kernel, [table, record_j, ct_integrated],
+                                         ct_plant)
     else:
       # Before stage 3: ct_q, ct_qd from the plant step, zeros elsewhere.
       zeros = jnp.zeros((n, padded), s.dtype)
       stage_carry = rows_block(jnp.concatenate([zeros, zeros, ct_integrated[:2 * n], zeros]))
-      stage_carry, ct_values = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_values))
-    return _pallas_call(s, controller_vjp_kernel,
-                        [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
-                        [(rows_of(num_rows), padded), (value_rows, padded)])
+      stage_carry, ct_plant = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_plant))
+    ct_rows, ct_values = _pallas_call(
+        s, controller_vjp_kernel,
+        [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
+        [(rows_of(num_rows), padded), (value_rows, padded)])
+    return ct_rows, ct_values, ct_plant
 
   def segment(i, carry):
     c = s.num_segments - 1 - i
@@ -713,10 +756,13 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
     return jax.lax.fori_loop(0, K, lambda i, carry: sample(states, record, k0, K - 1 - i,
                                                            carry), carry)
 
-  carry = (_pad(ct_final, (rows_of(num_rows),), padded), jnp.zeros((value_rows, padded), s.dtype))
-  ct_rows, ct_values = jax.lax.fori_loop(0, s.num_segments, segment, carry)
-  return (tuple(ct_rows[:num_rows, :batch]),
-          {name: ct_values[r, :batch] for r, name in enumerate(names)})
+  carry = (_pad(ct_final, (rows_of(num_rows),), padded), jnp.zeros((value_rows, padded), s.dtype),
+           jnp.zeros((plant_rows, padded), s.dtype))
+  ct_rows, ct_values, ct_plant = jax.lax.fori_loop(0, s.num_segments, segment, carry)
+  ct_values = {name: ct_values[r, :batch] for r, name in enumerate(names)}
+  for r, name in enumerate(plant_names):
+    ct_values[name] = ct_values[name] + ct_plant[r, :batch]
+  return tuple(ct_rows[:num_rows, :batch]), ct_values
 
 
 # --- The custom VJP --------------------------------------------------------------

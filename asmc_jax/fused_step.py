@@ -26,7 +26,7 @@ from asmc_jax import faults as faults_lib
 from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
 from asmc_jax.chain import SerialChain
-from asmc_jax.dynamics.recursions import forward_dynamics, rnea
+from asmc_jax.dynamics.recursions import forward_dynamics, forward_dynamics_adjoint, rnea
 from asmc_jax.dynamics.vectors import JointVector
 from asmc_jax.integrators import INTEGRATORS
 from asmc_jax.rollout import RolloutConfig
@@ -233,7 +233,9 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
   ``get(name)`` reads one input column (see ``columns``). Every value is a
   scalar or an array of one shape (one per rollout). ``differentiable`` swaps
   ``looped_rk4`` for ``looped_rk4_adjoint`` (same values; a reverse mode that
-  Pallas' Triton lowering takes). ``kind`` is the robots' prepared form
+  Pallas' Triton lowering takes) and the plant's ``forward_dynamics`` for
+  ``forward_dynamics_adjoint`` (same values; derivatives through the RNEA).
+  ``kind`` is the robots' prepared form
   (``arm_type``: ``dynamics.Arm`` for a DH ``Robot``, ``dynamics.ChainArm``
   for a ``SerialChain``) or a ``ChainStructure``. ``gains_given`` names the
   gain columns (``gain_fields``).
@@ -244,10 +246,11 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
   if differentiable and stage_form == "loop":
     rk4 = integrators.looped_rk4_adjoint
   integrator = dict(INTEGRATORS, rk4=rk4)[config.integrator]
+  plant_dynamics = forward_dynamics_adjoint if differentiable else forward_dynamics
   h = config.dt / config.plant_substeps
 
   def plant_step(plant, q, qd, tau_a):
-    substep = lambda _, s: integrator(forward_dynamics, plant, s[0], s[1], tau_a, h)
+    substep = lambda _, s: integrator(plant_dynamics, plant, s[0], s[1], tau_a, h)
     if config.plant_substeps == 1:
       return substep(0, (q, qd))
     return jax.lax.fori_loop(0, config.plant_substeps, substep, (q, qd))

@@ -64,9 +64,10 @@ class RolloutConfig:
       and the controller, the smallest kernels), or three per sample
       (``"staged_loop"``: the RK4 stages' VJPs as a loop in one kernel); same values
       (``fused.simulate_fused``). ``"auto"`` (``fused.resolve_backward_form``):
-      ``"staged"`` where it applies (RK4, stage_form ``"loop"``, one plant
-      sub-step), the only Triton adjoint measured to compile (430 s on an
-      H200), else ``"one_kernel"``. The XLA engine ignores it.
+      ``"staged_loop"`` where it applies (RK4, stage_form ``"loop"``, one
+      plant sub-step), the fastest Triton adjoint measured (1.5e8 robot-steps/s
+      at 65,536 rollouts on an H200, about 500 s to compile), else
+      ``"one_kernel"``. The XLA engine ignores it.
     fused_backend: the fused engine's code form (``fused.simulate_fused``'s
       ``backend``): ``"triton"`` (one GPU thread per rollout, forward and
       adjoint), ``"xla"`` (the same step as XLA vector code, both), or

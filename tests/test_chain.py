@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import chain, dynamics, paper, trajectory, validation
+from asmc_jax import chain, dynamics, fused_step, paper, trajectory, validation
 from asmc_jax.dynamics import recursions
+from asmc_jax.dynamics.vectors import JointVector
 
 
 @pytest.fixture(autouse=True)
@@ -86,6 +87,71 @@ def test_scalar_recursions_equal_the_array_api_on_a_general_chain(n):
     np.testing.assert_allclose(jnp.stack(recursions.forward_dynamics(prepared, list(q),
                                                                     list(qd), list(qdd))),
                                dynamics.forward_dynamics(arm, q, qd, qdd), rtol=1e-9, atol=1e-9)
+
+
+def _scalar_forward_dynamics(robot, forward_dynamics):
+  """(robot, q, qd, tau) -> q'' by ``forward_dynamics`` on the fused engine's form of the
+  robot: scalars, and for a chain the entries its ``ChainStructure`` fixes as constants."""
+  structure = fused_step.chain_structure(robot) if isinstance(robot, chain.SerialChain) else None
+  kind = structure or fused_step.arm_type(robot)
+
+  def f(robot, q, qd, tau):
+    # pylint: disable=protected-access
+    rows = fused_step._arm_rows(robot, structure)
+    arm = fused_step._arm(lambda name: rows[name.split(".", 1)[1]], "plant", robot.num_joints,
+                          kind)
+    return jnp.stack(forward_dynamics(arm, JointVector(q), JointVector(qd), JointVector(tau)))
+
+  return f
+
+
+def _admissible_tangent(rng, robot):
+  """A random perturbation of ``robot`` that keeps its inertias symmetric and a chain's
+  rotations orthonormal (to first order): the derivative along it is unique."""
+  def perturb(path, leaf):
+    t = rng.normal(size=np.shape(leaf))
+    name = jax.tree_util.keystr(path)
+    if "inertia" in name:
+      t = t + np.swapaxes(t, -1, -2)
+    if "rotation" in name:  # R skew(w)
+      w = rng.normal(size=np.shape(leaf)[:-2] + (3,))
+      skew = np.zeros(np.shape(leaf))
+      skew[..., 0, 1], skew[..., 0, 2], skew[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+      t = np.asarray(leaf) @ (skew - np.swapaxes(skew, -1, -2))
+    return jnp.asarray(t, jnp.asarray(leaf).dtype)
+
+  return jax.tree_util.tree_map_with_path(perturb, robot)
+
+
+@pytest.mark.parametrize("robot", ["irb120", "irb120_chain", "random_chain"])
+def test_forward_dynamics_adjoint_equals_reverse_mode_of_forward_dynamics(robot):
+  """The VJP through the RNEA (M^{-1} c, then -(dID/dx)^T of it) is JAX's VJP of
+  ``forward_dynamics`` for q, q' and tau, and gives the same derivative along every
+  admissible change of the robot's parameters (``_admissible_tangent``): the two
+  differ only off symmetric inertias (the CRBA reads one triangle, the RNEA both) and
+  off the cos^2 + sin^2 = 1 of the rotations, where a derivative is not defined."""
+  rng = np.random.default_rng(5)
+  robot = {"irb120": aj.irb120, "irb120_chain": lambda: aj.from_dh(aj.irb120()),
+           "random_chain": lambda: random_chain(rng, 5)}[robot]()
+  adjoint = _scalar_forward_dynamics(robot, recursions.forward_dynamics_adjoint)
+  reference = _scalar_forward_dynamics(robot, recursions.forward_dynamics)
+  n = robot.num_joints
+  for q, qd, tau in _states(rng, n, count=2):
+    ct = jnp.asarray(rng.normal(size=n))
+    value, vjp = jax.vjp(adjoint, robot, q, qd, tau)
+    expected_value, expected_vjp = jax.vjp(reference, robot, q, qd, tau)
+    np.testing.assert_array_equal(value, expected_value)
+    (ct_robot, *ct_state), (expected_robot, *expected_state) = vjp(ct), expected_vjp(ct)
+    for a, b in zip(ct_state, expected_state):
+      np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    for _ in range(3):
+      t = _admissible_tangent(rng, robot)
+      dot = lambda ct_robot: sum(float(jnp.vdot(a, b)) for a, b in
+                                 zip(jax.tree.leaves(ct_robot), jax.tree.leaves(t)))
+      directional = float(ct @ jax.jvp(lambda r: reference(r, q, qd, tau), (robot,), (t,))[1])
+      assert directional != 0.0
+      assert dot(ct_robot) == pytest.approx(directional, rel=1e-9)
+      assert dot(expected_robot) == pytest.approx(directional, rel=1e-9)
 
 
 def test_general_chain_dynamics_are_a_lagrangian_system():

@@ -87,12 +87,12 @@ def test_fused_rejects_unsupported_config():
 
 
 @pytest.mark.parametrize("integrator, stage_form, substeps, requested, expected", [
-    ("rk4", "loop", 1, "auto", "staged"),
+    ("rk4", "loop", 1, "auto", "staged_loop"),
     ("rk4", "unrolled", 1, "auto", "one_kernel"),
     ("rk4", "loop", 2, "auto", "one_kernel"),
     ("semi_implicit_euler", "loop", 1, "auto", "one_kernel"),
     ("rk4", "loop", 1, "split", "split")])
-def test_auto_backward_form_is_staged_where_its_cut_applies(integrator, stage_form, substeps,
+def test_auto_backward_form_is_staged_loop_where_its_cut_applies(integrator, stage_form, substeps,
                                                             requested, expected):
   config = aj.RolloutConfig(horizon=0.01, transient=0.0, record_every=0,
                             integrator=integrator, plant_substeps=substeps)
@@ -100,7 +100,7 @@ def test_auto_backward_form_is_staged_where_its_cut_applies(integrator, stage_fo
   assert fused.resolve_backward_form(requested, config, stage_form) == expected
 
 
-def test_auto_backward_form_reaches_the_kernel_as_staged(monkeypatch):
+def test_auto_backward_form_reaches_the_kernel_as_staged_loop(monkeypatch):
   """The default config's adjoint form arrives at the kernel resolved (Pallas' interpreter)."""
   seen = []
   real = fused._fused_batch
@@ -108,7 +108,7 @@ def test_auto_backward_form_reaches_the_kernel_as_staged(monkeypatch):
                       lambda *a, **kw: seen.append(kw["backward_form"]) or real(*a, **kw))
   config = aj.RolloutConfig(horizon=0.003, transient=0.0, record_every=0)
   fused.simulate_fused(*_inputs(2), config=config, backend="interpret", batch_bucket=0)
-  assert seen == ["staged"]
+  assert seen == ["staged_loop"]
 
 
 @pytest.mark.parametrize("fused_backend, expected", [("auto", "xla"), ("interpret", "interpret"),

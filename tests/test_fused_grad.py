@@ -128,6 +128,18 @@ def test_fused_gradient_matches_xla_reverse_mode(backend, backward_form):
   assert np.all(np.abs(np.asarray(gains.psi_max)[:, 0]) > 0)
 
 
+@pytest.mark.parametrize("backward_form", ["staged", "staged_loop"])
+def test_staged_gradient_of_the_gains_alone_matches_xla_reverse_mode(backward_form):
+  """Only the gains differentiated: the plant's dynamics read none of them, so the RK4
+  stage kernels carry no parameter cotangents."""
+  inputs = _inputs(bounded=True)
+  value, got = jax.jit(jax.value_and_grad(lambda gains: _fused_loss(
+      MIXED, "interpret", {"gains": gains}, inputs, backward_form)))(inputs["gains"])
+  expected_value, expected = _xla_value_and_grad(MIXED)
+  np.testing.assert_allclose(float(value), float(expected_value), rtol=RTOL)
+  _assert_trees_close(got, expected["gains"], RTOL)
+
+
 def test_bounded_adaptive_law_caps_psi_hat():
   """psi_hat <= psi_max (``Gains.psi_max``) and the bound binds on some joints. (Its
   gradient: the tests above and below.)"""

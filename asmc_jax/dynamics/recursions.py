@@ -6,9 +6,14 @@ take an ``Arm`` (``prepare``) and n per-joint scalars: the form one GPU
 thread of the fused engine runs, one column per rollout. The array API of
 ``asmc_jax.dynamics`` is the same algorithms on (n,) arrays (tests hold the
 two equal). The structure (6 joints, the first joint's structural zeros) is
-unrolled at trace time.
+unrolled at trace time. ``forward_dynamics_adjoint`` is ``forward_dynamics``
+with its derivatives through the RNEA (what the fused engine's adjoint
+differentiates).
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 from asmc_jax import linalg
@@ -97,9 +102,87 @@ def crba(arm: Arm, joints) -> list:
   return entries
 
 
-def forward_dynamics(arm: Arm, q, qd, tau) -> JointVector:
-  """q'' = M^{-1}(tau - C q' - g), eq. (3), as n scalars."""
+def _forward_dynamics_factored(arm: Arm, q, qd, tau):
+  """``forward_dynamics`` and the Cholesky factor of M(q) it solved with."""
   joints = placements(arm, q)
   bias = rnea(arm, joints, qd, None)
   rhs = [t - b for t, b in zip(tau, bias)]
-  return JointVector(linalg.cholesky_solve_entries(crba(arm, joints), rhs))
+  factor = linalg.cholesky_factor_entries(crba(arm, joints))
+  return JointVector(linalg.cholesky_factored_solve(factor, rhs)), factor
+
+
+def forward_dynamics(arm: Arm, q, qd, tau) -> JointVector:
+  """q'' = M^{-1}(tau - C q' - g), eq. (3), as n scalars."""
+  return _forward_dynamics_factored(arm, q, qd, tau)[0]
+
+
+def forward_dynamics_adjoint(arm: Arm, q, qd, tau) -> JointVector:
+  """``forward_dynamics`` whose derivatives go through ``rnea``, not M^{-1}.
+
+  q'' solves ID(x, q'') = tau, ID the inverse dynamics of eq. (1) (``rnea``)
+  and x = (arm, q, q'); as dID/dq'' = M(q), dq'' = M^{-1} (dtau - dID/dx dx):
+  one JVP of the RNEA at (x, q'') and a solve by the forward pass's Cholesky
+  factor. Its transpose (reverse mode) is M^{-1} c for tau and -(dID/dx)^T of
+  it for x, one VJP of the RNEA, instead of JAX's transpose of the CRBA, the
+  factorization and the RNEA. The primal is ``forward_dynamics``' own (bitwise
+  the same values). A ``custom_jvp`` (Pallas' Triton lowering takes it, not a
+  ``custom_vjp``); inputs with zero tangents are left out of the RNEA's JVP.
+  The arm's Python-number leaves (a ``ChainStructure``'s fixed entries) stay
+  constants.
+  """
+  leaves, treedef = jax.tree.flatten(arm)
+  fixed = tuple((i, leaf) for i, leaf in enumerate(leaves) if not isinstance(leaf, jax.Array))
+  traced = [leaf for leaf in leaves if isinstance(leaf, jax.Array)]
+  return _forward_dynamics_adjoint((treedef, fixed), traced, q, qd, tau)
+
+
+def _rebuild_arm(layout, traced):
+  treedef, fixed = layout
+  leaves, traced, fixed = [], list(traced), dict(fixed)
+  for i in range(treedef.num_leaves):
+    leaves.append(fixed[i] if i in fixed else traced.pop(0))
+  return jax.tree.unflatten(treedef, leaves)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _forward_dynamics_adjoint(layout, traced, q, qd, tau):
+  return forward_dynamics(_rebuild_arm(layout, traced), q, qd, tau)
+
+
+def _is_zero(tangent) -> bool:
+  return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
+
+
+def _tangent_leaves(primal, tangent) -> list:
+  """``tangent``'s leaves, one per leaf of ``primal``, None where it is a symbolic zero."""
+  count = len(jax.tree.leaves(primal))
+  if _is_zero(tangent):
+    return [None] * count
+  return [None if _is_zero(t) else t for t in jax.tree.leaves(tangent, is_leaf=_is_zero)]
+
+
+def _forward_dynamics_adjoint_jvp(layout, primals, tangents):
+  traced, q, qd, tau = primals
+  qdd, factor = _forward_dynamics_factored(_rebuild_arm(layout, traced), q, qd, tau)
+  leaves, treedef = jax.tree.flatten((traced, q, qd))
+  dots = sum((_tangent_leaves(p, t) for p, t in zip(primals[:3], tangents[:3])), [])
+  moving = [i for i, dot in enumerate(dots) if dot is not None]
+
+  def inverse_dynamics(*moved):
+    args = list(leaves)
+    for i, value in zip(moving, moved):
+      args[i] = value
+    traced, q, qd = jax.tree.unflatten(treedef, args)
+    arm = _rebuild_arm(layout, traced)
+    return rnea(arm, placements(arm, q), qd, qdd)
+
+  rhs = [jnp.zeros_like(a) if dot is None else dot
+         for a, dot in zip(qdd, _tangent_leaves(tau, tangents[3]))]
+  if moving:  # the RNEA's JVP at q'' over the inputs that move
+    _, d_id = jax.jvp(inverse_dynamics, tuple(leaves[i] for i in moving),
+                      tuple(dots[i] for i in moving))
+    rhs = [r - d for r, d in zip(rhs, d_id)]
+  return qdd, JointVector(linalg.cholesky_factored_solve(factor, rhs))
+
+
+_forward_dynamics_adjoint.defjvp(_forward_dynamics_adjoint_jvp, symbolic_zeros=True)
