@@ -268,6 +268,7 @@ def main():
       first_s = time.perf_counter() - start
       with _device_alone(lock) as waited_s:
         timing = common.time_median(run, *inputs, repeats=args.repeats, warmup=0)
+      _, grads = run(*inputs)  # for the "check" step
       record(dict(step="grad_cached", batch=batch, num_steps=steps, checkpoint_every=k,
                   backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],

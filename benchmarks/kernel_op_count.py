@@ -100,6 +100,53 @@ def kernel_launches(jaxpr, launches: int = 1) -> Iterator[tuple]:
         yield from kernel_launches(sub, launches)
 
 
+def _dce_counts(fn, *args) -> collections.Counter:
+  """``op_counts`` of ``fn``'s jaxpr (one rollout) after dead-code elimination."""
+  from jax._src.interpreters import partial_eval as pe  # pylint: disable=import-outside-toplevel
+  jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+  return op_counts(pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))[0], 1)
+
+
+def dynamics_vjp_rows(robot) -> list[dict]:
+  """Arithmetic of the plant's forward dynamics and of its VJP, by JAX's reverse mode of
+  ``forward_dynamics`` and through the RNEA (``forward_dynamics_adjoint``), with respect
+  to the parameters and the state or to the state alone, on the fused engine's scalars."""
+  from asmc_jax import chain, fused_step  # pylint: disable=import-outside-toplevel
+  from asmc_jax.dynamics import recursions  # pylint: disable=import-outside-toplevel
+  from asmc_jax.dynamics.vectors import JointVector  # pylint: disable=import-outside-toplevel
+  structure = fused_step.chain_structure(robot) if isinstance(robot, chain.SerialChain) else None
+  columns = fused_step._arm_rows(robot, structure)  # pylint: disable=protected-access
+  names = sorted(columns)
+  n = robot.num_joints
+  state = [JointVector(jnp.full((), 0.1 * (i + 1), jnp.float32) for i in range(n))] * 4
+  values = [jnp.asarray(columns[name], jnp.float32) for name in names]
+
+  def dynamics(fd):
+    def f(values, q, qd, tau):
+      by_name = dict(zip(names, values))
+      read = lambda name: by_name[name.split(".", 1)[1]]
+      arm = fused_step._arm(read, "plant", n,  # pylint: disable=protected-access
+                            structure or fused_step.arm_type(robot))
+      return fd(arm, q, qd, tau)
+    return f
+
+  rows = [dict(function="forward_dynamics", wrt="-",
+               arithmetic=_dce_counts(dynamics(recursions.forward_dynamics), values,
+                                      *state[:3])["arithmetic"])]
+  for form, fd in [("JAX's reverse mode", recursions.forward_dynamics),
+                   ("through the RNEA", recursions.forward_dynamics_adjoint)]:
+    f = dynamics(fd)
+    everything = lambda values, q, qd, tau, ct, f=f: jax.vjp(f, values, q, qd, tau)[1](ct)
+    state_only = lambda values, q, qd, tau, ct, f=f: jax.vjp(
+        lambda q, qd, tau: f(values, q, qd, tau), q, qd, tau)[1](ct)
+    for wrt, vjp in [("parameters and state", everything), ("state", state_only)]:
+      rows.append(dict(function=f"VJP, {form}", wrt=wrt,
+                       arithmetic=_dce_counts(vjp, values, *state)["arithmetic"]))
+  for row in rows:
+    row["x_forward_dynamics"] = row["arithmetic"] / rows[0]["arithmetic"]
+  return rows
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--robot", default="irb120")
@@ -148,6 +195,12 @@ def main():
             "their length; per sample: per launch x launches / samples; memory: loads and "
             "stores of kernel refs; x_forward: over the forward kernel's arithmetic per "
             "sample.")
+  common.write_results(
+      f"dynamics_vjp_op_count_{args.robot}", "Arithmetic of the plant dynamics' VJP",
+      common.device_info(), dynamics_vjp_rows(jax.tree.map(lambda x: x[0], plant)),
+      ["function", "wrt", "arithmetic", "x_forward_dynamics"], out_dir=args.out_dir,
+      notes=f"Robot {args.robot}, float32, one call on the fused engine's per-rollout "
+            "scalars, after dead-code elimination; arithmetic as above.")
 
 
 if __name__ == "__main__":
