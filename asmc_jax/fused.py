@@ -947,9 +947,9 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
       launches, the smallest kernels; RK4 only), or the same with the four RK4
       stages' VJPs as a loop in one kernel (``"staged_loop"``: 3 T + T / K
       launches); same values. ``"auto"``:
-      ``resolve_backward_form`` (``"staged"`` where it applies, the one form
-      measured to compile for Triton). Pallas backends only (``"xla"`` ignores
-      it). None: ``config.backward_form``.
+      ``resolve_backward_form`` (``"staged_loop"`` where it applies, the
+      fastest Triton adjoint measured). Pallas backends only (``"xla"``
+      ignores it). None: ``config.backward_form``.
     derivatives: ``"reverse"``: the discrete adjoint (``grad``, ``vjp``);
       ``"forward"``: no adjoint, so that ``jax.jvp`` and ``jax.jacfwd`` work
       (JAX's forward mode of the same step, in the same kernel form: a
