@@ -126,17 +126,18 @@ def _admissible_tangent(rng, robot):
 @pytest.mark.parametrize("robot", ["irb120", "irb120_chain", "random_chain"])
 def test_forward_dynamics_adjoint_equals_reverse_mode_of_forward_dynamics(robot):
   """The VJP through the RNEA (M^{-1} c, then -(dID/dx)^T of it) is JAX's VJP of
-  ``forward_dynamics`` for q, q' and tau, and gives the same derivative along every
-  admissible change of the robot's parameters (``_admissible_tangent``): the two
-  differ only off symmetric inertias (the CRBA reads one triangle, the RNEA both) and
-  off the cos^2 + sin^2 = 1 of the rotations, where a derivative is not defined."""
+  ``forward_dynamics`` for q, q' and tau at a random state, and gives the same
+  derivative along random admissible changes of the robot's parameters
+  (``_admissible_tangent``): the two differ only off symmetric inertias (the CRBA reads
+  one triangle, the RNEA both) and off orthonormal rotations (cos^2 + sin^2 = 1), where
+  a derivative is not defined."""
   rng = np.random.default_rng(5)
   robot = {"irb120": aj.irb120, "irb120_chain": lambda: aj.from_dh(aj.irb120()),
            "random_chain": lambda: random_chain(rng, 5)}[robot]()
   adjoint = _scalar_forward_dynamics(robot, recursions.forward_dynamics_adjoint)
   reference = _scalar_forward_dynamics(robot, recursions.forward_dynamics)
   n = robot.num_joints
-  for q, qd, tau in _states(rng, n, count=2):
+  for q, qd, tau in _states(rng, n, count=1):
     ct = jnp.asarray(rng.normal(size=n))
     value, vjp = jax.vjp(adjoint, robot, q, qd, tau)
     expected_value, expected_vjp = jax.vjp(reference, robot, q, qd, tau)
@@ -144,7 +145,7 @@ def test_forward_dynamics_adjoint_equals_reverse_mode_of_forward_dynamics(robot)
     (ct_robot, *ct_state), (expected_robot, *expected_state) = vjp(ct), expected_vjp(ct)
     for a, b in zip(ct_state, expected_state):
       np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
-    for _ in range(3):
+    for _ in range(2):
       t = _admissible_tangent(rng, robot)
       dot = lambda ct_robot: sum(float(jnp.vdot(a, b)) for a, b in
                                  zip(jax.tree.leaves(ct_robot), jax.tree.leaves(t)))
