@@ -131,8 +131,9 @@ def forward_dynamics_adjoint(arm: Arm, q, qd, tau) -> JointVector:
   constants.
   """
   leaves, treedef = jax.tree.flatten(arm)
-  fixed = tuple((i, leaf) for i, leaf in enumerate(leaves) if not isinstance(leaf, jax.Array))
-  traced = [leaf for leaf in leaves if isinstance(leaf, jax.Array)]
+  is_fixed = lambda leaf: isinstance(leaf, (int, float))
+  fixed = tuple((i, leaf) for i, leaf in enumerate(leaves) if is_fixed(leaf))
+  traced = [leaf for leaf in leaves if not is_fixed(leaf)]
   return _forward_dynamics_adjoint((treedef, fixed), traced, q, qd, tau)
 
 
