@@ -29,8 +29,10 @@ model's parameters) is a discrete adjoint behind a ``custom_vjp``:
   kernel instead (3 launches per sample instead of 6; about 500 s to compile
   on an H200, 1.5 times the staged form's speed at 65,536 rollouts), and
   ``backward_form="auto"`` picks it wherever the cut applies (RK4,
-  ``stage_form="loop"``). The plant's dynamics are differentiated through the
-  RNEA (``forward_dynamics_adjoint``) rather than through M(q)^{-1}.
+  ``stage_form="loop"``). The Pallas adjoints differentiate the plant's
+  dynamics through the RNEA (``forward_dynamics_adjoint``) rather than through
+  M(q)^{-1}; XLA vector code keeps JAX's own reverse mode (the RNEA form ran
+  far slower there on a CPU).
 
 Memory is O(B S (T / K + K)); K = ceil(sqrt(T)) by default
 (``RolloutConfig.checkpoint_every``). Samples past T in the last segment are
@@ -171,9 +173,16 @@ def default_checkpoint_every(config: RolloutConfig) -> int:
 # --- The step, as the engine runs it ---------------------------------------------
 
 
+def _dynamics_adjoint(s: _Settings, differentiable: bool) -> bool:
+  """Whether the adjoint differentiates the plant through the RNEA
+  (``forward_dynamics_adjoint``): in the Pallas kernels, where it was measured
+  faster; XLA vector code keeps JAX's own reverse mode of the dynamics."""
+  return differentiable and s.backend != "xla"
+
+
 def _step_and_init(s: _Settings, differentiable: bool = False):
   return fused_step.step_fn(s.config, s.n, s.dtype, s.stage_form, differentiable, s.kind,
-                            s.gains_given)
+                            s.gains_given, _dynamics_adjoint(s, differentiable))
 
 
 def _masked_row_step(s: _Settings, differentiable: bool):
@@ -203,7 +212,7 @@ class _RowParts(NamedTuple):
   xs, vs (4n each), 14n values. ``finish(k, rows, controlled, integrated, get)``:
   the masked rows' after the plant step. ``controller(k, rows, get)``: (tau_c,
   tau_a, e, psi_hat_next, q, qd), n each. ``dynamics(get)``: the plant's
-  ``forward_dynamics`` (``forward_dynamics_adjoint`` if ``differentiable``) as
+  ``forward_dynamics`` (``forward_dynamics_adjoint`` in a Pallas adjoint) as
   (q, qd, tau_a) -> qdd.
   """
 
@@ -228,10 +237,11 @@ def _record_offset(n: int, name: str) -> int:
 
 def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
   parts = fused_step.step_parts(s.config, s.n, s.dtype, s.stage_form, differentiable,
-                                s.kind, s.gains_given)
+                                s.kind, s.gains_given, _dynamics_adjoint(s, differentiable))
   n, num_steps, h = s.n, s.config.num_steps, s.config.dt
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
-  plant_dynamics = forward_dynamics_adjoint if differentiable else forward_dynamics
+  plant_dynamics = (forward_dynamics_adjoint if _dynamics_adjoint(s, differentiable)
+                    else forward_dynamics)
 
   def finish(k, rows, controlled, integrated, get):
     by_kind = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])

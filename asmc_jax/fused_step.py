@@ -209,13 +209,14 @@ class StepParts(NamedTuple):
 
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
             differentiable: bool = False, kind: type = dynamics.Arm,
-            gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS):
+            gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS, dynamics_adjoint: bool = False):
   """The scan body of ``rollout`` on per-joint scalars: ``(step, init)``.
 
   ``step(k, carry, get) -> carry`` is control sample k, ``step_parts``' four
   parts in turn (``StepParts``), as ``rollout``'s step does on arrays.
   """
-  parts = step_parts(config, n, dtype, stage_form, differentiable, kind, gains_given)
+  parts = step_parts(config, n, dtype, stage_form, differentiable, kind, gains_given,
+                     dynamics_adjoint)
 
   def step(k, carry, get):
     controlled = parts.control(k, carry, get)
@@ -227,15 +228,16 @@ def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
 
 def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
                differentiable: bool = False, kind: type = dynamics.Arm,
-               gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS) -> StepParts:
+               gains_given: tuple[str, ...] = PAPER_GAIN_FIELDS,
+               dynamics_adjoint: bool = False) -> StepParts:
   """The parts of ``step_fn``'s step on per-joint scalars (``StepParts``).
 
   ``get(name)`` reads one input column (see ``columns``). Every value is a
   scalar or an array of one shape (one per rollout). ``differentiable`` swaps
   ``looped_rk4`` for ``looped_rk4_adjoint`` (same values; a reverse mode that
-  Pallas' Triton lowering takes) and the plant's ``forward_dynamics`` for
-  ``forward_dynamics_adjoint`` (same values; derivatives through the RNEA).
-  ``kind`` is the robots' prepared form
+  Pallas' Triton lowering takes); ``dynamics_adjoint`` swaps the plant's
+  ``forward_dynamics`` for ``forward_dynamics_adjoint`` (same values;
+  derivatives through the RNEA). ``kind`` is the robots' prepared form
   (``arm_type``: ``dynamics.Arm`` for a DH ``Robot``, ``dynamics.ChainArm``
   for a ``SerialChain``) or a ``ChainStructure``. ``gains_given`` names the
   gain columns (``gain_fields``).
@@ -246,7 +248,7 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
   if differentiable and stage_form == "loop":
     rk4 = integrators.looped_rk4_adjoint
   integrator = dict(INTEGRATORS, rk4=rk4)[config.integrator]
-  plant_dynamics = forward_dynamics_adjoint if differentiable else forward_dynamics
+  plant_dynamics = forward_dynamics_adjoint if dynamics_adjoint else forward_dynamics
   h = config.dt / config.plant_substeps
 
   def plant_step(plant, q, qd, tau_a):
