@@ -81,7 +81,6 @@ from asmc_jax import fused_step
 from asmc_jax import integrators
 from asmc_jax import metrics as metrics_lib
 from asmc_jax import validation
-from asmc_jax.dynamics.recursions import forward_dynamics, forward_dynamics_adjoint
 from asmc_jax.dynamics.vectors import JointVector
 from asmc_jax.robot import Robot
 from asmc_jax.rollout import BACKWARD_FORMS, FUSED_BACKENDS, RolloutConfig, RolloutResult
@@ -240,8 +239,6 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
                                 s.kind, s.gains_given, _dynamics_adjoint(s, differentiable))
   n, num_steps, h = s.n, s.config.num_steps, s.config.dt
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
-  plant_dynamics = (forward_dynamics_adjoint if _dynamics_adjoint(s, differentiable)
-                    else forward_dynamics)
 
   def finish(k, rows, controlled, integrated, get):
     by_kind = (controlled[:n], controlled[n:2 * n], controlled[2 * n:])
@@ -254,7 +251,7 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
     controlled = parts.control(k, carry(rows), get)
     tau_a = parts.actuate(k, controlled[0], get)
     (q_next, qd_next), (xs, vs) = integrators.looped_rk4_stages(
-        forward_dynamics, parts.plant_arm(get), JointVector(rows[:n]),
+        parts.plant_dynamics, parts.plant_arm(get), JointVector(rows[:n]),
         JointVector(rows[n:2 * n]), tau_a, h)
     controlled, integrated = sum(controlled, ()), tuple(q_next) + tuple(qd_next)
     flat = (controlled + tuple(tau_a) + integrated + sum((tuple(x) for x in xs), ())
@@ -268,7 +265,7 @@ def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
 
   def dynamics(get):
     plant = parts.plant_arm(get)
-    return lambda q, qd, tau: plant_dynamics(plant, q, qd, tau)
+    return lambda q, qd, tau: parts.plant_dynamics(plant, q, qd, tau)
 
   return _RowParts(record, finish, controller, dynamics)
 

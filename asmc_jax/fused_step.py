@@ -196,7 +196,9 @@ class StepParts(NamedTuple):
   qd_next)``: the plant's integrator on ``forward_dynamics``. ``finish(k, carry,
   controlled, (q_next, qd_next), get) -> carry``: the divergence check and
   freeze and ``metrics.update``. ``init(get)`` is the carry at k = 0;
-  ``plant_arm(get)`` the plant as ``forward_dynamics`` takes it.
+  ``plant_arm(get)`` the plant as ``forward_dynamics`` takes it;
+  ``plant_dynamics(arm, q, qd, tau_a) -> qdd`` the plant's dynamics the
+  integrator steps (``forward_dynamics``, or ``forward_dynamics_adjoint``).
   """
 
   control: Callable
@@ -205,6 +207,7 @@ class StepParts(NamedTuple):
   finish: Callable
   init: Callable
   plant_arm: Callable
+  plant_dynamics: Callable
 
 
 def step_fn(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
@@ -323,7 +326,7 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     qd0 = tuple(get(f"qd0{i}") for i in range(n))
     return q0, qd0, tuple(get(f"psi0{i}") for i in range(n)), acc
 
-  return StepParts(control, actuate, integrate, finish, init, plant_arm)
+  return StepParts(control, actuate, integrate, finish, init, plant_arm, plant_dynamics)
 
 
 # --- The carry as rows of one dtype (checkpoints and the adjoint) ---------------
