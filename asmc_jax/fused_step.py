@@ -193,7 +193,7 @@ class StepParts(NamedTuple):
   control law (``controllers.sliding_mode_law``, eqs. (6), (8), (11), (25)) with
   the controller's inverse dynamics by ``rnea``. ``actuate(k, tau_c, get) ->
   tau_a``: the fault (eq. (2)). ``integrate(k, carry, tau_a, get) -> (q_next,
-  qd_next)``: the plant's integrator on ``forward_dynamics``. ``finish(k, carry,
+  qd_next)``: the plant's integrator on ``plant_dynamics``. ``finish(k, carry,
   controlled, (q_next, qd_next), get) -> carry``: the divergence check and
   freeze and ``metrics.update``. ``init(get)`` is the carry at k = 0;
   ``plant_arm(get)`` the plant as ``forward_dynamics`` takes it;
