@@ -381,11 +381,14 @@ def _pallas_call(s: _Settings, kernel, inputs, outputs):
   """``pallas_call`` over (rows..., padded) arrays, blocks of ``s.block`` rollouts.
 
   ``inputs`` are arrays, ``outputs`` their (shape, dtype) pairs; every array's
-  last axis is the rollouts, its leading axes taken whole.
+  last axis is the rollouts, its leading axes taken whole, except 1-D inputs:
+  scalars of every program (``_scalar_input``), taken whole.
   """
   from jax.experimental import pallas as pl  # pylint: disable=import-outside-toplevel
 
   def spec(shape):
+    if len(shape) == 1:
+      return pl.BlockSpec(tuple(shape), lambda i: (0,))
     lead = tuple(shape[:-1])
     return pl.BlockSpec(lead + (s.block,), lambda i: (0,) * len(lead) + (i,))
 
@@ -401,6 +404,11 @@ def _pallas_call(s: _Settings, kernel, inputs, outputs):
       in_specs=[spec(x.shape) for x in inputs],
       out_specs=tuple(spec(shape) for shape in outputs),
       interpret=s.backend == "interpret", **extra)(*inputs)
+
+
+def _scalar_input(x) -> jax.Array:
+  """An int32 scalar as a (1,) kernel input, which the kernel reads as ``ref[0]``."""
+  return jnp.reshape(jnp.asarray(x, jnp.int32), (1,))
 
 
 def _num_outputs(s: _Settings) -> int:
@@ -573,7 +581,8 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   kernel per RK4 stage, 3 to 0 (the VJP of the plant's dynamics at that
   stage's inputs, ``integrators.looped_rk4_adjoint_stage``), then the VJP of
   the controller and the fault; the cotangents pass between launches through
-  device memory. No kernel holds more than one part's VJP: 6 T + T / K
+  device memory; each kernel reads sample j's rows of the segment's buffers in
+  place (no per-sample copy). No kernel holds more than one part's VJP: 6 T + T / K
   launches. ``backward_form="staged_loop"``: the four stages in one kernel, a
   loop from 3 to 0 (``integrators.looped_rk4_adjoint_stages``) whose body is
   one stage's VJP, so the stage cotangents stay in registers and the
@@ -597,6 +606,8 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
   K = s.checkpoint_every
   checkpoints = _pad(checkpoints, (s.num_segments, rows_of(num_rows)), padded)
   read = lambda ref, count, first=0: tuple(ref[first + r, :] for r in range(count))
+  # Sample j's rows of a segment's (K, rows, B) buffer, read in place.
+  read_at = lambda ref, j, count, first=0: tuple(ref[j, first + r, :] for r in range(count))
   at = lambda name: _record_offset(n, name)
 
   def write(ref, values):
@@ -621,17 +632,20 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
 
     jax.lax.fori_loop(0, K, replay, read(start_ref, num_rows))
 
-  def finish_vjp_kernel(table_ref, rows_ref, record_ref, k_ref, ct_next_ref, ct_values_in_ref,
-                        ct_rows_ref, ct_controlled_ref, ct_integrated_ref, ct_values_ref):
+  def finish_vjp_kernel(table_ref, states_ref, record_ref, k0_ref, j_ref, ct_next_ref,
+                        ct_values_in_ref, ct_rows_ref, ct_controlled_ref, ct_integrated_ref,
+                        ct_values_ref):
     get = lambda name: table_ref[index[name], :]
     finish = _row_parts(s, differentiable=True).finish
-    k = k_ref[0, :]
+    j = j_ref[0]
+    k = k0_ref[0, :] + j
 
     def f(rows, controlled, integrated, values):
       return finish(k, rows, controlled, integrated, _with_values(get, values))
 
-    _, vjp = jax.vjp(f, read(rows_ref, num_rows), read(record_ref, 3 * n, at("controlled")),
-                     read(record_ref, 2 * n, at("integrated")),
+    _, vjp = jax.vjp(f, read_at(states_ref, j, num_rows),
+                     read_at(record_ref, j, 3 * n, at("controlled")),
+                     read_at(record_ref, j, 2 * n, at("integrated")),
                      {name: get(name) for name in names})
     d_rows, d_controlled, d_integrated, d_values = vjp(read(ct_next_ref, num_rows))
     write(ct_rows_ref, d_rows)
@@ -639,10 +653,10 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
     write(ct_integrated_ref, d_integrated)
     add_values(ct_values_ref, ct_values_in_ref, d_values)
 
-  def plant_vjp(table_ref, record_ref, ct_integrated_ref):
+  def plant_vjp(table_ref, record_ref, j, ct_integrated_ref):
     """The dynamics' VJP at a stage's inputs, and (ct_q_next, ct_qd_next)."""
     get = lambda name: table_ref[index[name], :]
-    tau_a = JointVector(read(record_ref, n, at("tau_a")))
+    tau_a = JointVector(read_at(record_ref, j, n, at("tau_a")))
 
     def dynamics_vjp(x, v, ct_a):
       def f(values, x, v, tau):
@@ -668,39 +682,44 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
     if plant_names:
       write(ref, [ct_plant[name] for name in plant_names])
 
-  def stage_vjp_kernel(table_ref, stage_ref, record_ref, s_ref, ct_integrated_ref,
+  def stage_vjp_kernel(table_ref, record_ref, j_ref, stage_ref, ct_integrated_ref,
                        stage_carry_in_ref, *refs):
     ct_plant_in_ref, (stage_carry_ref,), ct_plant_ref = plant_cotangents(refs)
-    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
+    j, stage = j_ref[0], stage_ref[0]
+    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, j, ct_integrated_ref)
     vector = lambda first: JointVector(read(stage_carry_in_ref, n, first * n))
     carry = (vector(0), vector(1), vector(2), vector(3), vector(4), read_plant(ct_plant_in_ref))
+    stage_input = lambda name: JointVector(read_at(record_ref, j, n, at(name) + stage * n))
     *stage_carry, ct_plant = integrators.looped_rk4_adjoint_stage(
-        s_ref[0, :], s.config.dt, dynamics_vjp, JointVector(read(stage_ref, n)),
-        JointVector(read(stage_ref, n, n)), cotangent, tuple(carry))
+        stage, s.config.dt, dynamics_vjp, stage_input("xs"), stage_input("vs"), cotangent,
+        tuple(carry))
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
     write_plant(ct_plant_ref, ct_plant)
 
-  def rk4_vjp_kernel(table_ref, record_ref, ct_integrated_ref, *refs):
+  def rk4_vjp_kernel(table_ref, record_ref, j_ref, ct_integrated_ref, *refs):
     ct_plant_in_ref, (stage_carry_ref,), ct_plant_ref = plant_cotangents(refs)
-    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, ct_integrated_ref)
-    stages = lambda name: tuple(JointVector(read(record_ref, n, at(name) + j * n))
-                                for j in range(4))
+    j = j_ref[0]
+    dynamics_vjp, cotangent = plant_vjp(table_ref, record_ref, j, ct_integrated_ref)
+    stages = lambda name: tuple(JointVector(read_at(record_ref, j, n, at(name) + stage * n))
+                                for stage in range(4))
     *stage_carry, ct_plant = integrators.looped_rk4_adjoint_stages(
         s.config.dt, dynamics_vjp, stages("xs"), stages("vs"), cotangent, 0.0 * cotangent[0],
         read_plant(ct_plant_in_ref))
     write(stage_carry_ref, sum((tuple(v) for v in stage_carry), ()))
     write_plant(ct_plant_ref, ct_plant)
 
-  def controller_vjp_kernel(table_ref, rows_ref, k_ref, ct_controlled_ref, stage_carry_ref,
-                            ct_rows_in_ref, ct_values_in_ref, ct_rows_ref, ct_values_ref):
+  def controller_vjp_kernel(table_ref, states_ref, k0_ref, j_ref, ct_controlled_ref,
+                            stage_carry_ref, ct_rows_in_ref, ct_values_in_ref, ct_rows_ref,
+                            ct_values_ref):
     get = lambda name: table_ref[index[name], :]
     controller = _row_parts(s, differentiable=True).controller
-    k = k_ref[0, :]
+    j = j_ref[0]
+    k = k0_ref[0, :] + j
 
     def f(rows, values):
       return controller(k, rows, _with_values(get, values))
 
-    _, vjp = jax.vjp(f, read(rows_ref, num_rows), {name: get(name) for name in names})
+    _, vjp = jax.vjp(f, read_at(states_ref, j, num_rows), {name: get(name) for name in names})
     cts = (read(ct_controlled_ref, n), read(stage_carry_ref, n, 4 * n),
            read(ct_controlled_ref, n, n), read(ct_controlled_ref, n, 2 * n),
            read(stage_carry_ref, n, 2 * n), read(stage_carry_ref, n, 3 * n))
@@ -720,27 +739,21 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
                               [(carry_rows, padded), (plant_rows, padded)]))
 
   def sample(states, record, k0, j, carry):
+    """Sample j's VJP; the kernels read its rows of the segment's buffers in place."""
     ct_rows, ct_values, ct_plant = carry
-    rows_j = jax.lax.dynamic_index_in_dim(states, j, keepdims=False)
-    record_j = jax.lax.dynamic_index_in_dim(record, j, keepdims=False)
-    k = k0 + j
+    j = _scalar_input(j)
     ct_partial, ct_controlled, ct_integrated, ct_values = _pallas_call(
-        s, finish_vjp_kernel, [table, rows_j, record_j, k, ct_rows, ct_values],
+        s, finish_vjp_kernel, [table, states, record, k0, j, ct_rows, ct_values],
         [(rows_of(num_rows), padded), (rows_of(3 * n), padded), (rows_of(2 * n), padded),
          (value_rows, padded)])
 
     def stage(r, carry):
       stage_carry, ct_plant = carry
-      index_s = 3 - r
-      stage_inputs = rows_block(jnp.concatenate([
-          jax.lax.dynamic_slice_in_dim(record_j, at("xs") + index_s * n, n),
-          jax.lax.dynamic_slice_in_dim(record_j, at("vs") + index_s * n, n)]))
-      return stage_call(stage_vjp_kernel,
-                        [table, stage_inputs, record_j, jnp.full((1, padded), index_s, jnp.int32),
-                         ct_integrated, stage_carry], ct_plant)
+      return stage_call(stage_vjp_kernel, [table, record, j, _scalar_input(3 - r),
+                                           ct_integrated, stage_carry], ct_plant)
 
     if s.backward_form == "staged_loop":
-      stage_carry, ct_plant = stage_call(rk4_vjp_kernel, [table, record_j, ct_integrated],
+      stage_carry, ct_plant = stage_call(rk4_vjp_kernel, [table, record, j, ct_integrated],
                                          ct_plant)
     else:
       # Before stage 3: ct_q, ct_qd from the plant step, zeros elsewhere.
@@ -749,7 +762,7 @@ def _pallas_backward_staged(s: _Settings, columns, checkpoints, ct_final, names)
       stage_carry, ct_plant = jax.lax.fori_loop(0, 4, stage, (stage_carry, ct_plant))
     ct_rows, ct_values = _pallas_call(
         s, controller_vjp_kernel,
-        [table, rows_j, k, ct_controlled, stage_carry, ct_partial, ct_values],
+        [table, states, k0, j, ct_controlled, stage_carry, ct_partial, ct_values],
         [(rows_of(num_rows), padded), (value_rows, padded)])
     return ct_rows, ct_values, ct_plant
 

@@ -51,6 +51,9 @@
 #     STAGED_PARALLEL_LIMIT > 0 adds the cold compile with XLA compiling in parts on 8
 #     threads (--xla_gpu_force_compilation_parallelism=8) side by side, --device-lock;
 #     XLA_GRAD_LIMIT > 0 the XLA path's value-and-grad at XLA_BATCH after the warm start;
+#     BASELINE_LIMIT > 0 the same cold compile and run from an earlier tree carried in
+#     runs/baseline (e.g. git archive REV asmc_jax | tar -x -C runs/baseline, and
+#     benchmarks/ copied beside it) at BASELINE_BATCHES, side by side, --device-lock;
 #     a session longer than one call: benchmarks/device_detached.sh;
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
@@ -254,6 +257,15 @@ case "${PART:-fused}" in
         --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_parallel \
         --out-dir "$RES" \
         --cache-dir "$PWD/../runs/asmc_cache.staged_parallel" $LOCK >/dev/null) &
+    # BASELINE_LIMIT > 0: the same cold value-and-grad from an earlier tree in runs/baseline
+    # (its asmc_jax, these benchmarks; carried) at BASELINE_BATCHES (default 16384), side by
+    # side with the cold compile, its own caches: both timed on the same card.
+    [ "${BASELINE_LIMIT:-0}" -gt 0 ] && \
+      (cd ../runs/baseline/benchmarks && ASMC_CACHE_DIR=/tmp/asmc_cache.baseline \
+        step ${BASELINE_LIMIT} staged_baseline python3 fused_gradient.py \
+        --batches ${BASELINE_BATCHES:-16384} --steps grad_cached --backend triton \
+        --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_baseline \
+        --out-dir "$RES" --cache-dir /tmp/asmc_programs.baseline $LOCK >/dev/null) &
     for run in cold warm; do
       TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 step \
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \

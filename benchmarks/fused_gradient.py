@@ -13,8 +13,9 @@ soon as it finishes (so a run cut short keeps what it measured):
 * ``grad_cached``: the same value-and-grad through ``program_cache.cached_jit``
   (its traced program kept beside the compilation cache): the first call's
   time (tracing or reading the program, compiling or loading it, one run) and
-  the runs after; run it in a second process with the same ``--cache-dir`` to
-  see the warm start a tuning run gets;
+  the runs after, the loss and each gain's sum of |gradient| (to compare two
+  programs); run it in a second process with the same ``--cache-dir`` to see
+  the warm start a tuning run gets;
 * ``check`` (at the first batch only): the fused gradient of the first
   ``--check-batch`` rollouts against the XLA path's (``vmap`` of ``value_and_grad`` through
   ``rollout``, ``checkpoint_every`` = 64), relative differences per gain;
@@ -187,6 +188,12 @@ def _stored_programs() -> int:
   return len(list(folder.glob("*" + program_cache.ENTRY_SUFFIX)))
 
 
+def _abs_sums(grads) -> dict:
+  """{gain: sum of |gradient|} (float64), to compare two programs' gradients."""
+  return {name: float(np.sum(np.abs(np.asarray(g, np.float64))))
+          for name, g in grads._asdict().items() if g is not None}
+
+
 def _relative(a, b) -> dict:
   a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
   rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-12 * np.max(np.abs(b)) + 1e-30)
@@ -268,10 +275,11 @@ def main():
       first_s = time.perf_counter() - start
       with _device_alone(lock) as waited_s:
         timing = common.time_median(run, *inputs, repeats=args.repeats, warmup=0)
-      _, grads = run(*inputs)  # for the "check" step
+      loss, grads = run(*inputs)  # grads for the "check" step
       record(dict(step="grad_cached", batch=batch, num_steps=steps, checkpoint_every=k,
                   backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],
+                  loss=float(loss), grad_abs_sum=_abs_sums(grads),
                   first_call_s=first_s, startup_s=first_s - timing["median_s"],
                   programs_stored_before=stored_before,
                   programs_stored_after=_stored_programs(), lock_wait_s=waited_s,

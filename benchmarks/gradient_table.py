@@ -6,7 +6,7 @@ and prints, per robot, batch and horizon, the rows measured: the value-and-grads
 (fused, in each adjoint form and through ``cached_jit``; the MJX peer's), forward
 mode and each forward (fused on its backend, the XLA engine), robot-steps/s, run
 and compile time, the cost in forwards, and peak memory; then each program's
-start-up, cold and warm, and the gradient checks. Rows keep the file they came from, so a reader
+start-up, cold and warm, the losses and gradient sums, and the gradient checks. Rows keep the file they came from, so a reader
 can find the raw numbers.
 
   python benchmarks/gradient_table.py benchmarks/results/device_gradient_h100_2026-12-21c
@@ -103,6 +103,19 @@ def startup_table(rows: list[dict]) -> str:
   return "\n".join(out)
 
 
+def values_table(rows: list[dict]) -> str:
+  """Markdown: each value-and-grad's loss and per-gain sum of |gradient| (rows that
+  recorded them), so that two programs on the same inputs can be compared."""
+  out = ["| robot | batch | program | loss | sum of abs gradient per gain | file |",
+         "|" + " --- |" * 6]
+  for r in rows:
+    if r["step"] in ("grad", "grad_cached") and "grad_abs_sum" in r:
+      sums = ", ".join(f"{name} {value:.9g}" for name, value in r["grad_abs_sum"].items())
+      out.append(f"| {r['robot']} | {r['batch']} | {_label(r)} | {r['loss']:.9g} | {sums} "
+                 f"| {r['file']} |")
+  return "\n".join(out)
+
+
 def check_table(rows: list[dict]) -> str:
   """Markdown: the fused gradient's relative difference from the XLA path's, per gain."""
   out = ["| batch | gain | median | p95 | max | file |", "|" + " --- |" * 6]
@@ -128,6 +141,9 @@ def main(argv=None) -> int:
   print(throughput_table(rows))
   print("\n## Start-up in each process\n")
   print(startup_table(rows))
+  if any("grad_abs_sum" in r for r in rows):
+    print("\n## Loss and gradient sums of each value-and-grad\n")
+    print(values_table(rows))
   if any(r["step"] == "check" for r in rows):
     print("\n## The fused gradient against the XLA path's (relative difference per rollout)\n")
     print(check_table(rows))

@@ -30,7 +30,8 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   _write(tmp_path / "fused_gradient_warm.jsonl", [
       info, dict(step="grad_cached", batch=8, backend="xla", backward_form="staged",
                  median_s=3.0, robot_steps_per_s=2.0, startup_s=2.75,
-                 programs_stored_before=1, programs_stored_after=1)])
+                 programs_stored_before=1, programs_stored_after=1, loss=12.5,
+                 grad_abs_sum=dict(alpha=0.25, delta=3.0))])
   _write(tmp_path / "xla_gradient.jsonl", [
       info, dict(step="xla_grad", batch=8, checkpoint_every=64, median_s=12.5,
                  robot_steps_per_s=0.5, compile_s=30.0, lower_s=5.0)])
@@ -49,6 +50,10 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   assert any("| cold | 44.00 | - | main.jsonl |" in line for line in startup)
   assert any("| warm | 2.75 | 1 -> 1 | fused_gradient_warm.jsonl |" in line for line in startup)
   assert any("| cold | 35.00 | - | xla_gradient.jsonl |" in line for line in startup)
+  values = gradient_table.values_table(rows).splitlines()
+  assert len(values) == 3  # only the row that recorded its loss and sums
+  assert "| 8 | value-and-grad (cached_jit), fused (xla, staged) | 12.5 | alpha 0.25, delta 3 |" \
+      in values[2]
 
 
 def test_gradient_table_refuses_an_empty_folder(tmp_path, capsys):
