@@ -179,9 +179,14 @@ def _dynamics_adjoint(s: _Settings, differentiable: bool) -> bool:
   return differentiable and s.backend != "xla"
 
 
+def _step_options(s: _Settings, differentiable: bool) -> tuple:
+  """The arguments of ``fused_step.step_fn`` and ``fused_step.step_parts`` for ``s``."""
+  return (s.config, s.n, s.dtype, s.stage_form, differentiable, s.kind, s.gains_given,
+          _dynamics_adjoint(s, differentiable))
+
+
 def _step_and_init(s: _Settings, differentiable: bool = False):
-  return fused_step.step_fn(s.config, s.n, s.dtype, s.stage_form, differentiable, s.kind,
-                            s.gains_given, _dynamics_adjoint(s, differentiable))
+  return fused_step.step_fn(*_step_options(s, differentiable))
 
 
 def _masked_row_step(s: _Settings, differentiable: bool):
@@ -235,8 +240,7 @@ def _record_offset(n: int, name: str) -> int:
 
 
 def _row_parts(s: _Settings, differentiable: bool) -> _RowParts:
-  parts = fused_step.step_parts(s.config, s.n, s.dtype, s.stage_form, differentiable,
-                                s.kind, s.gains_given, _dynamics_adjoint(s, differentiable))
+  parts = fused_step.step_parts(*_step_options(s, differentiable))
   n, num_steps, h = s.n, s.config.num_steps, s.config.dt
   carry = lambda rows: fused_step.carry_from_rows(rows, n, s.dtype)
 
