@@ -6,8 +6,8 @@ and prints, per robot, batch and horizon, the rows measured: the value-and-grads
 (fused, in each adjoint form and through ``cached_jit``; the MJX peer's), forward
 mode and each forward (fused on its backend, the XLA engine), robot-steps/s, run
 and compile time, the cost in forwards, and peak memory; then each program's
-start-up, cold and warm, the losses and gradient sums, and the gradient checks. Rows keep the file they came from, so a reader
-can find the raw numbers.
+start-up, cold and warm, the losses and gradient sums, and the gradient checks.
+Rows keep the file they came from, so a reader can find the raw numbers.
 
   python benchmarks/gradient_table.py benchmarks/results/device_gradient_h100_2026-12-21c
 """

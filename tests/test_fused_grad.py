@@ -194,6 +194,10 @@ def test_fused_gradient_kernels_lower_to_triton_for_cuda(bounded, backward_form)
   # staged_loop: the same with the VJP of all four stages as one kernel).
   kernels = {"one_kernel": 2, "split": 3, "staged": 5, "staged_loop": 5}[backward_form]
   assert text.count('ir = "') == kernels
+  if backward_form in fused.STAGED_FORMS:
+    # XLA slices out only each segment's checkpoint; the kernels read every sample's rows
+    # of the segment's buffers in place (no copy per sample).
+    assert text.count("stablehlo.dynamic_slice") == 1
 
 
 def test_tuning_gradient_on_the_fused_engine_matches_the_xla_engine():
