@@ -54,6 +54,8 @@
 #     BASELINE_LIMIT > 0 the same cold compile and run from an earlier tree carried in
 #     runs/baseline (e.g. git archive REV asmc_jax | tar -x -C runs/baseline, and
 #     benchmarks/ copied beside it) at BASELINE_BATCHES, side by side, --device-lock;
+#     STAGED_ALSO_LIMIT > 0 the same cold compile and run of this tree at STAGED_ALSO_BATCHES
+#     (default 65536), side by side, --device-lock;
 #     a session longer than one call: benchmarks/device_detached.sh;
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
@@ -266,6 +268,15 @@ case "${PART:-fused}" in
         --batches ${BASELINE_BATCHES:-16384} --steps grad_cached --backend triton \
         --backward-form ${STAGED_FORM:-staged} --repeats 3 --name staged_baseline \
         --out-dir "$RES" --cache-dir /tmp/asmc_programs.baseline $LOCK >/dev/null) &
+    # STAGED_ALSO_LIMIT > 0: the same cold value-and-grad at STAGED_ALSO_BATCHES (default
+    # 65536) in another process, compiling side by side, its own caches.
+    [ "${STAGED_ALSO_LIMIT:-0}" -gt 0 ] && \
+      (TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 \
+        ASMC_CACHE_DIR=/tmp/asmc_cache.also step ${STAGED_ALSO_LIMIT} staged_also \
+        python3 fused_gradient.py --batches ${STAGED_ALSO_BATCHES:-65536} \
+        --steps grad_cached --backend triton --backward-form ${STAGED_FORM:-staged} \
+        --repeats 3 --name staged_also --out-dir "$RES" \
+        --cache-dir /tmp/asmc_programs.also $LOCK >/dev/null) &
     for run in cold warm; do
       TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=thunk_emitter=3 step \
         $([ $run = cold ] && echo ${STAGED_LIMIT:-540} || echo ${WARM_LIMIT:-60}) staged_$run \

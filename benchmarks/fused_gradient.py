@@ -152,32 +152,37 @@ def mjx_value_and_grad(config, inputs):
 
 
 @contextlib.contextmanager
-def _device_alone(lock: str | None):
+def _device_alone(lock: str | None, shared: bool = False):
   """Holds the file lock ``lock`` (if given), yielding the seconds waited for it:
-  processes that share a GPU compile side by side and run one at a time."""
+  processes that share a GPU compile side by side and run one at a time. ``shared``
+  holds it with others (a first call, which compiles and then runs once): no process
+  times its runs while another is in its first call."""
   if lock is None:
     yield 0.0
     return
   start = time.perf_counter()
   with open(lock, "a") as f:
-    fcntl.flock(f, fcntl.LOCK_EX)
+    fcntl.flock(f, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
     try:
       yield time.perf_counter() - start
     finally:
       fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def _timed(fn, args, repeats: int, on_compiled=None, lock: str | None = None) -> dict:
+def _timed(fn, args, repeats: int, on_compiled=None, lock: str | None = None):
+  """Compiles ``fn`` at ``args`` (outside the device lock), then runs it once and times
+  ``repeats`` runs holding the lock. Returns the compiled program, the timing and the
+  first run's outputs."""
   compiled, lower_s, compile_s = common.compile_timed(fn, *args)
   if on_compiled is not None:  # written before the runs, in case they are cut short
     on_compiled(dict(lower_s=lower_s, compile_s=compile_s))
   with _device_alone(lock) as waited_s:
     start = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
+    outputs = jax.block_until_ready(compiled(*args))
     first_s = time.perf_counter() - start
     timing = common.time_median(compiled, *args, repeats=repeats, warmup=0)
   return compiled, dict(lower_s=lower_s, compile_s=compile_s, first_run_s=first_s,
-                        lock_wait_s=waited_s, **timing)
+                        lock_wait_s=waited_s, **timing), outputs
 
 
 def _stored_programs() -> int:
@@ -268,14 +273,16 @@ def main():
                      backward_form=args.backward_form)
       run = lambda *a: cached(*a, **statics)
       stored_before = _stored_programs()
-      # The first call (trace or read, compile or load, one run) outside the device lock,
-      # so that processes sharing the GPU compile side by side; its run may then share it.
-      start = time.perf_counter()
-      jax.block_until_ready(run(*inputs))
-      first_s = time.perf_counter() - start
+      # The first call (trace or read, compile or load, one run) holds the device lock
+      # with the other processes' first calls, so that they compile side by side; its run
+      # may share the GPU with theirs, never with a timed run.
+      with _device_alone(lock, shared=True):
+        start = time.perf_counter()
+        jax.block_until_ready(run(*inputs))
+        first_s = time.perf_counter() - start
       with _device_alone(lock) as waited_s:
         timing = common.time_median(run, *inputs, repeats=args.repeats, warmup=0)
-      loss, grads = run(*inputs)  # grads for the "check" step
+        loss, grads = run(*inputs)  # grads for the "check" step
       record(dict(step="grad_cached", batch=batch, num_steps=steps, checkpoint_every=k,
                   backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],
@@ -286,10 +293,10 @@ def main():
                   peak_bytes=common.device_peak_bytes(), **timing))
     if "grad" in args.steps:
       peak_before = common.device_peak_bytes()
-      compiled, timing = _timed(
+      compiled, timing, outputs = _timed(
           fused_value_and_grad(config, k, backend, args.backward_form), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="grad_compiled", batch=batch, **t)))
-      loss, grads = compiled(*inputs)
+      loss, grads = outputs
       record(dict(step="grad", batch=batch, num_steps=steps, checkpoint_every=k,
                   backend=backend, backward_form=args.backward_form,
                   robot_steps_per_s=batch * steps / timing["median_s"],
@@ -310,23 +317,23 @@ def main():
                   **{f"rel_{name}": _relative(getattr(grads, name)[:m], getattr(xla_grads, name))
                      for name in aj.Gains._fields if getattr(grads, name) is not None}))
     if "forward" in args.steps:
-      compiled, timing = _timed(
+      compiled, timing, outputs = _timed(
           fused_forward(config, backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="forward_compiled", batch=batch, **t)))
       record(dict(step="forward", batch=batch, num_steps=steps,
                   backend=backend,
                   robot_steps_per_s=batch * steps / timing["median_s"], **timing))
     if "jvp" in args.steps:
-      compiled, timing = _timed(
+      compiled, timing, outputs = _timed(
           fused_shared_gain_jvp(config, backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="jvp_compiled", batch=batch, **t)))
-      _, tangents = compiled(*inputs)
+      _, tangents = outputs
       record(dict(step="jvp", batch=batch, num_steps=steps, backend=backend, directions=4,
                   robot_steps_per_s=batch * steps / timing["median_s"],
                   tangents_finite=bool(np.all(np.isfinite(np.asarray(tangents)))),
                   memory=common.compiled_memory(compiled), **timing))
     if "xla_forward" in args.steps:
-      compiled, timing = _timed(
+      compiled, timing, outputs = _timed(
           common.batched_rollout(config), (plant, model, gains, fault, reference),
           args.repeats, lock=lock)
       record(dict(step="xla_forward", batch=batch, num_steps=steps,
@@ -337,7 +344,7 @@ def main():
       for every in args.xla_checkpoint_every:
         fn = xla_value_and_grad(common.paper_config(horizon=args.horizon,
                                                     checkpoint_every=every))
-        compiled, timing = _timed(fn, head, 1, lock=lock)
+        compiled, timing, outputs = _timed(fn, head, 1, lock=lock)
         record(dict(step="xla_grad", batch=m, num_steps=steps, checkpoint_every=every,
                     robot_steps_per_s=m * steps / timing["median_s"],
                     peak_bytes=common.device_peak_bytes(), **timing))
@@ -346,8 +353,7 @@ def main():
       mjx_config = common.paper_config(horizon=args.mjx_horizon)
       fn, mjx_args = mjx_value_and_grad(mjx_config, jax.tree.map(lambda x: x[:m], inputs))
       peak_before = common.device_peak_bytes()
-      compiled, timing = _timed(fn, mjx_args, args.repeats, lock=lock)
-      losses, mjx_grads = compiled(*mjx_args)
+      compiled, timing, (losses, mjx_grads) = _timed(fn, mjx_args, args.repeats, lock=lock)
       record(dict(step="mjx_grad", batch=m, num_steps=mjx_config.num_steps,
                   robot_steps_per_s=m * mjx_config.num_steps / timing["median_s"],
                   loss=float(jnp.sum(losses)), grad_finite=bool(all(

@@ -84,8 +84,9 @@ def throughput_table(rows: list[dict]) -> str:
 def startup_table(rows: list[dict]) -> str:
   """Markdown: each timed program's start-up in its process (tracing or reading the
   program, lowering, compiling or loading it): lower + compile, or for ``grad_cached``
-  its first call less one run; files named ``*warm*`` ran after another process had
-  filled the same caches. "programs kept" counts ``cached_jit``'s stored programs
+  its first call less one run; "warm": the process found its program kept
+  (``programs_stored_before`` > 0) or its file is named ``*warm*`` (it ran after another
+  process had filled the same caches). "programs kept" counts ``cached_jit``'s stored programs
   before and after the process: a rise means it traced the program afresh."""
   out = ["| robot | batch | program | process | start-up [s] | programs kept | file |",
          "|" + " --- |" * 7]
@@ -97,7 +98,8 @@ def startup_table(rows: list[dict]) -> str:
       startup, kept = r.get("lower_s", 0.0) + r["compile_s"], None
     else:
       continue
-    process = "warm" if "warm" in r["file"] else "cold"
+    warm = r.get("programs_stored_before", 0) > 0 or "warm" in r["file"]
+    process = "warm" if warm else "cold"
     out.append(f"| {r['robot']} | {r['batch']} | {_label(r)} | {process} | {startup:.2f} "
                f"| {'-' if kept is None else kept} | {r['file']} |")
   return "\n".join(out)

@@ -32,6 +32,11 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
                  median_s=3.0, robot_steps_per_s=2.0, startup_s=2.75,
                  programs_stored_before=1, programs_stored_after=1, loss=12.5,
                  grad_abs_sum=dict(alpha=0.25, delta=3.0))])
+  for name, stored in (("retime", 1), ("first", 0)):  # warm or cold by the programs kept
+    _write(tmp_path / f"{name}.jsonl", [
+        info, dict(step="grad_cached", batch=8, backend="xla", backward_form="staged",
+                   median_s=3.0, robot_steps_per_s=2.0, startup_s=1.5,
+                   programs_stored_before=stored, programs_stored_after=1)])
   _write(tmp_path / "xla_gradient.jsonl", [
       info, dict(step="xla_grad", batch=8, checkpoint_every=64, median_s=12.5,
                  robot_steps_per_s=0.5, compile_s=30.0, lower_s=5.0)])
@@ -50,6 +55,8 @@ def test_gradient_table_divides_by_the_fastest_forward_of_the_same_robot_and_bat
   assert any("| cold | 44.00 | - | main.jsonl |" in line for line in startup)
   assert any("| warm | 2.75 | 1 -> 1 | fused_gradient_warm.jsonl |" in line for line in startup)
   assert any("| cold | 35.00 | - | xla_gradient.jsonl |" in line for line in startup)
+  assert any("| warm | 1.50 | 1 -> 1 | retime.jsonl |" in line for line in startup)
+  assert any("| cold | 1.50 | 0 -> 1 | first.jsonl |" in line for line in startup)
   values = gradient_table.values_table(rows).splitlines()
   assert len(values) == 3  # only the row that recorded its loss and sums
   assert "| 8 | value-and-grad (cached_jit), fused (xla, staged) | 12.5 | alpha 0.25, delta 3 |" \
@@ -94,3 +101,24 @@ def test_kernel_op_count_weights_loops_and_launches():
   assert [(name, launches) for name, _, _, launches in found] == [("kernel", 7)]
   assert kernel_op_count.op_counts(found[0][1], rows=4)["arithmetic"] == 1
   assert kernel_op_count.op_counts(found[0][1], rows=4)["memory"] == 2  # a load, a store
+
+
+def test_fused_gradient_device_lock_times_no_run_beside_a_first_call(tmp_path):
+  """First calls hold the lock together; a timed run waits until every one has ended."""
+  import threading  # pylint: disable=import-outside-toplevel
+  import fused_gradient  # pylint: disable=import-error,import-outside-toplevel
+  lock = str(tmp_path / "device.lock")
+  entered = threading.Event()
+
+  def timed_run():
+    with fused_gradient._device_alone(lock):  # pylint: disable=protected-access
+      entered.set()
+
+  with fused_gradient._device_alone(lock, shared=True):  # pylint: disable=protected-access
+    with fused_gradient._device_alone(lock, shared=True):  # pylint: disable=protected-access
+      pass  # a second first call does not wait for the first
+    runner = threading.Thread(target=timed_run)
+    runner.start()
+    assert not entered.wait(0.5)
+  assert entered.wait(10.0)
+  runner.join()
