@@ -57,6 +57,9 @@
 #     STAGED_ALSO_LIMIT > 0 the same cold compile and run of this tree at STAGED_ALSO_BATCHES
 #     (default 65536), side by side, --device-lock;
 #     a session longer than one call: benchmarks/device_detached.sh;
+#   PART=profile: device time by kernel of the value-and-grad (STAGED_FORM, default
+#     staged_loop) and the fused forward at BATCHES (kernel_times.py), after PART=staged on
+#     the same machine to reuse its caches;
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
 #   PART=ptxas_O0: the fused forward and the one-kernel Triton adjoint compiled with ptxas at
@@ -295,6 +298,19 @@ case "${PART:-fused}" in
         --name xla_gradient --out-dir "$RES" >/dev/null
     wait
     pack
+    cd ..
+    ;;
+  profile)
+    # Device time by kernel (kernel_times.py): the value-and-grad at BATCHES with
+    # backward_form=STAGED_FORM (default staged_loop), then the fused forward, one run each
+    # under jax.profiler. On the caches of a PART=staged run on the same machine the
+    # value-and-grad loads in seconds; cold it compiles first (about 6 minutes on an H100's
+    # host, the forward 2 more).
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    cd benchmarks
+    step ${LIMIT:-560} kernel_times python3 kernel_times.py --batch $BATCHES \
+      --backward-form ${STAGED_FORM:-staged_loop} \
+      --cache-dir "$PWD/../runs/asmc_cache.staged" --out-dir "$RES"
     cd ..
     ;;
   warm_forward)

@@ -122,3 +122,26 @@ def test_fused_gradient_device_lock_times_no_run_beside_a_first_call(tmp_path):
     assert not entered.wait(0.5)
   assert entered.wait(10.0)
   runner.join()
+
+
+def test_kernel_times_sums_device_stream_events_by_name():
+  """Only complete events on a device's stream threads count, summed by kernel name."""
+  import kernel_times  # pylint: disable=import-error,import-outside-toplevel
+  meta = lambda kind, pid, name, tid=None: dict(ph="M", name=kind, pid=pid, tid=tid,
+                                                args=dict(name=name))
+  kernel = lambda name, pid, tid, dur: dict(ph="X", name=name, pid=pid, tid=tid, dur=dur)
+  trace = dict(traceEvents=[
+      meta("process_name", 1, "/host:CPU"), meta("thread_name", 1, "python", 10),
+      meta("process_name", 2, "/device:GPU:0"), meta("thread_name", 2, "Stream #13(Compute)", 20),
+      meta("thread_name", 2, "XLA Ops", 21),
+      kernel("rk4_vjp_kernel", 2, 20, 30.0), kernel("rk4_vjp_kernel", 2, 20, 50.0),
+      kernel("replay_kernel", 2, 20, 120.0),
+      kernel("rk4_vjp_kernel", 2, 21, 80.0),  # the same launch on a derived line
+      kernel("rk4_vjp_kernel", 1, 10, 999.0),  # host side
+      dict(ph="i", name="replay_kernel", pid=2, tid=20)])
+  times = kernel_times.device_kernel_times(trace)
+  assert times == {"rk4_vjp_kernel": (2, 80.0), "replay_kernel": (1, 120.0)}
+  table = kernel_times.kernel_table(times, wall_s=0.0004, samples=2).splitlines()
+  assert table[2].startswith("| replay_kernel | 1 | 0.5 | 0.12 | 120.0 | 60.0% | 30.0% |")
+  assert table[3].startswith("| rk4_vjp_kernel | 2 | 1 | 0.08 | 40.0 | 40.0% | 20.0% |")
+  assert "/device:GPU:0 / XLA Ops" in kernel_times.trace_names(trace)
