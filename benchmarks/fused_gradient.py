@@ -317,7 +317,7 @@ def main():
                   **{f"rel_{name}": _relative(getattr(grads, name)[:m], getattr(xla_grads, name))
                      for name in aj.Gains._fields if getattr(grads, name) is not None}))
     if "forward" in args.steps:
-      compiled, timing, outputs = _timed(
+      _, timing, _ = _timed(
           fused_forward(config, backend), inputs, args.repeats, lock=lock,
           on_compiled=lambda t: record(dict(step="forward_compiled", batch=batch, **t)))
       record(dict(step="forward", batch=batch, num_steps=steps,
@@ -333,7 +333,7 @@ def main():
                   tangents_finite=bool(np.all(np.isfinite(np.asarray(tangents)))),
                   memory=common.compiled_memory(compiled), **timing))
     if "xla_forward" in args.steps:
-      compiled, timing, outputs = _timed(
+      _, timing, _ = _timed(
           common.batched_rollout(config), (plant, model, gains, fault, reference),
           args.repeats, lock=lock)
       record(dict(step="xla_forward", batch=batch, num_steps=steps,
@@ -344,7 +344,7 @@ def main():
       for every in args.xla_checkpoint_every:
         fn = xla_value_and_grad(common.paper_config(horizon=args.horizon,
                                                     checkpoint_every=every))
-        compiled, timing, outputs = _timed(fn, head, 1, lock=lock)
+        _, timing, _ = _timed(fn, head, 1, lock=lock)
         record(dict(step="xla_grad", batch=m, num_steps=steps, checkpoint_every=every,
                     robot_steps_per_s=m * steps / timing["median_s"],
                     peak_bytes=common.device_peak_bytes(), **timing))
