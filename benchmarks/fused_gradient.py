@@ -55,7 +55,7 @@ import numpy as np
 import common  # pylint: disable=import-error
 from common import aj  # pylint: disable=import-error
 
-from asmc_jax import fused, program_cache  # pylint: disable=wrong-import-order
+from asmc_jax import fused, program_cache, runtime  # pylint: disable=wrong-import-order
 
 
 def tuning_loss(metrics) -> jax.Array:
@@ -241,9 +241,7 @@ def main():
   args = parser.parse_args()
   lock = args.device_lock
   if args.cache_dir:
-    jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    runtime.enable_compilation_cache(args.cache_dir)
 
   info = common.device_info()
   out = Path(args.out_dir) / f"{args.name}_{common.device_tag(info)}.jsonl"

@@ -31,7 +31,7 @@ import jax
 import common  # pylint: disable=import-error
 import fused_gradient  # pylint: disable=import-error
 
-from asmc_jax import fused, program_cache  # pylint: disable=wrong-import-order
+from asmc_jax import fused, program_cache, runtime  # pylint: disable=wrong-import-order
 
 
 def device_kernel_times(trace: dict, device_match: str = "/device",
@@ -114,9 +114,7 @@ def main(argv=None) -> int:
   if args.batch < 1:
     parser.error(f"--batch {args.batch}: must be at least 1")
   if args.cache_dir:
-    jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    runtime.enable_compilation_cache(args.cache_dir)
 
   info = common.device_info()
   config = common.paper_config(horizon=args.horizon)
