@@ -14,7 +14,11 @@ none, so pass e.g. ``--device-match /host --thread-match XLA`` there, where even
 and the shares add up to more than 100%).
 
   python benchmarks/kernel_times.py --batch 16384 --backward-form staged_loop \\
-      --cache-dir runs/asmc_cache.staged
+      --backend triton --cache-dir runs/asmc_cache.staged
+
+``--efficiency TIMES_JSON OP_COUNT_JSON`` prints, for a kept run, each kernel's share of
+the time beside its share of the arithmetic, and its arithmetic per µs over the
+checkpointing forward kernel's (1: as efficient as the forward).
 """
 
 import argparse
@@ -81,6 +85,69 @@ def kernel_table(times: dict[str, tuple[int, float]], wall_s: float, samples: in
   return "\n".join(out)
 
 
+# kernel_times' names (the kernels' functions) -> kernel_op_count.py's rows of a program.
+OP_COUNT_NAMES = {"kernel": "checkpointing forward", "replay_kernel": "replay",
+                  "finish_vjp_kernel": "finish VJP", "rk4_vjp_kernel": "RK4 VJP (4 stages)",
+                  "stage_vjp_kernel": "RK4 stage VJP",
+                  "controller_vjp_kernel": "controller VJP"}
+
+
+def efficiency_rows(kernels: dict, samples: int, op_rows: list[dict],
+                    reference: str = "kernel") -> list[dict]:
+  """Each kernel's time and arithmetic per sample beside the ``reference`` kernel's.
+
+  Args:
+    kernels: {kernel name: {"count", "total_us"}}, a ``kernel_times`` row's kernels.
+    samples: the horizon in samples.
+    op_rows: ``kernel_op_count.py``'s rows of the same program.
+    reference: the kernel whose arithmetic per µs is 1 (the checkpointing forward).
+  Returns:
+    [{kernel, us_per_sample, arithmetic_per_sample, efficiency}] for the kernels both
+    name, efficiency being arithmetic per µs over the reference's.
+  """
+  ops = {row["kernel"]: row["arithmetic_per_sample"] for row in op_rows}
+  out = []
+  for name, label in OP_COUNT_NAMES.items():
+    if name in kernels and label in ops:
+      us = kernels[name]["total_us"] / samples
+      out.append(dict(kernel=name, us_per_sample=us, arithmetic_per_sample=ops[label],
+                      rate=ops[label] / us))
+  ref = next((row["rate"] for row in out if row["kernel"] == reference), None)
+  for row in out:
+    row["efficiency"] = row.pop("rate") / ref if ref else float("nan")
+  return out
+
+
+def efficiency_table(rows: list[dict]) -> str:
+  """Markdown of ``efficiency_rows``, with each kernel's shares of time and arithmetic."""
+  time_all = sum(row["us_per_sample"] for row in rows)
+  ops_all = sum(row["arithmetic_per_sample"] for row in rows)
+  out = ["| kernel | µs per sample | share of time | arithmetic per sample "
+         "| share of arithmetic | arithmetic per µs / reference's |", "|" + " --- |" * 6]
+  for row in rows:
+    out.append(f"| {row['kernel']} | {row['us_per_sample']:.2f} "
+               f"| {row['us_per_sample'] / time_all:.1%} | {row['arithmetic_per_sample']:.0f} "
+               f"| {row['arithmetic_per_sample'] / ops_all:.1%} | {row['efficiency']:.2f} |")
+  return "\n".join(out)
+
+
+def print_efficiency(times_json: str, op_count_json: str, program: str) -> int:
+  """Print ``efficiency_table`` for a kept ``kernel_times`` run and op count."""
+  times = json.loads(Path(times_json).read_text())
+  op_rows = [row for row in json.loads(Path(op_count_json).read_text())["rows"]
+             if row["program"] == program]
+  if not op_rows:
+    print(f"{op_count_json}: no rows of program {program!r}", file=sys.stderr)
+    return 2
+  for row in times["rows"]:
+    if row["program"] != "value-and-grad":
+      continue
+    print(f"### {times['info'].get('device')}, batch {row['batch']}, {row['samples']} "
+          f"samples (run {row['wall_s']:.3f} s)\n")
+    print(efficiency_table(efficiency_rows(row["kernels"], row["samples"], op_rows)))
+  return 0
+
+
 def profiled(fn, *args) -> tuple[dict, float]:
   """(the trace of one run of ``fn(*args)``, that run's wall time [s]); ``fn`` already
   compiled and run once."""
@@ -102,7 +169,9 @@ def main(argv=None) -> int:
   parser.add_argument("--checkpoint-every", type=int, default=64)
   parser.add_argument("--backward-form", default="staged_loop", choices=fused.BACKWARD_FORMS)
   parser.add_argument("--backend", default=None, choices=fused.BACKENDS,
-                      help="the fused engine's backend (default: triton on a GPU)")
+                      help="the fused engine's backend (default: the config's, \"auto\": "
+                           "on a GPU the value-and-grad runs as XLA vector code, the forward "
+                           "in Triton; pass triton for the Triton adjoint)")
   parser.add_argument("--no-forward", action="store_true",
                       help="profile the value-and-grad only (the forward compiles apart)")
   parser.add_argument("--device-match", default="/device")
@@ -110,7 +179,14 @@ def main(argv=None) -> int:
   parser.add_argument("--cache-dir", default=None)
   parser.add_argument("--name", default="kernel_times")
   parser.add_argument("--out-dir", default=str(common.RESULTS))
+  parser.add_argument("--efficiency", nargs=2, metavar=("TIMES_JSON", "OP_COUNT_JSON"),
+                      help="print, for a kept run, each kernel's arithmetic per µs beside the "
+                           "checkpointing forward's (kernel_op_count.py's json) and exit")
+  parser.add_argument("--program", default="value-and-grad, staged_loop",
+                      help="kernel_op_count.py's program of --efficiency")
   args = parser.parse_args(argv)
+  if args.efficiency:
+    return print_efficiency(*args.efficiency, args.program)
   if args.batch < 1:
     parser.error(f"--batch {args.batch}: must be at least 1")
   if args.cache_dir:

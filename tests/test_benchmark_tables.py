@@ -145,3 +145,52 @@ def test_kernel_times_sums_device_stream_events_by_name():
   assert table[2].startswith("| replay_kernel | 1 | 0.5 | 0.12 | 120.0 | 60.0% | 30.0% |")
   assert table[3].startswith("| rk4_vjp_kernel | 2 | 1 | 0.08 | 40.0 | 40.0% | 20.0% |")
   assert "/device:GPU:0 / XLA Ops" in kernel_times.trace_names(trace)
+
+
+def test_kernel_times_efficiency_is_arithmetic_per_us_over_the_checkpointing_forwards():
+  import kernel_times  # pylint: disable=import-error,import-outside-toplevel
+  kernels = {"kernel": dict(count=1, total_us=400.0),             # 100 per sample, 1 µs
+             "controller_vjp_kernel": dict(count=4, total_us=80.0),  # 50 per sample, 20 µs
+             "loop_add_fusion": dict(count=4, total_us=4.0)}      # no op count: left out
+  op_rows = [dict(kernel="checkpointing forward", arithmetic_per_sample=100.0),
+             dict(kernel="controller VJP", arithmetic_per_sample=50.0),
+             dict(kernel="replay", arithmetic_per_sample=100.0)]  # not timed: left out
+  rows = kernel_times.efficiency_rows(kernels, samples=4, op_rows=op_rows)
+  assert [r["kernel"] for r in rows] == ["kernel", "controller_vjp_kernel"]
+  assert rows[0]["efficiency"] == pytest.approx(1.0)
+  assert rows[1]["efficiency"] == pytest.approx((50.0 / 20.0) / (100.0 / 100.0))
+  table = kernel_times.efficiency_table(rows).splitlines()
+  assert table[3] == "| controller_vjp_kernel | 20.00 | 16.7% | 50 | 33.3% | 2.50 |"
+
+
+def test_kernel_lab_inputs_are_the_programs_replay_records():
+  """The lab records the staged adjoint's launches in the program's order, and its
+  segment buffers (XLA) equal the replay kernel's (Pallas' interpreter) where written."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  import common  # pylint: disable=import-error,import-outside-toplevel
+  import kernel_lab  # pylint: disable=import-error,import-outside-toplevel
+  from asmc_jax import fused, fused_step  # pylint: disable=import-outside-toplevel
+
+  config = common.paper_config(horizon=8e-3)
+  _, model, gains, columns = kernel_lab.batch_columns(8, "irb120")
+  names = tuple(sorted(n for n in columns
+                       if any(n.startswith(f) for f in fused_step.gain_fields(gains))))
+  s = kernel_lab.settings(config, model, gains, 8, 1, 4, backend="interpret")
+  launches = kernel_lab.recorded_launches(s, columns, names)
+  assert [k.__name__ for k, _, _ in launches] == [
+      "replay_kernel", "finish_vjp_kernel", "rk4_vjp_kernel", "controller_vjp_kernel"]
+  replay = launches[0]
+  table, k0, states, record = kernel_lab.segment_buffers(s, columns, replay)
+  assert int(k0[0, 0]) == 4
+  _, _, checkpoints = jax.jit(lambda c: fused._xla_forward_checkpointed(  # pylint: disable=protected-access
+      s._replace(backend="xla"), c))(columns)
+  start = fused._pad(checkpoints[-1], replay[1][1].shape[:1], 8)  # pylint: disable=protected-access
+  kernel_states, kernel_record = fused._pallas_call(s, replay[0], [table, start, k0],  # pylint: disable=protected-access
+                                                    replay[2])
+  num_rows = fused_step.num_state_rows(s.n, s.dtype)
+  num_record = sum(count for _, count in fused._RECORD) * s.n  # pylint: disable=protected-access
+  np.testing.assert_allclose(states[:4, :num_rows], kernel_states[:4, :num_rows], rtol=1e-6)
+  np.testing.assert_allclose(record[:4, :num_record], kernel_record[:4, :num_record],
+                             rtol=1e-5, atol=1e-6)
+  assert np.abs(np.asarray(record[:4, :num_record])).max() > 1.0  # torques, not zeros
