@@ -60,9 +60,6 @@
 #   PART=profile: device time by kernel of the value-and-grad (STAGED_FORM, default
 #     staged_loop) and the fused forward at BATCHES (kernel_times.py), after PART=staged on
 #     the same machine to reuse its caches; PROFILE_FORWARD=0 the value-and-grad alone;
-# SAVE_CACHES=1 (any PART): the compilation caches, if under 60 MB, come back in
-#   $OUT/caches.tgz (untar it at the repository root and carry runs/asmc_cache.staged
-#   to skip the cold compile on a fresh machine of the same kind).
 #   PART=lab: the staged adjoint's per-sample kernels alone, in variants (kernel_lab.py);
 #   PART=warm_forward: the Triton forward compiled cold, then in a second process with the
 #     same persistent cache (does the cache keep a Pallas kernel?);
@@ -89,6 +86,9 @@
 # that each part travels in its own call; a warm machine keeps them (see benchmarks/NOTES.md).
 #   PART=mjwarp: the MJWarp peer's case-2 check, then its throughput beside the XLA rollout
 #     and the fused kernel at BATCHES (float32, MJWARP_HORIZON s, default 1).
+# SAVE_CACHES=1 (any PART): the compilation caches, if under 60 MB, come back in
+#   $OUT/caches.tgz (untar it at the repository root and carry runs/asmc_cache.staged
+#   to skip the cold compile on a fresh machine of the same kind).
 #   OUT=/tmp/out PART=fused bash benchmarks/device_session.sh
 set -uo pipefail
 OUT=${OUT:-benchmarks/results/device}
@@ -321,9 +321,10 @@ case "${PART:-fused}" in
     ;;
   lab)
     # The staged adjoint's per-sample kernels alone (kernel_lab.py): LAB_KERNELS at
-    # LAB_CONFIGS (rollouts x warps per program) and BATCHES, then the baseline config at
-    # LAB_BIG_BATCH, then the RK4 VJP kernel at BATCHES. A kernel compiles in up to about
-    # 140 s on an H100's host (the controller VJP's), so set the limits to what is left.
+    # LAB_CONFIGS (rollouts x warps per program) and BATCHES; LAB_BIG_LIMIT > 0 adds them at
+    # 32 x 1 and LAB_BIG_BATCH, LAB_RK4_LIMIT > 0 the RK4 VJP kernel at BATCHES. A kernel
+    # compiles in up to about 140 s on an H100's host (the controller VJP's), so set the
+    # limits to what is left.
     LAB_KERNELS=${LAB_KERNELS:-controller_forward finish_vjp_kernel controller_vjp_kernel}
     cd benchmarks
     step ${LAB_LIMIT:-300} kernel_lab python3 kernel_lab.py --batches $BATCHES \
