@@ -54,15 +54,23 @@ def batch_columns(batch: int, robot: str) -> tuple:
 
 
 def recorded_launches(s, columns, names) -> list:
-  """[(kernel, input avals, output shapes)] of one trace of the staged backward."""
-  launches = []
+  """[(kernel, input avals, output shapes, input roles)] of one trace of the staged
+  backward. A role names the input that is the parameter table, a segment's k0, or the
+  replay's states or record (by identity in the trace: states and record can have the
+  same shape), else None."""
+  launches, roles, alive = [], {}, []
   real = fused._pallas_call  # pylint: disable=protected-access
 
   def record(s_, kernel, inputs, outputs):
     del s_
+    result = tuple(jnp.zeros(o, jnp.float32) for o in outputs)
+    if kernel.__name__ == "replay_kernel":  # (table, start, k0) -> (states, record)
+      tagged = zip(("table", "start", "k0", "states", "record"), list(inputs) + list(result))
+      roles.update({id(x): role for role, x in tagged})
+      alive.extend(list(inputs) + list(result))  # their ids stay theirs
     launches.append((kernel, [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in inputs],
-                     [tuple(o) for o in outputs]))
-    return tuple(jnp.zeros(o, jnp.float32) for o in outputs)
+                     [tuple(o) for o in outputs], [roles.get(id(x)) for x in inputs]))
+    return result
 
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
   batch = next(iter(columns.values())).shape[0]
@@ -81,7 +89,7 @@ def segment_buffers(s, columns, replay) -> tuple:
   """(table, k0, states, record) of the last segment: its checkpoint from the XLA
   forward, then its K samples' states and records as the replay kernel writes them,
   computed by the same ``record`` in XLA."""
-  _, avals, outputs = replay
+  _, avals, outputs, _ = replay
   table, index, _, padded = fused._table(columns, s.dtype, s.block)  # pylint: disable=protected-access
   xla = s._replace(backend="xla")
   _, _, checkpoints = jax.jit(functools.partial(
@@ -111,17 +119,17 @@ def segment_buffers(s, columns, replay) -> tuple:
   return table, k0, states, record
 
 
-def concrete_inputs(avals, buffers, key) -> list:
-  """Inputs for a recorded launch: the table, k0, states and record where the shapes say
+def concrete_inputs(avals, roles, buffers, key) -> list:
+  """Inputs for a recorded launch: the table, k0, states and record where its roles say
   so, j as a placeholder (set per launch), unit-normal cotangents elsewhere."""
   table, k0, states, record = buffers
-  known = {table.shape: table, k0.shape: k0, states.shape: states, record.shape: record}
+  known = dict(table=table, k0=k0, states=states, record=record)
   out = []
-  for i, aval in enumerate(avals):
-    if aval.shape == (1,):
+  for i, (aval, role) in enumerate(zip(avals, roles)):
+    if role in known:
+      out.append(known[role])
+    elif aval.shape == (1,):
       out.append(None)
-    elif aval.shape in known and (aval.dtype == known[aval.shape].dtype):
-      out.append(known[aval.shape])
     else:
       out.append(jax.random.normal(jax.random.fold_in(key, i), aval.shape, aval.dtype))
   return out
@@ -209,16 +217,17 @@ def main(argv=None) -> int:
     base = settings(config, model, gains, configs[0][0], configs[0][1], args.checkpoint_every,
                     args.backend)
     launches = recorded_launches(base, columns, names)
-    by_name = {kernel.__name__: (kernel, avals, outputs) for kernel, avals, outputs in launches}
+    by_name = {launch[0].__name__: launch for launch in launches}
     buffers = segment_buffers(base, columns, by_name["replay_kernel"])
     _, index, _, _ = fused._table(columns, base.dtype, base.block)  # pylint: disable=protected-access
     forward, rows = controller_forward_kernel(base, index)
-    controller_avals = by_name["controller_vjp_kernel"][1]
-    by_name["controller_forward"] = (forward, controller_avals[:4],
-                                     [(fused._next_pow2(rows), controller_avals[0].shape[-1])])  # pylint: disable=protected-access
+    _, controller_avals, _, controller_roles = by_name["controller_vjp_kernel"]
+    by_name["controller_forward"] = (  # (table, states, k0, j), as the controller VJP's
+        forward, controller_avals[:4],
+        [(fused._next_pow2(rows), controller_avals[0].shape[-1])], controller_roles[:4])  # pylint: disable=protected-access
     for name in args.kernels:
-      kernel, avals, outputs = by_name[name]
-      inputs = concrete_inputs(avals, buffers, key)
+      kernel, avals, outputs, roles = by_name[name]
+      inputs = concrete_inputs(avals, roles, buffers, key)
       for block, warps in configs:
         s = base._replace(block=block, num_warps=warps)
         row = dict(kernel=name, batch=batch, block=block, num_warps=warps, info=info)

@@ -178,8 +178,15 @@ def test_kernel_lab_inputs_are_the_programs_replay_records():
                        if any(n.startswith(f) for f in fused_step.gain_fields(gains))))
   s = kernel_lab.settings(config, model, gains, 8, 1, 4, backend="interpret")
   launches = kernel_lab.recorded_launches(s, columns, names)
-  assert [k.__name__ for k, _, _ in launches] == [
+  assert [launch[0].__name__ for launch in launches] == [
       "replay_kernel", "finish_vjp_kernel", "rk4_vjp_kernel", "controller_vjp_kernel"]
+  # The buffers are told apart by identity (states and record have one shape here).
+  roles = {launch[0].__name__: launch[3] for launch in launches}
+  assert roles["finish_vjp_kernel"][:4] == ["table", "states", "record", "k0"]
+  assert roles["rk4_vjp_kernel"][:2] == ["table", "record"]
+  assert roles["controller_vjp_kernel"][:3] == ["table", "states", "k0"]
+  assert not {"start", "table", "k0", "states", "record"} & set(
+      roles["controller_vjp_kernel"][4:])  # the cotangents
   replay = launches[0]
   table, k0, states, record = kernel_lab.segment_buffers(s, columns, replay)
   assert int(k0[0, 0]) == 4
@@ -188,6 +195,9 @@ def test_kernel_lab_inputs_are_the_programs_replay_records():
   start = fused._pad(checkpoints[-1], replay[1][1].shape[:1], 8)  # pylint: disable=protected-access
   kernel_states, kernel_record = fused._pallas_call(s, replay[0], [table, start, k0],  # pylint: disable=protected-access
                                                     replay[2])
+  inputs = kernel_lab.concrete_inputs(launches[1][1], launches[1][3],
+                                      (table, k0, states, record), jax.random.PRNGKey(0))
+  assert inputs[1] is states and inputs[2] is record and inputs[4] is None
   num_rows = fused_step.num_state_rows(s.n, s.dtype)
   num_record = sum(count for _, count in fused._RECORD) * s.n  # pylint: disable=protected-access
   np.testing.assert_allclose(states[:4, :num_rows], kernel_states[:4, :num_rows], rtol=1e-6)
