@@ -5,19 +5,17 @@
 # used. Each entry is the module a name comes from, ``module:attribute`` where
 # it is renamed. Add a public name here and to ``__all__``.
 import importlib
-import sys
-import types
 
 _EXPORTS = {
     "configure": "asmc_jax.runtime",
     "Configuration": "asmc_jax.runtime",
-    "ControllerState": "asmc_jax.controllers",
-    "ControlOutput": "asmc_jax.controllers",
-    "Gains": "asmc_jax.controllers",
-    "asmc_gains": "asmc_jax.controllers",
-    "smc_gains": "asmc_jax.controllers",
-    "SerialChain": "asmc_jax.chain",
-    "from_dh": "asmc_jax.chain",
+    "ControllerState": "asmc_jax.control.controllers",
+    "ControlOutput": "asmc_jax.control.controllers",
+    "Gains": "asmc_jax.control.controllers",
+    "asmc_gains": "asmc_jax.control.controllers",
+    "smc_gains": "asmc_jax.control.controllers",
+    "SerialChain": "asmc_jax.model.chain",
+    "from_dh": "asmc_jax.dynamics.dh",
     "bias_forces": "asmc_jax.dynamics",
     "coriolis_matrix": "asmc_jax.dynamics",
     "forward_dynamics": "asmc_jax.dynamics",
@@ -28,38 +26,42 @@ _EXPORTS = {
     "mass_matrix": "asmc_jax.dynamics",
     "potential_energy": "asmc_jax.dynamics",
     "tool_position": "asmc_jax.dynamics",
-    "Fault": "asmc_jax.faults",
-    "PAPER_CASES": "asmc_jax.faults",
-    "healthy": "asmc_jax.faults",
-    "pdt": "asmc_jax.faults",
-    "LoadedRobot": "asmc_jax.loaders",
-    "from_mjcf": "asmc_jax.loaders",
-    "from_urdf": "asmc_jax.loaders",
-    "load_robot": "asmc_jax.loaders",
-    "load_gains": "asmc_jax.gains_io",
-    "save_gains": "asmc_jax.gains_io",
-    "Metrics": "asmc_jax.metrics",
-    "masked_mean": "asmc_jax.metrics",
-    "save_mjcf": "asmc_jax.mjcf",
-    "to_mjcf": "asmc_jax.mjcf",
-    "Robot": "asmc_jax.robot",
-    "irb120": "asmc_jax.robot",
-    "random_parameter_error": "asmc_jax.robot",
-    "random_parameter_errors": "asmc_jax.robot",
-    "scale_parameters": "asmc_jax.robot",
-    "RolloutConfig": "asmc_jax.rollout",
-    "RolloutResult": "asmc_jax.rollout",
-    "Series": "asmc_jax.rollout",
-    "rollout": "asmc_jax.rollout",
-    "simulate": "asmc_jax.rollout",
+    "Fault": "asmc_jax.model.faults",
+    "PAPER_CASES": "asmc_jax.model.faults",
+    "healthy": "asmc_jax.model.faults",
+    "pdt": "asmc_jax.model.faults",
+    "LoadedRobot": "asmc_jax.io.loaders",
+    "from_mjcf": "asmc_jax.io.loaders",
+    "from_urdf": "asmc_jax.io.loaders",
+    "load_robot": "asmc_jax.io.loaders",
+    "load_gains": "asmc_jax.io.gains",
+    "save_gains": "asmc_jax.io.gains",
+    "Metrics": "asmc_jax.control.metrics",
+    "masked_mean": "asmc_jax.control.metrics",
+    "save_mjcf": "asmc_jax.io.mjcf",
+    "to_mjcf": "asmc_jax.io.mjcf",
+    "Robot": "asmc_jax.model.robot",
+    "irb120": "asmc_jax.model.robot",
+    "random_parameter_error": "asmc_jax.model.parameters",
+    "random_parameter_errors": "asmc_jax.model.parameters",
+    "scale_parameters": "asmc_jax.model.parameters",
+    "RolloutConfig": "asmc_jax.engines.config",
+    "RolloutResult": "asmc_jax.engines.config",
+    "Series": "asmc_jax.engines.config",
+    "rollout": "asmc_jax.engines.xla",
+    "simulate": "asmc_jax.engines.simulate",
     "SweepSpec": "asmc_jax.sweep.spec",
     "load_results": "asmc_jax.sweep.store",
     "load_sweep_spec": "asmc_jax.sweep.api:load_spec",
     "run_sweep": "asmc_jax.sweep.api",
     "summarize_sweep": "asmc_jax.sweep.summary:summarize",
-    "Sinusoid": "asmc_jax.trajectory",
-    "paper_reference": "asmc_jax.trajectory",
-    "range_reference": "asmc_jax.trajectory",
+    "TuneSpec": "asmc_jax.tuning.spec",
+    "TuneResult": "asmc_jax.tuning.run",
+    "load_tune_spec": "asmc_jax.tuning.spec:load_spec",
+    "tune": "asmc_jax.tuning.loop",
+    "Sinusoid": "asmc_jax.model.trajectory",
+    "paper_reference": "asmc_jax.model.trajectory",
+    "range_reference": "asmc_jax.model.trajectory",
 }
 
 __version__ = "0.1.0"
@@ -80,6 +82,8 @@ __all__ = (
     "Series",
     "Sinusoid",
     "SweepSpec",
+    "TuneResult",
+    "TuneSpec",
     "asmc_gains",
     "bias_forces",
     "configure",
@@ -98,6 +102,7 @@ __all__ = (
     "load_results",
     "load_robot",
     "load_sweep_spec",
+    "load_tune_spec",
     "masked_mean",
     "mass_matrix",
     "paper_reference",
@@ -116,6 +121,7 @@ __all__ = (
     "summarize_sweep",
     "to_mjcf",
     "tool_position",
+    "tune",
 )
 
 
@@ -130,16 +136,3 @@ def __getattr__(name: str):
 
 def __dir__():
   return sorted(set(globals()) | set(_EXPORTS))
-
-
-class _Package(types.ModuleType):
-  """Keeps an exported name (the function ``rollout``) when the submodule of the
-  same name is imported: the import system would bind the module over it."""
-
-  def __setattr__(self, name, value):
-    if name in _EXPORTS and isinstance(value, types.ModuleType):
-      return
-    super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

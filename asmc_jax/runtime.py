@@ -1,10 +1,12 @@
 """Process-wide JAX set-up: the persistent compilation cache, CPU devices, 64-bit mode.
 
 ``configure`` is what ``asmc`` runs before any work, and what a notebook or a
-script calls first::
+script calls first:
 
-  import asmc_jax as aj
-  aj.configure(cpu_devices="auto")  # cache in ~/.cache/asmc_jax, one device per core
+```python
+import asmc_jax as aj
+aj.configure(cpu_devices="auto")  # cache in ~/.cache/asmc_jax, one device per core
+```
 
 The CPU split and 64-bit mode only take effect before JAX's backend starts
 (the first array or compilation), so call it first.

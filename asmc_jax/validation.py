@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax.model import chain as chain_lib
+
 MIN_DT = 1e-9  # [s]
 MAX_NUM_STEPS = 10**8
 # float32 holds every integer up to 2^24 exactly: past it, t_k = k dt and the
@@ -187,7 +189,6 @@ def check_rotation(name: str, rotation) -> None:
 
 
 def _check_chain(name: str, robot) -> None:
-  from asmc_jax.chain import UNBATCHED_NDIM  # pylint: disable=import-outside-toplevel
   check_floating(name, robot)
   n = np.shape(robot.mass)[-1] if np.ndim(robot.mass) else 0
   shapes = {"rotation": (n, 3, 3), "translation": (n, 3), "mass": (n,), "com": (n, 3),
@@ -198,7 +199,7 @@ def _check_chain(name: str, robot) -> None:
     if value[len(value) - len(shape):] != shape or len(value) < len(shape):
       raise ValueError(f"{name}.{field} has shape {value}; expected (..., "
                        f"{', '.join(map(str, shape))}) for a chain of {n} joints")
-  check_batch_axes(name, robot, list(UNBATCHED_NDIM))
+  check_batch_axes(name, robot, list(chain_lib.UNBATCHED_NDIM))
   check_finite(name, robot)
   check_positive(f"{name}.mass", robot.mass)
   check_nonnegative(f"{name}.gravity", robot.gravity)
@@ -214,8 +215,7 @@ def check_robot(name: str, robot) -> None:
   inertia tensors that are symmetric, positive definite and satisfy the
   triangle inequality (``check_inertia``), and a chain's rotations proper.
   """
-  from asmc_jax.chain import SerialChain  # pylint: disable=import-outside-toplevel
-  if isinstance(robot, SerialChain):
+  if isinstance(robot, chain_lib.SerialChain):
     _check_chain(name, robot)
     return
   if not all(hasattr(robot, f) for f in ROBOT_NDIM):
@@ -318,7 +318,7 @@ def check_dtypes(dtype, **trees) -> None:
   if bad:
     raise ValueError(f"mixed precision: the model is {np.dtype(dtype)} but "
                      f"{', '.join(bad[:6])}{' ...' if len(bad) > 6 else ''} are not; cast "
-                     f"every input to one dtype (asmc_jax.robot.astype, jnp.asarray(x, dtype))")
+                     f"every input to one dtype (asmc_jax.model.robot.astype, jnp.asarray(x, dtype))")
 
 
 def check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference=_UNCHECKED) -> None:

@@ -23,6 +23,7 @@ if str(REPO) not in sys.path:
   sys.path.insert(0, str(REPO))
 
 import asmc_jax as aj  # pylint: disable=wrong-import-position
+from asmc_jax.model import paper
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -82,7 +83,7 @@ def paper_batch(batch: int, dtype, seed: int = 0, robot: str = "irb120", psi_max
   plant = aj.random_parameter_errors(jax.random.key(seed), nominal, 0.1, batch)
   tile = lambda tree: jax.tree.map(
       lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), tree)
-  fault = aj.Fault(jnp.asarray(aj.paper.case_phi("case2", n), dtype), jnp.zeros((), dtype))
+  fault = aj.Fault(jnp.asarray(paper.case_phi("case2", n), dtype), jnp.zeros((), dtype))
   gains = aj.asmc_gains(num_joints=n, dtype=dtype, psi_max=psi_max)
   return (plant, tile(nominal), tile(gains), tile(fault),
           tile(reference))

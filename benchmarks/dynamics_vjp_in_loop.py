@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 import asmc_jax
-from asmc_jax import fused_step
+from asmc_jax.engines.fused import step as fused_step
 from asmc_jax.dynamics import recursions
 from asmc_jax.dynamics.arm import prepare
 from asmc_jax.dynamics.vectors import JointVector

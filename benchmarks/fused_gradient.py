@@ -55,7 +55,9 @@ import numpy as np
 import common  # pylint: disable=import-error
 from common import aj  # pylint: disable=import-error
 
-from asmc_jax import fused, program_cache, runtime  # pylint: disable=wrong-import-order
+from asmc_jax import runtime
+from asmc_jax.engines.fused import engine as fused
+from asmc_jax.engines import program_cache  # pylint: disable=wrong-import-order
 
 
 def tuning_loss(metrics) -> jax.Array:
@@ -139,7 +141,7 @@ def mjx_value_and_grad(config, inputs):
   ``mjx.Model``, the controller's model that of the first rollout.
   """
   import peers  # pylint: disable=import-outside-toplevel
-  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  from asmc_jax.plants import mjx as mjx_plant  # pylint: disable=import-outside-toplevel
   gains, plant, model, fault, reference = inputs
   plant_models, axes = mjx_plant.put_robots(plant)
   controller_model = mjx_plant.put_robot(jax.tree.map(lambda x: x[0], model))

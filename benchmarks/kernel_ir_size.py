@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import common  # pylint: disable=import-error
 import fused_gradient  # pylint: disable=import-error
 
-from asmc_jax import fused  # pylint: disable=wrong-import-order
+from asmc_jax.engines.fused import engine as fused  # pylint: disable=wrong-import-order
 
 
 def triton_kernels(text: str) -> list[tuple[str, int]]:

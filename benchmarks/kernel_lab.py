@@ -30,7 +30,7 @@ import numpy as np
 
 import common  # pylint: disable=import-error
 
-from asmc_jax import fused, fused_step  # pylint: disable=wrong-import-order
+from asmc_jax.engines.fused import engine as fused, step as fused_step  # pylint: disable=wrong-import-order
 
 PER_SAMPLE = ("finish_vjp_kernel", "rk4_vjp_kernel", "controller_vjp_kernel")
 

@@ -111,7 +111,8 @@ def dynamics_vjp_rows(robot) -> list[dict]:
   """Arithmetic of the plant's forward dynamics and of its VJP, by JAX's reverse mode of
   ``forward_dynamics`` and through the RNEA (``forward_dynamics_adjoint``), with respect
   to the parameters and the state or to the state alone, on the fused engine's scalars."""
-  from asmc_jax import chain, fused_step  # pylint: disable=import-outside-toplevel
+  from asmc_jax.model import chain
+  from asmc_jax.engines.fused import step as fused_step  # pylint: disable=import-outside-toplevel
   from asmc_jax.dynamics import recursions  # pylint: disable=import-outside-toplevel
   from asmc_jax.dynamics.vectors import JointVector  # pylint: disable=import-outside-toplevel
   structure = fused_step.chain_structure(robot) if isinstance(robot, chain.SerialChain) else None

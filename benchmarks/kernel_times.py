@@ -35,7 +35,9 @@ import jax
 import common  # pylint: disable=import-error
 import fused_gradient  # pylint: disable=import-error
 
-from asmc_jax import fused, program_cache, runtime  # pylint: disable=wrong-import-order
+from asmc_jax import runtime
+from asmc_jax.engines.fused import engine as fused
+from asmc_jax.engines import program_cache  # pylint: disable=wrong-import-order
 
 
 def device_kernel_times(trace: dict, device_match: str = "/device",

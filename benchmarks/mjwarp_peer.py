@@ -17,7 +17,7 @@ RK4 at the control period with the torque held, one MJWarp world per rollout:
   launched kernel by kernel (MJWarp's development mode: slow, for checking only).
 
 MJWarp computes in float32. ``LoopResult`` keeps the per-joint IAE, max |e| over
-t >= transient and the final psi_hat, the metrics ``asmc_jax.rollout`` reports under the
+t >= transient and the final psi_hat, the metrics ``asmc_jax.engines.xla`` reports under the
 same names, so that ``check_case2`` can hold the peer against the library's case study
 before anything is timed.
 
@@ -36,13 +36,14 @@ import numpy as np
 
 import common
 import asmc_jax as aj
-from asmc_jax import case_study
-from asmc_jax import mjcf
-from asmc_jax import mjx_plant
-from asmc_jax import trajectory
+from asmc_jax.studies import paper_case as case_study
+from asmc_jax.io import mjcf
+from asmc_jax.plants import mjx as mjx_plant
+from asmc_jax.model import trajectory
 
 import warp as wp  # noqa: E402  (after asmc_jax: jax owns the CPU threads first)
 import mujoco_warp as mjw  # noqa: E402
+from asmc_jax.model import paper
 
 SWITCH_SAT, SWITCH_SIGN = 0, 1
 wp.set_module_options({"enable_backward": False})
@@ -237,16 +238,16 @@ def case2_inputs(batch: int = 1, horizon: float = 4.0):
   """The case study's ASMC case 2 (``run_case_study``'s plant, gains, fault, reference)."""
   dtype = np.float32
   model = aj.irb120(dtype)
-  plant = aj.scale_parameters(model, 1.0 + aj.paper.PLANT_ERROR)
+  plant = aj.scale_parameters(model, 1.0 + paper.PLANT_ERROR)
   tile = lambda tree: jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (batch,)
                                                              + np.shape(x)), tree)
   n = model.num_joints
   gains = tile(aj.asmc_gains(num_joints=n, dtype=dtype))
-  fault = aj.Fault(np.broadcast_to(np.asarray(aj.paper.case_phi("case2", n), dtype), (batch, n)),
+  fault = aj.Fault(np.broadcast_to(np.asarray(paper.case_phi("case2", n), dtype), (batch, n)),
                    np.zeros(batch, dtype))
   reference = tile(aj.paper_reference(dtype))
   q0 = np.broadcast_to(np.asarray(trajectory.start(aj.paper_reference(dtype))), (batch, n))
-  config = aj.RolloutConfig(horizon=horizon, transient=min(aj.paper.TRANSIENT, horizon / 2))
+  config = aj.RolloutConfig(horizon=horizon, transient=min(paper.TRANSIENT, horizon / 2))
   return tile(plant), model, gains, fault, reference, config, q0
 
 

@@ -48,7 +48,7 @@ def setup(batch: int, dtype, seed: int = 0):
 def make_rollout(backend: str, steps: int, plants):
   """``(run, plant_params)``: a jitted batched rollout and its plant argument."""
   import asmc_jax as aj  # pylint: disable=import-outside-toplevel
-  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  from asmc_jax.plants import mjx as mjx_plant  # pylint: disable=import-outside-toplevel
   dt = 1e-3
   config = aj.RolloutConfig(plant=backend, dt=dt, horizon=steps * dt,
                             record_every=0, transient=0.0)

@@ -2,7 +2,7 @@
 
 Both run the paper's closed loop (ASMC, eqs. (6), (8), (11), (27); PDT fault,
 eq. (2); RK4 plant at the control period with the torque held) so that their
-robot-steps per second compare with ``asmc_jax.rollout``:
+robot-steps per second compare with ``asmc_jax.engines.xla``:
 
 * ``mjx_rollout``: the controller's model M_hat, C_hat q' + g_hat comes from
   MJX too (``controllers.step`` with ``inverse_dynamics=mjx_plant.inverse_dynamics``),
@@ -22,19 +22,21 @@ import numpy as np
 
 import common  # pylint: disable=unused-import  (puts the repo on sys.path)
 import asmc_jax as aj
-from asmc_jax import integrators
-from asmc_jax import metrics as metrics_lib
+from asmc_jax.control import integrators
+from asmc_jax.control import metrics as metrics_lib
+from asmc_jax.control import controllers
+from asmc_jax.model import faults
 
 
 def _mjx_control_step(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
                       reference, config: aj.RolloutConfig, t, q, qd, psi_hat):
   """One control sample at time ``t``: ((q, qd, psi_hat) at t + dt, the controller's output)."""
-  from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+  from asmc_jax.plants import mjx as mjx_plant  # pylint: disable=import-outside-toplevel
   dt = jnp.asarray(config.dt, t.dtype)
-  out, controller = aj.controllers.step(
-      gains, aj.controllers.ControllerState(psi_hat), controller_model, q, qd,
+  out, controller = controllers.step(
+      gains, aj.ControllerState(psi_hat), controller_model, q, qd,
       reference.at(t), dt, config.switching, inverse_dynamics=mjx_plant.inverse_dynamics)
-  tau_a = aj.faults.actuator_torque(fault, t, out.tau)
+  tau_a = faults.actuator_torque(fault, t, out.tau)
   q, qd = integrators.rk4(mjx_plant.forward_dynamics, plant_model, q, qd, tau_a, dt)
   return (q, qd, controller.psi_hat), out
 
@@ -45,7 +47,7 @@ def mjx_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj.Fault,
 
   Args:
     plant_model, controller_model: ``mjx.Model`` (``mjx_plant.put_robot``).
-    gains, fault, reference: as for ``asmc_jax.rollout``.
+    gains, fault, reference: as for ``asmc_jax.engines.xla``.
     config: dt, horizon, transient and switching are used; RK4 plant.
 
   Returns:
@@ -81,7 +83,7 @@ def mjx_tuning_rollout(plant_model, controller_model, gains: aj.Gains, fault: aj
                        reference, config: aj.RolloutConfig) -> TuningSums:
   """``mjx_rollout``'s closed loop keeping what a tuning loss needs instead of the IAE.
 
-  The sums are those of ``asmc_jax.metrics``: ISE and int tau_c^2 dt over the
+  The sums are those of ``asmc_jax.control.metrics``: ISE and int tau_c^2 dt over the
   horizon, the total variation of tau_c, and the power mean of |e| (p = 16,
   accumulated with ``logaddexp``) over t >= ``config.transient``. Written as
   an MJX user would, without the library's divergence masking and overflow
@@ -134,7 +136,7 @@ def pinocchio_loop(plant: aj.Robot, model: aj.Robot, gains: aj.Gains,
     (iae (n,), final psi_hat (n,)).
   """
   import pinocchio as pin  # pylint: disable=import-outside-toplevel
-  from asmc_jax.pinocchio_model import to_pinocchio  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=import-outside-toplevel
 
   arr = lambda x: np.asarray(x, dtype=np.float64)
   plant_pin, model_pin = to_pinocchio(plant), to_pinocchio(model)

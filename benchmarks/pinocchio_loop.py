@@ -3,7 +3,7 @@
 What a user would otherwise write on a CPU: ``pin.crba`` and
 ``pin.nonLinearEffects`` for the ASMC law, ``pin.aba`` in RK4 for the plant
 (``peers.pinocchio_loop``). Reports robot-steps/s of the loop, checks its IAE
-against ``asmc_jax.rollout`` (float64) and, with ``--compare``, times the
+against ``asmc_jax.engines.xla`` (float64) and, with ``--compare``, times the
 library's batched rollout on the same machine for the ratio.
 
   python benchmarks/pinocchio_loop.py --steps 2000 --compare 256
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
              "x_pinocchio", "iae_vs_rollout"]
   notes = ("ASMC, RK4 at 1 ms, sat, case-2 fault, one +-10 % plant. The Pinocchio loop is "
            f"serial Python (pin {_pin_version()}); iae_vs_rollout is its max IAE difference "
-           "from asmc_jax.rollout [rad s].")
+           "from asmc_jax.engines.xla [rad s].")
   common.write_results("pinocchio_loop", "CPU peer: Pinocchio serial loop", info, rows,
                        columns, out_dir=args.out_dir, notes=notes)
   return 0

@@ -7,9 +7,9 @@ inertias. For each implementation, dtype and batch size it reports the
 compile time, the median run time of ``--repeats`` runs (after a warm-up,
 ``jax.block_until_ready``) and robot-steps/s = batch x steps / time:
 
-* ``rollout``: ``jit(vmap(asmc_jax.rollout))``, the library's XLA path (what
+* ``rollout``: ``jit(vmap(asmc_jax.engines.xla))``, the library's XLA path (what
   ``simulate`` runs);
-* ``fused``: ``asmc_jax.fused.simulate_fused``, the whole rollout as one GPU
+* ``fused``: ``asmc_jax.engines.fused.engine.simulate_fused``, the whole rollout as one GPU
   kernel (Pallas/Triton), when the platform supports it;
 * ``mjx``: the peer a user would otherwise write: MJX for the plant and for
   the controller's model (``peers.mjx_rollout``), same loop, same device;
@@ -35,7 +35,7 @@ import numpy as np
 
 import common
 import asmc_jax as aj
-from asmc_jax import devices
+from asmc_jax.engines import devices
 
 
 def _is_oom(err: Exception) -> bool:
@@ -52,14 +52,14 @@ def _runner(impl: str, config: aj.RolloutConfig, inputs):
   if impl == "rollout":
     return common.batched_rollout(config), inputs
   if impl == "fused":
-    from asmc_jax import fused  # pylint: disable=import-outside-toplevel
+    from asmc_jax.engines.fused import engine as fused  # pylint: disable=import-outside-toplevel
     fn = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, validate=False,
                                                  backend=fused.default_backend(),  # any arm
                                                  **FUSED_OPTIONS).metrics)
     return fn, inputs
   if impl == "mjx":
     import peers  # pylint: disable=import-outside-toplevel
-    from asmc_jax import mjx_plant  # pylint: disable=import-outside-toplevel
+    from asmc_jax.plants import mjx as mjx_plant  # pylint: disable=import-outside-toplevel
     plant_models, axes = mjx_plant.put_robots(plant)
     controller_model = mjx_plant.put_robot(jax.tree.map(lambda x: x[0], model))
     fn = jax.jit(jax.vmap(

@@ -24,7 +24,7 @@ from asmc_jax.tuning import loss as tuning_loss
 
 
 def _rows(spec):
-  run = tuning.loop.prepare_run(spec)
+  run = tuning.run.prepare_run(spec)
 
   def one(gains, plant, fault):
     return tuning_loss.rollout_cost(gains, plant, fault, run.model, run.reference,

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 import asmc_jax as aj
-from asmc_jax import animation
+from asmc_jax.viz import animation
 
 NUM_SAMPLES = 21
 RECORD_DT = 0.05  # [s] between recorded samples
@@ -98,7 +98,8 @@ def test_stick_figure_draws_a_seven_joint_chain(tmp_path):
 def test_scene_bodies_are_the_mjcf_of_a_dh_robot_and_the_link_frames_of_a_chain():
   """``scene_mjcf`` against ``mjcf.to_mjcf`` (DH) and ``dynamics.link_frames`` (chains)."""
   import mujoco  # pylint: disable=import-outside-toplevel
-  from asmc_jax import dynamics, mjcf  # pylint: disable=import-outside-toplevel
+  from asmc_jax import dynamics
+  from asmc_jax.io import mjcf  # pylint: disable=import-outside-toplevel
 
   def kinematics(xml, q):
     model = mujoco.MjModel.from_xml_string(xml)
@@ -142,7 +143,7 @@ _RENDER_SCRIPT = textwrap.dedent("""
     import sys
     import numpy as np
     import asmc_jax as aj
-    from asmc_jax import animation
+    from asmc_jax.viz import animation
     robot = aj.load_robot(sys.argv[2]).robot
     n = robot.num_joints
     t = np.arange(3) * 0.1

@@ -1,10 +1,11 @@
-"""The case study on the paper's arm and on others (``asmc_jax.case_study``)."""
+"""The case study on the paper's arm and on others (``asmc_jax.studies.paper_case``)."""
 
 import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import case_study, paper, trajectory
+from asmc_jax.studies import paper_case as case_study
+from asmc_jax.model import paper, trajectory
 
 SHORT = aj.RolloutConfig(horizon=0.2, transient=0.1)  # compile-bound: 200 steps
 

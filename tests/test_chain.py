@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import chain, dynamics, fused_step, paper, trajectory, validation
+from asmc_jax import dynamics, validation
+from asmc_jax.model import chain, paper, trajectory
+from asmc_jax.engines.fused import step as fused_step
 from asmc_jax.dynamics import recursions
 from asmc_jax.dynamics.vectors import JointVector
+from asmc_jax.model import parameters
 
 
 @pytest.fixture(autouse=True)
@@ -66,7 +69,7 @@ def test_chain_scaling_matches_the_dh_robots_plant():
   chain_of_scaled = aj.from_dh(aj.scale_parameters(robot, paper.PLANT_SCALE))
   for a, b in zip(scaled_chain, chain_of_scaled):
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
-  assert chain.PERTURBABLE_FIELDS == aj.robot.perturbable_fields(scaled_chain)
+  assert chain.PERTURBABLE_FIELDS == parameters.perturbable_fields(scaled_chain)
   with pytest.raises(ValueError, match=r"\['dh_d'\].*SerialChain"):
     aj.scale_parameters(scaled_chain, 1.1, fields=("dh_d",))
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import fused
-from asmc_jax import trajectory
+from asmc_jax.engines.fused import engine as fused
+from asmc_jax.model import trajectory
 
 TOLERANCE = dict(rtol=1e-10, atol=1e-13)  # float64 metrics, engine against engine
 BATCH = 2

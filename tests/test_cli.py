@@ -143,12 +143,15 @@ def test_version_is_the_package_metadata():
 
 
 def test_cli_choices_are_the_library_choices():
-  from asmc_jax import controllers, integrators, plants  # pylint: disable=import-outside-toplevel
+  from asmc_jax import plants
+  from asmc_jax.engines import table
+  from asmc_jax.control import controllers, integrators  # pylint: disable=import-outside-toplevel
   from asmc_jax.cli import main  # pylint: disable=import-outside-toplevel
 
   assert set(main.SWITCHINGS) == set(controllers.SWITCHING)
   assert set(main.INTEGRATORS) == set(integrators.INTEGRATORS)
-  assert set(main.PLANTS) == set(plants.BACKENDS)
+  assert set(main.PLANTS) == set(plants.PLANTS)
+  assert main.ENGINES == table.CHOICES
 
 
 def test_package_import_is_lazy_and_exports_resolve():
@@ -157,12 +160,12 @@ import sys
 import asmc_jax as aj
 lazy = "jax" not in sys.modules
 missing = [n for n in aj.__all__ if getattr(aj, n, None) is None]
-from asmc_jax import tuning  # imports the submodule asmc_jax.rollout
+from asmc_jax import tuning  # imports the engines; aj.rollout stays the function
 print(lazy, missing, aj.rollout.__module__, callable(aj.rollout))
 """
   proc = _python(code)
   assert proc.returncode == 0, proc.stderr
-  assert proc.stdout.split() == ["True", "[]", "asmc_jax.rollout", "True"]
+  assert proc.stdout.split() == ["True", "[]", "asmc_jax.engines.xla", "True"]
 
 
 def test_configure_splits_the_cpu_and_caches_compilations(tmp_path):

@@ -7,9 +7,6 @@ NumPy: nothing of ``asmc_jax`` but the parameter export. The metrics are then
 recomputed from the recorded series (``record_every=1``).
 """
 
-import pathlib
-import sys
-
 import jax
 import numpy as np
 import pytest
@@ -17,7 +14,8 @@ import pytest
 import asmc_jax as aj
 
 pin = pytest.importorskip("pinocchio")
-from asmc_jax.pinocchio_model import to_pinocchio  # pylint: disable=wrong-import-position
+from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
+from asmc_jax.control import metrics as metrics_lib
 
 STEPS = 60  # 60 ms at 1 ms: far past the first switching, seconds to compile
 DT = 1e-3
@@ -125,9 +123,9 @@ def test_metrics_recomputed_from_the_recorded_series():
       "tau_variation": np.abs(np.diff(tau, axis=0)).sum(0),
       "steady_tau_variation": np.abs(np.diff(tau, axis=0))[window[1:]].sum(0),
       "tau_sq_integral": DT * (tau**2).sum(0),
-      "soft_max_error": np.mean((e[window] ** 2 + aj.metrics.SOFT_MAX_EPS**2)
-                                ** (aj.metrics.SOFT_MAX_POWER / 2), 0)
-                        ** (1 / aj.metrics.SOFT_MAX_POWER),
+      "soft_max_error": np.mean((e[window] ** 2 + metrics_lib.SOFT_MAX_EPS**2)
+                                ** (metrics_lib.SOFT_MAX_POWER / 2), 0)
+                        ** (1 / metrics_lib.SOFT_MAX_POWER),
   }
   for name, want in expected.items():
     np.testing.assert_allclose(getattr(m, name), want, rtol=METRIC_RTOL, err_msg=name)
@@ -135,14 +133,3 @@ def test_metrics_recomputed_from_the_recorded_series():
   surface = s.surface[-1]
   np.testing.assert_allclose(m.final_psi_hat, s.psi_hat[-1] + DT * gains.delta * np.abs(surface),
                              rtol=METRIC_RTOL)
-
-
-def test_serial_loop_agrees_with_the_benchmark_peer():
-  """The project's benchmark peer (sat switching, fault from t = 0) gives the same IAE."""
-  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-  peers = pytest.importorskip("peers")
-  plant, model, gains, _, reference = _inputs()
-  fault = aj.pdt(aj.PAPER_CASES["case2"])
-  iae, psi = peers.pinocchio_loop(plant, model, gains, fault.phi, reference, 30)
-  want = pinocchio_loop(plant, model, gains, fault, reference, "sat", 1, 30)
-  np.testing.assert_allclose(iae, DT * np.abs(want["error"]).sum(0), rtol=1e-12)

@@ -14,9 +14,9 @@ import pinocchio as pin
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import integrators
-from asmc_jax.pinocchio_model import to_pinocchio
-from asmc_jax.robot import PERTURBABLE_FIELDS
+from asmc_jax.control import integrators
+from asmc_jax.io.pinocchio import to_pinocchio
+from asmc_jax.model.robot import PERTURBABLE_FIELDS
 
 NUM_STATES = 20
 # float64 agreement with Pinocchio: |a - b| <= 1e-10 (1 + |b|); observed <= ~1e-14.

@@ -1,4 +1,4 @@
-"""Figures of sweeps, Monte-Carlo runs, tuning and the case study (``asmc_jax.plotting``)."""
+"""Figures of sweeps, Monte-Carlo runs, tuning and the case study (``asmc_jax.viz.plotting``)."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ from matplotlib.collections import QuadMesh
 from matplotlib.figure import Figure
 
 import asmc_jax as aj
-from asmc_jax import plotting
+from asmc_jax.viz import plotting
 
 
 def _series(num=40, n=6):

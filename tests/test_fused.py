@@ -1,4 +1,4 @@
-"""The one-kernel rollout (``asmc_jax.fused``) against ``rollout``.
+"""The one-kernel rollout (``asmc_jax.engines.fused.engine``) against ``rollout``.
 
 CI has no GPU: the kernel runs in Pallas' interpreter (``backend="interpret"``,
 which exercises its table and padding) and as XLA vector code
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import fused
-from asmc_jax.rollout import choose_engine
+from asmc_jax.engines.fused import engine as fused
+from asmc_jax.engines import table
 
 TOLERANCE = 1e-10  # float64, relative
 
@@ -61,6 +61,31 @@ def test_fused_divergence_matches_rollout(backend):
   np.testing.assert_allclose(np.asarray(got.divergence_time),
                              np.asarray(expected.divergence_time))
   assert bool(np.all(np.asarray(got.diverged)))
+
+
+def test_engine_table_resolves_auto_and_names_what_is_unmet():
+  reference = aj.paper_reference()
+  loop = dict(plant="jax", record_every=0, reference=reference)
+  assert table.resolve("auto", **loop, batch=4096, platform="gpu") == "fused"
+  assert table.resolve("auto", **loop, batch=4096, platform="cpu") == "xla"
+  assert table.resolve("auto", **loop, batch=table.AUTO_FUSED_MIN_BATCH - 1,
+                       platform="gpu") == "xla"
+  assert table.resolve("auto", plant="mjx", record_every=0, reference=reference,
+                       batch=4096, platform="gpu") == "xla"
+  assert table.resolve("auto", plant="jax", record_every=1, reference=reference,
+                       batch=4096, platform="gpu") == "xla"
+  assert table.resolve("fused", **loop, batch=1, platform="cpu") == "fused"
+  assert table.unmet("xla", plant="mjx", record_every=5, reference=reference) == []
+  assert [m.option for m in table.unmet("fused", plant="mjx", record_every=5,
+                                        reference=object())] == [
+      "plant", "record_every", "reference"]
+  with pytest.raises(ValueError, match=r"run.engine='fused' is not allowed: it needs "
+                     r"simulation.plant='jax', got 'mjx'"):
+    table.check("fused", plant="mjx", record_every=0, where="run.engine",
+                names={"plant": "simulation.plant"})
+  with pytest.raises(ValueError, match="engine='gpu'"):
+    table.check("gpu", plant="jax", record_every=0)
+  assert set(table.CHOICES) == set(table.ENGINES) | {"auto"}
 
 
 def test_fused_rejects_unsupported_config():
@@ -164,9 +189,8 @@ def test_simulate_engine_switch_broadcasts_like_the_xla_engine():
     np.testing.assert_allclose(np.asarray(getattr(got, name), float),
                                np.asarray(getattr(expected, name), float),
                                rtol=TOLERANCE, atol=1e-14, err_msg=name)
-  assert choose_engine("auto", config, reference, 4096) == (
-      "fused" if jax.default_backend() == "gpu" else "xla")
-  with pytest.raises(ValueError, match="engine='fused' needs .*record_every=1"):
+  with pytest.raises(ValueError, match=r"engine='fused' is not allowed: it needs "
+                     r"record_every=0 \(metrics only\), got 1"):
     aj.simulate(plant, model, gains, fault, reference, aj.RolloutConfig(horizon=0.01, transient=0.0),
                 engine="fused")
   with pytest.raises(ValueError, match="engine='gpu'"):

@@ -1,6 +1,6 @@
 """Reverse mode through the fused engine against the XLA rollout and finite differences.
 
-The adjoint (``asmc_jax.fused``'s ``custom_vjp``) runs here as XLA vector code
+The adjoint (``asmc_jax.engines.fused.engine``'s ``custom_vjp``) runs here as XLA vector code
 and in Pallas' interpreter (the GPU kernel's plumbing); the Triton form is
 only lowered. Two links of the IRB 120, float64, 30 samples, K = 7 (so the
 last segment has identity steps), gains inside the boundary layer (so
@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import chain as chain_lib
-from asmc_jax import fused
+from asmc_jax.engines.fused import engine as fused
+from asmc_jax.dynamics import dh
 
 RTOL = 1e-8  # float64, fused adjoint vs XLA reverse mode
 FD_RTOL = 1e-5  # central differences, step 1e-6 relative
@@ -377,7 +377,7 @@ def test_auto_backend_runs_the_adjoint_as_xla_vector_code_beside_a_kernel_forwar
   assert seven_joints.num_joints == 7
   assert fused.resolve_backends("auto", irb120) == ("triton", "xla")
   assert fused.resolve_backends("auto", seven_joints) == ("xla", "xla")
-  assert fused.resolve_backends("auto", chain_lib.as_chain(irb120)) == ("xla", "xla")
+  assert fused.resolve_backends("auto", dh.as_chain(irb120)) == ("xla", "xla")
   assert fused.resolve_backends("triton", seven_joints) == ("triton", "triton")
   monkeypatch.undo()
 

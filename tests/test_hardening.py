@@ -4,10 +4,6 @@ None of the refusals compiles a rollout; the few rollouts here are 20 samples.
 """
 
 import copy
-import math
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +11,11 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import case_study, fused, sweep, tuning, validation
+from asmc_jax import sweep, tuning, validation
+from asmc_jax.studies import paper_case as case_study
+from asmc_jax.engines.fused import engine as fused
 from asmc_jax.cli.main import main
+from asmc_jax.model import robot as robot_lib
 
 from test_sweep import TINY, TINY_TOML  # pylint: disable=wrong-import-order
 
@@ -74,7 +73,7 @@ def test_the_model_is_checked_as_the_plant_is():
 def test_perturbed_plants_stay_physical():
   plants = aj.random_parameter_errors(jax.random.key(0), aj.irb120(), 0.5, 64)
   validation.check_robot("plant", plants)
-  validation.check_robot("plant", aj.robot.astype(aj.irb120(), jnp.float32))
+  validation.check_robot("plant", robot_lib.astype(aj.irb120(), jnp.float32))
 
 
 @pytest.mark.parametrize("reference, fragment", [
@@ -88,7 +87,7 @@ def test_bad_references_are_refused(reference, fragment):
 
 
 def test_mixed_precision_is_refused_naming_the_inputs():
-  args = _args(plant=aj.robot.astype(aj.scale_parameters(aj.irb120(), 1.1), jnp.float32))
+  args = _args(plant=robot_lib.astype(aj.scale_parameters(aj.irb120(), 1.1), jnp.float32))
   with pytest.raises(ValueError, match=r"mixed precision.*float64.*plant\.mass \(float32\)"):
     aj.simulate(config=SHORT, **args)
   tile = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (2,) + jnp.shape(x)), t)
@@ -243,7 +242,7 @@ def test_a_scale_level_that_overflows_float32_is_refused_by_the_plan():
   spec = sweep.load_spec(_sweep_spec(simulation={"dtype": "float32"},
                                      parameter_error={"mode": "scale", "levels": [0.0, 99.0]}))
   aj.sweep.plan.expand(spec)  # 100 x the masses is finite and physical
-  tiny = aj.robot.astype(aj.irb120(), jnp.float32)._replace(inertia=jnp.zeros((6, 3, 3)))
+  tiny = robot_lib.astype(aj.irb120(), jnp.float32)._replace(inertia=jnp.zeros((6, 3, 3)))
   with pytest.raises(ValueError, match="positive definite"):
     validation.check_robot("plant", tiny)
 

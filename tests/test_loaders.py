@@ -1,4 +1,4 @@
-"""``asmc_jax.loaders``: chains from MJCF / URDF against MuJoCo C and Pinocchio (float64).
+"""``asmc_jax.io.loaders``: chains from MJCF / URDF against MuJoCo C and Pinocchio (float64).
 
 For each model, the chain the loader reads from a file must have the dynamics
 that MuJoCo (``mujoco.MjModel``) and Pinocchio (``pin.buildModelFrom*``)
@@ -20,9 +20,10 @@ import pytest
 
 import asmc_jax as aj
 from asmc_jax import dynamics
-from asmc_jax import loaders
-from asmc_jax import mjcf
-from asmc_jax.pinocchio_model import to_pinocchio
+from asmc_jax.io import loaders
+from asmc_jax.io import mjcf
+from asmc_jax.io.pinocchio import to_pinocchio
+from helpers import mujoco_mass_and_bias
 
 mujoco = pytest.importorskip("mujoco")
 pin = pytest.importorskip("pinocchio")
@@ -103,15 +104,9 @@ def _mujoco_c(model, q, qd, qdd, site="tool"):
   data = mujoco.MjData(model)
   out = {"mass": [], "bias": [], "tau": [], "tool_rot": [], "tool_pos": []}
   for qi, vi, ai in zip(q, qd, qdd):
-    data.qpos[:], data.qvel[:] = qi, vi
-    mujoco.mj_forward(model, data)
-    mass = np.zeros((model.nv, model.nv))
-    for j in range(model.nv):
-      column = np.zeros(model.nv)
-      mujoco.mj_mulM(model, data, column, np.eye(model.nv)[j])
-      mass[:, j] = column
+    mass, bias = mujoco_mass_and_bias(mujoco, model, data, qi, vi)
     out["mass"].append(mass)
-    out["bias"].append(data.qfrc_bias.copy())
+    out["bias"].append(bias)
     if site is not None:
       out["tool_rot"].append(data.site(site).xmat.reshape(3, 3).copy())
       out["tool_pos"].append(data.site(site).xpos.copy())

@@ -12,11 +12,12 @@ import pytest
 
 import asmc_jax as aj
 from asmc_jax import dynamics
-from asmc_jax import mjcf
-from asmc_jax import mjx_plant
+from asmc_jax.io import mjcf
+from asmc_jax.plants import mjx as mjx_plant
 from asmc_jax import plants
-from asmc_jax import trajectory
-from asmc_jax.robot import PERTURBABLE_FIELDS
+from asmc_jax.model import trajectory
+from asmc_jax.model.robot import PERTURBABLE_FIELDS
+from helpers import mujoco_mass_and_bias
 
 DYNAMICS_ATOL = 1e-10   # M [kg m^2], C qd + g and torques [N m]
 ACCEL_RTOL = 1e-8       # q'' relative to its largest entry: cond(M) ~ 1e6
@@ -50,14 +51,7 @@ def _mujoco_c(robot, q, qd):
   """M and qfrc_bias from MuJoCo C on the MJCF of ``robot``."""
   model = mjcf.to_mjmodel(robot)
   data = mujoco.MjData(model)
-  data.qpos[:], data.qvel[:] = np.asarray(q), np.asarray(qd)
-  mujoco.mj_forward(model, data)
-  mass = np.zeros((model.nv, model.nv))
-  for j in range(model.nv):
-    column = np.zeros(model.nv)
-    mujoco.mj_mulM(model, data, column, np.eye(model.nv)[j])
-    mass[:, j] = column
-  return mass, data.qfrc_bias.copy()
+  return mujoco_mass_and_bias(mujoco, model, data, q, qd)
 
 
 def test_mjcf_compiles_with_massless_visual_geoms(tmp_path):

@@ -23,12 +23,13 @@ import pytest
 import asmc_jax
 from asmc_jax import dynamics
 from asmc_jax.dynamics import kinematics
-from asmc_jax.robot import Robot
+from asmc_jax.model.robot import Robot
+from helpers import mujoco_mass_and_bias
 
 mujoco = pytest.importorskip("mujoco")
 pin = pytest.importorskip("pinocchio")
 
-MODELS = pathlib.Path(asmc_jax.__file__).parent / "models"
+MODELS = pathlib.Path(asmc_jax.__file__).parent / "data" / "robots"
 UR5E = MODELS / "ur5e.xml"
 PANDA = MODELS / "panda.urdf"
 GRAVITY = np.array([0.0, 0.0, -9.81])  # both files; MuJoCo's URDF default, Pinocchio's default
@@ -130,14 +131,7 @@ def _pinocchio_model(path):
 
 def _mujoco_dynamics(model, data, q, v):
   """Dense M (columns of mj_mulM, any MuJoCo version) and qfrc_bias at (q, v)."""
-  data.qpos[:], data.qvel[:] = q, v
-  mujoco.mj_forward(model, data)
-  mass = np.zeros((model.nv, model.nv))
-  for j in range(model.nv):
-    column = np.zeros(model.nv)
-    mujoco.mj_mulM(model, data, column, np.eye(model.nv)[j])
-    mass[:, j] = column
-  return mass, data.qfrc_bias.copy()
+  return mujoco_mass_and_bias(mujoco, model, data, q, v)
 
 
 def _pinocchio_dynamics(model, data, q, v):

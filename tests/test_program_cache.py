@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from asmc_jax import program_cache
+from asmc_jax.engines import program_cache
 
 TRACES = []  # one entry per trace of _weighted_sum
 

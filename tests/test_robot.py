@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax.robot import INERTIAL_FIELDS, KINEMATIC_FIELDS, PERTURBABLE_FIELDS
+from asmc_jax.model.robot import INERTIAL_FIELDS, KINEMATIC_FIELDS, PERTURBABLE_FIELDS
 
 HALF_PI = np.pi / 2
 # Table 1 of the paper, standard DH, and eq. (23) (kg, m, kg m^2), typed in here

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from asmc_jax import gains_io, loaders, sweep, tuning
+from asmc_jax import sweep, tuning
+from asmc_jax.io import gains as gains_io, loaders
 from asmc_jax.cli.main import main
 from asmc_jax.sweep.plan import expand
 from asmc_jax.sweep.size import estimate

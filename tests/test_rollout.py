@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax.rollout import _simulate_batch
+from asmc_jax.engines.xla import simulate_batch
 
 SHORT = aj.RolloutConfig(horizon=1.0, transient=0.5, record_every=1)  # sat switching, RK4, 1 ms
 DT = SHORT.dt
@@ -118,7 +118,7 @@ def test_smc_gain_is_constant_and_asmc_gain_follows_eq11(batch):
 
 
 def test_bounded_adaptive_law_projects_eq11_onto_psi_max():
-  from asmc_jax import controllers  # pylint: disable=import-outside-toplevel
+  from asmc_jax.control import controllers  # pylint: disable=import-outside-toplevel
   gains = aj.asmc_gains(num_joints=3)
   psi_hat = jnp.array([10.0, 99.0, 200.0])
   args = (psi_hat, jnp.zeros(3), jnp.zeros(3), (jnp.full(3, 0.5), jnp.zeros(3), jnp.zeros(3)),
@@ -254,20 +254,20 @@ def test_second_call_with_new_values_does_not_recompile(robot):
   first = aj.simulate(aj.scale_parameters(robot, 1.1), robot, aj.asmc_gains(),
                       aj.pdt(aj.PAPER_CASES["case1"]), aj.paper_reference(), SHORT,
                       q0=np.zeros(6))
-  cache_size = _simulate_batch._cache_size()
+  cache_size = simulate_batch._cache_size()
   # Gains as arrays where the first call had Python scalars: the rollout is
   # not compiled again (converting a new kind of input may compile a copy).
   second_values = jax.block_until_ready(_new_values(robot, 0.95))
   with _count_compilations() as compiled:
     second = _simulate_new(robot, second_values)
-  assert not [c for c in compiled if "_simulate_batch" in c], compiled
-  assert _simulate_batch._cache_size() == cache_size
+  assert not [c for c in compiled if "simulate_batch" in c], compiled
+  assert simulate_batch._cache_size() == cache_size
   # The same kinds of input with other values: nothing compiles at all.
   third_values = jax.block_until_ready(_new_values(robot, 0.9))
   with _count_compilations() as compiled:
     third = _simulate_new(robot, third_values)
   assert compiled == []
-  assert _simulate_batch._cache_size() == cache_size
+  assert simulate_batch._cache_size() == cache_size
   with _count_compilations() as compiled:
     jax.jit(lambda x: x + 1)(np.zeros(7))
   assert compiled, "the counter must see a compilation"

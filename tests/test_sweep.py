@@ -25,9 +25,9 @@ import xarray as xr
 import asmc_jax as aj
 from asmc_jax import sweep
 from asmc_jax.sweep.plan import expand
-from asmc_jax.sweep.run import ENGINES, fused_rollout
+from asmc_jax.sweep.run import RUNNERS, fused_rollout
 from asmc_jax.sweep.store import ZarrStore, result_layout
-from asmc_jax.metrics import masked_mean
+from asmc_jax.control.metrics import masked_mean
 
 TINY_TOML = """
 name = "tiny"
@@ -118,6 +118,7 @@ def _variant(**tables):
     (dict(run={"engine": "fused"}, simulation={"plant": "mjx"}), "simulation.plant='jax'"),
     (dict(run={"engine": "fused"}, output={"series": True}), "output.series = false"),
     (dict(run={"engine": "fused"}), None),
+    (dict(run={"engine": "auto"}, simulation={"plant": "mjx"}, output={"series": True}), None),
     (dict(output={"series": "yes"}), "output.series='yes'"),
     (dict(summary={"tolerance": -1.0}), "summary.tolerance=-1.0"),
     (dict(phi=None), "[phi] table"),
@@ -159,7 +160,7 @@ def test_normalised_toml_reproduces_the_spec(tmp_path):
 
 
 def test_gains_file_replaces_the_paper_gains(tmp_path):
-  gains_io = pytest.importorskip("asmc_jax.gains_io")
+  gains_io = pytest.importorskip("asmc_jax.io.gains")
   path = tmp_path / "gains.json"
   tuned = aj.asmc_gains(alpha=12.5, delta=410.0, boundary=0.15)
   gains_io.save_gains(path, {"asmc": tuned})
@@ -237,7 +238,7 @@ def test_fused_engine_matches_the_xla_engine(monkeypatch, backend):
   spec = _variant(simulation={"horizon": 0.03, "transient": 0.01, "integrator": "rk4"},
                   phi={"samples": 3}, run={"batch_size": 4})  # 6 rollouts, chunks of 4 and 2
   expected = sweep.run_sweep(spec)
-  monkeypatch.setitem(ENGINES, "fused", functools.partial(fused_rollout, backend=backend))
+  monkeypatch.setitem(RUNNERS, "fused", functools.partial(fused_rollout, backend=backend))
   got = sweep.run_sweep(spec, engine="fused")
   assert got["completed"].all()
   for field in aj.Metrics._fields:

@@ -23,9 +23,9 @@ import optax
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import gains_io
-from asmc_jax import mjcf
-from asmc_jax import spec_robot
+from asmc_jax.io import gains as gains_io
+from asmc_jax.io import mjcf
+from asmc_jax.spec import robot as spec_robot
 from asmc_jax import tuning
 from asmc_jax.tuning import loss as tuning_loss
 
@@ -472,7 +472,7 @@ def test_an_outlying_gradient_row_keeps_only_the_direct_penalty_gradient(two_lin
 
 
 def test_outlier_rows_measure_in_log_gain_units_against_the_counted_rows():
-  gains = aj.controllers.Gains(alpha=jnp.array([1.0, 100.0]), boundary=jnp.array([1.0, 1.0]),
+  gains = aj.Gains(alpha=jnp.array([1.0, 100.0]), boundary=jnp.array([1.0, 1.0]),
                                delta=None, psi0=None)
   rows = gains._replace(alpha=jnp.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.05], [1e6, 0.0],
                                          [0.0, 0.0], [50.0, 0.0]]),

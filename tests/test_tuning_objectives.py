@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import asmc_jax as aj
-from asmc_jax import spec_robot
+from asmc_jax.spec import robot as spec_robot
 from asmc_jax import tuning
 from test_tuning import _two_link_model_file, _two_links  # pylint: disable=wrong-import-order
 

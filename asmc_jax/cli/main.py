@@ -20,6 +20,7 @@ SUBCOMMANDS = ("paper", "sweep", "tune")
 # The library's choices, spelled here so that --help needs no JAX
 # (tests/test_cli.py checks them against the library).
 PLANTS = ("jax", "mjx")
+ENGINES = ("xla", "fused", "auto")
 DTYPES = ("float32", "float64")
 SWITCHINGS = ("sign", "sat", "tanh")
 INTEGRATORS = ("rk4", "semi_implicit_euler")

@@ -1,7 +1,7 @@
 """``asmc paper --out DIR``: the paper's case study, Figs. 2-11 and a summary table.
 
 ``--robot NAME|FILE`` runs the same protocol on another arm (a shipped model
-or an MJCF / URDF file, ``asmc_jax.loaders.load_robot``). The exit status is
+or an MJCF / URDF file, ``asmc_jax.io.loaders.load_robot``). The exit status is
 0 whenever the study ran and its outputs were written, whatever the claims
 say (each claim's outcome is printed and stored in summary.json); 2 for bad
 input (an unreadable or unsupported model, a bad option).
@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 
-from asmc_jax import paper
+from asmc_jax.model import paper
 from asmc_jax.cli.main import (DTYPES, INTEGRATORS, PLANTS, SWITCHINGS, choices_metavar,
                                configure_runtime, set_dtype)
 
@@ -57,7 +57,7 @@ def add_parser(subparsers) -> None:
 
 
 def _config(args):
-  from asmc_jax.rollout import RolloutConfig  # pylint: disable=import-outside-toplevel
+  from asmc_jax.engines.config import RolloutConfig  # pylint: disable=import-outside-toplevel
 
   return RolloutConfig(dt=args.dt, horizon=args.horizon, integrator=args.integrator,
                        switching=args.switching, plant=args.plant,
@@ -69,7 +69,7 @@ def _load_gains(path, dtype):
     return None
   if not os.path.isfile(path):
     raise FileNotFoundError(f"--gains {path}: no such file")
-  from asmc_jax.gains_io import load_gains  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io.gains import load_gains  # pylint: disable=import-outside-toplevel
 
   loaded = load_gains(path, num_joints=paper.NUM_JOINTS, robot="irb120")
   renamed = {name.upper(): g for name, g in loaded.items()}
@@ -80,7 +80,7 @@ def _load_gains(path, dtype):
 
 
 def _warm_up_figures() -> None:
-  from asmc_jax import plotting  # pylint: disable=import-outside-toplevel
+  from asmc_jax.viz import plotting  # pylint: disable=import-outside-toplevel
 
   plotting.warm_up()
 
@@ -91,7 +91,7 @@ def write_figures(study, out: str) -> list[str]:
   On an arm other than the paper's, the titles name it and the panels its joints.
   """
   import jax  # pylint: disable=import-outside-toplevel
-  from asmc_jax import plotting  # pylint: disable=import-outside-toplevel
+  from asmc_jax.viz import plotting  # pylint: disable=import-outside-toplevel
 
   other = None if study.is_paper else study.robot_name
   names = None if study.is_paper else study.joint_names
@@ -115,7 +115,7 @@ def write_figures(study, out: str) -> list[str]:
 
 def _load_robot(args):
   """``loaders.load_robot(--robot, --tool)``; its errors as ValueError (one line, status 2)."""
-  from asmc_jax import loaders  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
 
   if args.tool is not None and args.robot == "irb120":
     raise ValueError("--tool names a site of a model file; irb120 is the paper's DH robot")
@@ -132,7 +132,7 @@ def _finite_or_none(values) -> list:
 def robot_summary(study, source: str, tool) -> dict:
   """The ``robot`` entry of summary.json for an arm other than the paper's."""
   import numpy as np  # pylint: disable=import-outside-toplevel
-  from asmc_jax import case_study  # pylint: disable=import-outside-toplevel
+  from asmc_jax.studies import paper_case as case_study  # pylint: disable=import-outside-toplevel
 
   if case_study.uses_paper_reference(study.joint_range):
     reference = dict(kind="eq. (24)")
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     raise NotADirectoryError(f"--out {out} exists and is not a folder")
   gains = _load_gains(args.gains, args.dtype)
   loaded = _load_robot(args)
-  from asmc_jax import case_study  # pylint: disable=import-outside-toplevel
+  from asmc_jax.studies import paper_case as case_study  # pylint: disable=import-outside-toplevel
 
   case_study.check_inputs(config, gains, args.plant_error, loaded)  # before anything is written
   os.makedirs(out, exist_ok=True)

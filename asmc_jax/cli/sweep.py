@@ -10,6 +10,8 @@ environment variables) and the same ``--out`` on a shared file system.
 import argparse
 import pathlib
 
+from asmc_jax.cli.main import ENGINES
+
 
 def add_parser(subparsers) -> None:
   parser = subparsers.add_parser(
@@ -27,10 +29,10 @@ def add_parser(subparsers) -> None:
                      help="rollouts per chunk (default: the spec's run.batch_size)")
   group.add_argument("--batch-per-device", type=int, default=None,
                      help="rollouts per chunk and local device (batch size = this x devices)")
-  parser.add_argument("--engine", default=None, choices=("xla", "fused"),
+  parser.add_argument("--engine", default=None, choices=ENGINES,
                       help="xla: jit(vmap(rollout)); fused: one GPU thread per rollout, on "
-                           "CPU the same step as vector code (metrics only; default: the "
-                           "spec's run.engine)")
+                           "CPU the same step as vector code (metrics only); auto: fused "
+                           "where it runs on a GPU, else xla (default: the spec's run.engine)")
   parser.add_argument("--cpu-devices", type=int, default=None,
                       help="JAX devices the CPU is split into, each running its share of a "
                            "chunk (default: one per core; no effect on a GPU)")

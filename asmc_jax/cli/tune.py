@@ -15,7 +15,8 @@ import pathlib
 import sys
 import time
 
-from asmc_jax import paper, schema
+from asmc_jax.model import paper
+from asmc_jax.spec import schema
 
 
 def add_parser(subparsers) -> None:
@@ -98,7 +99,9 @@ def run(args) -> int:
   set_dtype(_peek_dtype(args.config, args.quick, entries))
   configure_runtime(args.cpu_devices)
   from tqdm import tqdm
-  from asmc_jax import gains_io, plotting, tuning
+  from asmc_jax import tuning
+  from asmc_jax.io import gains as gains_io
+  from asmc_jax.viz import plotting
 
   spec = tuning.load_spec(args.config, quick=args.quick, steps=args.steps, robot=args.robot,
                           overrides=entries)

@@ -4,7 +4,7 @@ Recursive algorithms for one robot and one state as (n,) arrays; ``vmap``
 batches them. They run in *joint frames*: body frame ``B_i`` is DH frame
 ``i-1`` turned by ``Rz(q_i + theta_offset_i)``, so every joint turns about
 the local ``z`` axis. Every function takes a ``Robot`` (standard DH), a
-``SerialChain`` (any revolute chain, ``asmc_jax.chain``) or what
+``SerialChain`` (any revolute chain, ``asmc_jax.model.chain``) or what
 ``prepare(robot)`` computed from it once (an ``Arm``: the joint-frame link
 inertias and DH twists, as MJX's ``put_model``; or a ``ChainArm``); the
 rollout prepares its robots once, outside the scan.
@@ -29,11 +29,11 @@ from typing import Union
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.chain import SerialChain
+from asmc_jax.model.chain import SerialChain
 from asmc_jax.dynamics.arm import Arm, ChainArm, as_arm, body_inertias, placements, prepare
 from asmc_jax.dynamics.kinematics import link_frames, tool_position, twist_rot_z
-from asmc_jax.linalg import cholesky_solve
-from asmc_jax.robot import Robot
+from asmc_jax.dynamics.linalg import cholesky_solve
+from asmc_jax.model.robot import Robot
 
 __all__ = ["Arm", "ChainArm", "prepare", "body_inertias", "inverse_dynamics", "mass_matrix",
            "bias_forces", "gravity_vector", "coriolis_matrix", "forward_dynamics",

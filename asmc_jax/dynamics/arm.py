@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax.dynamics.kinematics import parent_dh, rot_x_rot_z
-from asmc_jax.chain import SerialChain
+from asmc_jax.model.chain import SerialChain
 from asmc_jax.dynamics.vectors import sym_turn
-from asmc_jax.robot import Robot
+from asmc_jax.model.robot import Robot
 
 
 class Arm(NamedTuple):
@@ -172,7 +172,7 @@ class ChainArm(NamedTuple):
   Leaves are arrays (per link: ``rotation`` (n, 3, 3), ``translation`` and
   ``com`` (n, 3), ``inertia`` (n, 3, 3), ``mass`` (n,)) or nested tuples of
   scalars of the same layout (the fused engine's columns). See
-  ``asmc_jax.chain.SerialChain`` for the frames.
+  ``asmc_jax.model.chain.SerialChain`` for the frames.
   """
 
   rotation: jax.Array
@@ -214,11 +214,11 @@ def _dot(coeffs, v):
 
 
 class ChainPlacement(NamedTuple):
-  """J_i in J_{i-1}: rotation R0 Rz(q_i) for a fixed R0 (R0[row][col]), origin p.
+  """J_i in J_{i-1}: rotation R0 Rz(q_i) for a fixed R0 (``R0[row][col]``), origin p.
 
   The same joint transforms as ``Placement``. Entries of R0 and p are
   scalars, or Python constants where the fused engine found them fixed across
-  its batch (``asmc_jax.fused_step.chain_structure``): 0 and +-1 fold away at
+  its batch (``asmc_jax.engines.fused.step.chain_structure``): 0 and +-1 fold away at
   trace time, as the DH ``Placement``'s structural zeros do.
   """
 

@@ -10,7 +10,7 @@ so every joint turns about the local ``z`` axis and DH frame ``i`` is
 import jax
 import jax.numpy as jnp
 
-from asmc_jax.robot import Robot
+from asmc_jax.model.robot import Robot
 
 
 def rot_x_rot_z(alpha: jax.Array, theta: jax.Array) -> jax.Array:

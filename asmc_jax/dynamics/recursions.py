@@ -16,7 +16,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from asmc_jax import linalg
+from asmc_jax.dynamics import linalg
 from asmc_jax.dynamics.arm import Arm, placements
 from asmc_jax.dynamics.vectors import JointVector, add, cross, mat_vec, scale
 

@@ -13,7 +13,7 @@ import jax
 class JointVector(tuple):
   """A tuple of n per-joint scalars with elementwise +, -, * and /.
 
-  Lets the array-generic integrators of ``asmc_jax.integrators`` run on
+  Lets the array-generic integrators of ``asmc_jax.control.integrators`` run on
   per-joint scalars unchanged.
   """
 
@@ -65,7 +65,7 @@ def cross(u, v):
 
 
 def mat_vec(m, v):
-  """m v for a 3 x 3 ``m`` indexed m[row][column]."""
+  """m v for a 3 x 3 ``m`` indexed ``m[row][column]``."""
   return tuple(m[k][0] * v[0] + m[k][1] * v[1] + m[k][2] * v[2] for k in range(3))
 
 

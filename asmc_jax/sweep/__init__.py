@@ -5,13 +5,15 @@ A sweep is a TOML spec (``asmc_jax.sweep.spec``, its size limits in
 (``asmc_jax.sweep.plan``), run in sharded chunks of ``jit(vmap(rollout))``
 (``asmc_jax.sweep.run``) and stored as a labelled ``xarray.Dataset`` in zarr,
 one atomic commit per chunk (``asmc_jax.sweep.store``). The public entry
-points (``asmc_jax.sweep.api``, ``asmc_jax.sweep.summary``)::
+points (``asmc_jax.sweep.api``, ``asmc_jax.sweep.summary``):
 
-  ds = run_sweep("sweeps/monte_carlo.toml", out="results/mc.zarr", quick=True)
-  ds = load_results("results/mc.zarr")
-  summarize(ds)["controllers"]["asmc"]["share_within"]
+```python
+ds = run_sweep("sweeps/monte_carlo.toml", out="results/mc.zarr", quick=True)
+ds = load_results("results/mc.zarr")
+summarize(ds)["controllers"]["asmc"]["share_within"]
+```
 
-Every rollout is ``asmc_jax.rollout.rollout``; the sweep only chooses its
+Every rollout is ``asmc_jax.engines.xla.rollout``; the sweep only chooses its
 inputs. Aggregates leave diverged rollouts out (they count as not within
 tolerance), so no NaN reaches a summary.
 """

@@ -31,13 +31,14 @@ def load_spec(spec_or_path, *, quick: bool = False, size: Optional[int] = None,
     quick: merge the spec's ``[quick]`` table (a CPU-minutes size).
     size: number of random phi samples, or of points per phi level range.
     batch_size: rollouts per chunk (replaces ``run.batch_size``).
-    gains: a gains JSON file (``asmc_jax.gains_io`` format) replacing
+    gains: a gains JSON file (``asmc_jax.io.gains`` format) replacing
       ``controllers.gains_file``.
-    engine: ``"xla"`` or ``"fused"`` (replaces ``run.engine``).
+    engine: ``"xla"``, ``"fused"`` or ``"auto"`` (``engines.table``; replaces
+      ``run.engine``).
     allow_large: run beyond the size limits (replaces ``run.allow_large``;
       see ``asmc_jax.sweep.size``).
     robot: a shipped model name or an MJCF / URDF file (relative to the working
-      directory) replacing the spec's ``robot`` (``asmc_jax.spec_robot``).
+      directory) replacing the spec's ``robot`` (``asmc_jax.spec.robot``).
 
   Raises:
     ValueError: naming the bad key or value, or the size beyond its limit.

@@ -25,13 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import spec_robot
+from asmc_jax.spec import robot as spec_robot
 from asmc_jax import validation
-from asmc_jax.controllers import Gains
-from asmc_jax.faults import Fault
-from asmc_jax.robot import random_parameter_error, scale_parameters
+from asmc_jax.control.controllers import Gains
+from asmc_jax.model.faults import Fault
+from asmc_jax.model.parameters import random_parameter_error, scale_parameters
 from asmc_jax.plants import plant_params
-from asmc_jax.rollout import RolloutConfig, RolloutResult, rollout
+from asmc_jax.engines.config import RolloutConfig, RolloutResult
+from asmc_jax.engines.xla import rollout
 from asmc_jax.sweep.spec import PHI_STREAM, PLANT_STREAM, SweepSpec
 
 # Trailing dims of the plant parameters stored as coordinates (a DH Robot's and a

@@ -37,9 +37,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from asmc_jax.devices import BATCH_AXIS, local_mesh
+from asmc_jax.engines import table as engine_table
+from asmc_jax.engines.devices import BATCH_AXIS, local_mesh
+from asmc_jax.engines.fused import engine as fused
 from asmc_jax.plants import plant_params
-from asmc_jax.rollout import RolloutConfig, rollout
+from asmc_jax.engines.config import RolloutConfig
+from asmc_jax.engines.xla import rollout
 from asmc_jax.sweep.store import (CLAIM_POLL_S, ChunkGrid, chunk_range, chunk_values,
                                   result_layout)
 
@@ -128,11 +131,10 @@ def batched_rollout(config: RolloutConfig, mesh: Mesh):
 def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = None):
   """``batched_rollout``'s signature and metrics, each device's rows as one fused kernel.
 
-  ``asmc_jax.fused.simulate_fused`` under ``shard_map`` (the kernel is not
+  ``asmc_jax.engines.fused.engine.simulate_fused`` under ``shard_map`` (the kernel is not
   partitioned by XLA, so each device runs its own block of rollouts).
   ``backend`` as for ``simulate_fused`` (None: ``config.fused_backend``).
   """
-  from asmc_jax import fused  # pylint: disable=import-outside-toplevel
 
   batch = P(BATCH_AXIS)
 
@@ -151,7 +153,7 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
                  out_shardings=NamedSharding(mesh, batch))
 
 
-ENGINES = {"xla": batched_rollout, "fused": fused_rollout}
+RUNNERS = {"xla": batched_rollout, "fused": fused_rollout}  # per engine of engines.table
 
 
 def padded_batch(batch_size: int, num_devices: int) -> int:
@@ -211,7 +213,10 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   reference = jax.device_put(plan.reference, replicated)
   q0 = jax.device_put(plan.q0, replicated)
   layout = result_layout(plan)
-  fn = ENGINES[plan.spec.engine](plan.config, mesh)
+  engine = engine_table.resolve(plan.spec.engine, plant=plan.config.plant,
+                               record_every=plan.config.record_every, reference=plan.reference,
+                               batch=padded)
+  fn = RUNNERS[engine](plan.config, mesh)
 
   def launch(index):
     start, stop, inputs = chunk_inputs(plan, index, batch_size, padded)

@@ -9,7 +9,7 @@ physical memory. ``asmc sweep --dry-run`` prints the estimate.
 
 import math
 
-from asmc_jax.paper import NUM_JOINTS
+from asmc_jax.model.paper import NUM_JOINTS
 from asmc_jax.validation import memory_limit
 
 MAX_ROLLOUTS = 10**9

@@ -1,83 +1,86 @@
 """Sweep specifications: a TOML file of the axes to vary, validated and expanded.
 
 A spec names the axes of a robustness sweep; every combination of them is one
-closed-loop rollout (``asmc_jax.rollout.rollout``). Tables and keys (defaults
+closed-loop rollout (``asmc_jax.engines.xla.rollout``). Tables and keys (defaults
 in brackets; ``LEVELS`` is a list of numbers or ``{start, stop, num}``, an
-inclusive ``linspace``)::
+inclusive ``linspace``):
 
-  name = "monte_carlo"            # [file stem]
-  description = "..."             # [""]
-  robot = "panda"                 # ["irb120"] a shipped model (irb120, ur5e, panda) or
-                                  # an MJCF / URDF file, relative to the spec's folder;
-                                  # it sets n, the number of joints (asmc_jax.spec_robot)
+```toml
+name = "monte_carlo"            # [file stem]
+description = "..."             # [""]
+robot = "panda"                 # ["irb120"] a shipped model (irb120, ur5e, panda) or
+                                # an MJCF / URDF file, relative to the spec's folder;
+                                # it sets n, the number of joints (asmc_jax.spec.robot)
 
-  [reference]                     # optional: q_d = offset + amplitude sin(omega t + phase),
-  amplitude = 1.0                 # a number or n numbers each; [eq. (24) for the irb120,
-  offset = [0.0, 0.5, 0.0, -1.5, 0.0, 1.5, 0.0]  # else centred in the joint ranges]
-                                  # q(0) = q_d(0)
+[reference]                     # optional: q_d = offset + amplitude sin(omega t + phase),
+amplitude = 1.0                 # a number or n numbers each; [eq. (24) for the irb120,
+offset = [0.0, 0.5, 0.0, -1.5, 0.0, 1.5, 0.0]  # else centred in the joint ranges]
+                                # q(0) = q_d(0)
 
-  [simulation]                    # static options of every rollout
-  horizon = 4.0                   # [4.0] s
-  dt = 0.001                      # [0.001] s
-  transient = 1.0                 # [1.0] s, start of the max|e| and RMS window
-  dtype = "float64"               # ["float64"] or "float32"
-  switching = "sat"               # ["sat"], "sign", "tanh"
-  integrator = "rk4"              # ["rk4"], "semi_implicit_euler"
-  plant_substeps = 1              # [1]
-  plant = "jax"                   # ["jax"], "mjx"
-  position_limit = 1000.0         # [1e3] rad, divergence bound
-  velocity_limit = 10000.0        # [1e4] rad/s, divergence bound
+[simulation]                    # static options of every rollout
+horizon = 4.0                   # [4.0] s
+dt = 0.001                      # [0.001] s
+transient = 1.0                 # [1.0] s, start of the max|e| and RMS window
+dtype = "float64"               # ["float64"] or "float32"
+switching = "sat"               # ["sat"], "sign", "tanh"
+integrator = "rk4"              # ["rk4"], "semi_implicit_euler"
+plant_substeps = 1              # [1]
+plant = "jax"                   # ["jax"], "mjx"
+position_limit = 1000.0         # [1e3] rad, divergence bound
+velocity_limit = 10000.0        # [1e4] rad/s, divergence bound
 
-  [controllers]                   # dim "controller"
-  names = ["smc", "asmc", "smc_hard"]  # [["smc", "asmc"]]; a label other than
-                                  # "smc"/"asmc" needs a table with its kind
-  gains_file = "gains.json"       # optional (asmc_jax.gains_io format), relative
-                                  # to the spec's folder; its "smc"/"asmc" entries
-                                  # replace the paper's gains of those labels
-  [controllers.asmc]              # optional overrides, scalars or n numbers:
-  delta = 300.0                   #   asmc: alpha, boundary, psi0, delta, psi_max
-                                  #   (the bound on psi_hat, >= psi0; none by default)
-  [controllers.smc_hard]          #   smc: alpha, boundary, k (= psi0)
-  kind = "smc"
-  k = 60.0
+[controllers]                   # dim "controller"
+names = ["smc", "asmc", "smc_hard"]  # [["smc", "asmc"]]; a label other than
+                                # "smc"/"asmc" needs a table with its kind
+gains_file = "gains.json"       # optional (asmc_jax.io.gains format), relative
+                                # to the spec's folder; its "smc"/"asmc" entries
+                                # replace the paper's gains of those labels
+[controllers.asmc]              # optional overrides, scalars or n numbers:
+delta = 300.0                   #   asmc: alpha, boundary, psi0, delta, psi_max
+                                #   (the bound on psi_hat, >= psi0; none by default)
+[controllers.smc_hard]          #   smc: alpha, boundary, k (= psi0)
+kind = "smc"
+k = 60.0
 
-  [phi]                           # torque degradation, eq. (2)
-  mode = "random"                 # one of:
-  #   random:  samples, low [0], high [1], seed [0]       dim "sample"
-  #   pairs:   levels, joints [1..n]; others healthy      dims "pair", "phi_i", "phi_j"
-  #   uniform: levels, the same phi on every joint        dim "phi_level"
-  #   grid:    values = [LEVELS per joint] (n entries)   dims "phi_1" ... "phi_n"
-  #   cases:   labels (names of paper.CASE_PHI), values [n-vectors, optional; default
-  #            paper.case_phi(label, n)]                  dim "case"
+[phi]                           # torque degradation, eq. (2)
+mode = "random"                 # one of:
+#   random:  samples, low [0], high [1], seed [0]       dim "sample"
+#   pairs:   levels, joints [1..n]; others healthy      dims "pair", "phi_i", "phi_j"
+#   uniform: levels, the same phi on every joint        dim "phi_level"
+#   grid:    values = [LEVELS per joint] (n entries)   dims "phi_1" ... "phi_n"
+#   cases:   labels (names of paper.CASE_PHI), values [n-vectors, optional; default
+#            paper.case_phi(label, n)]                  dim "case"
 
-  [onset]
-  values = [0.0]                  # [[0.0]] s; dim "onset" when more than one
+[onset]
+values = [0.0]                  # [[0.0]] s; dim "onset" when more than one
 
-  [parameter_error]               # the plant's error w.r.t. the controller's model
-  mode = "random"                 # ["none"], "scale" (x (1 + level)), "random" (U[-level, level])
-  levels = [0.1]                  # dim "param_error" when more than one
-  fields = ["mass", "com", "inertia"]   # also "dh_d", "dh_a" (irb120) or
-                                  # "translation", "tool_translation" (a model file)
-  seed = 0                        # random: [0]
-  draws = "sample"                # random: ["sample"] with random phi (one plant per
-                                  # phi sample), else an int [1]; dim "draw" when > 1
+[parameter_error]               # the plant's error w.r.t. the controller's model
+mode = "random"                 # ["none"], "scale" (x (1 + level)), "random" (U[-level, level])
+levels = [0.1]                  # dim "param_error" when more than one
+fields = ["mass", "com", "inertia"]   # also "dh_d", "dh_a" (irb120) or
+                                # "translation", "tool_translation" (a model file)
+seed = 0                        # random: [0]
+draws = "sample"                # random: ["sample"] with random phi (one plant per
+                                # phi sample), else an int [1]; dim "draw" when > 1
 
-  [output]
-  series = false                  # [false] store time series too
-  series_every = 10               # [10] samples between stored points
+[output]
+series = false                  # [false] store time series too
+series_every = 10               # [10] samples between stored points
 
-  [run]
-  batch_size = 1024               # [1024] rollouts per chunk (not part of the result)
-  allow_large = false             # [false] run beyond the size limits (asmc_jax.sweep.size)
-  engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": asmc_jax.fused,
-                                  # one GPU thread per rollout (on CPU the same step as
-                                  # vector code); plant "jax" and no series only; the same
-                                  # results to rounding (not part of the result)
+[run]
+batch_size = 1024               # [1024] rollouts per chunk (not part of the result)
+allow_large = false             # [false] run beyond the size limits (asmc_jax.sweep.size)
+engine = "xla"                  # ["xla"] jit(vmap(rollout)); "fused": asmc_jax.engines.fused.engine,
+                                # one GPU thread per rollout (on CPU the same step as
+                                # vector code); plant "jax" and no series only; "auto":
+                                # fused where it runs on a GPU (asmc_jax.engines.table);
+                                # the same results to rounding (not part of the result)
 
-  [summary]
-  tolerance = 0.005               # [0.005] rad, the max|e| bound of the summary
+[summary]
+tolerance = 0.005               # [0.005] rad, the max|e| bound of the summary
 
-  [quick]                         # tables merged over the above by --quick
+[quick]                         # tables merged over the above by --quick
+```
 
 Gains are the paper's (Sec. 4) on each of the n joints, then the gains file's
 (its n must be the robot's), then the inline keys.
@@ -102,7 +105,7 @@ override: at most ``MAX_LEVEL_POINTS`` points per level range,
 ``validation.MAX_NUM_STEPS`` samples per rollout, dt >= ``validation.MIN_DT``,
 and scale levels in (-1, ``MAX_SCALE_LEVEL``].
 
-Every check's message names the key and the bad value (``asmc_jax.schema``).
+Every check's message names the key and the bad value (``asmc_jax.spec.schema``).
 """
 
 import dataclasses
@@ -116,17 +119,18 @@ from typing import Optional
 
 import numpy as np
 
-from asmc_jax import controllers
-from asmc_jax import paper
-from asmc_jax import schema
-from asmc_jax import spec_robot
+from asmc_jax.control import controllers
+from asmc_jax.model import paper
+from asmc_jax.spec import schema
+from asmc_jax.spec import robot as spec_robot
 from asmc_jax import validation
-from asmc_jax.integrators import INTEGRATORS
-from asmc_jax.plants import BACKENDS
-from asmc_jax.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
-from asmc_jax.spec_robot import RobotRef
+from asmc_jax.control.integrators import INTEGRATORS
+from asmc_jax.engines import table as engine_table
+from asmc_jax.plants import PLANTS
+from asmc_jax.model.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
+from asmc_jax.spec.robot import RobotRef
 from asmc_jax.sweep.size import check_size
-from asmc_jax.sweep.toml import to_toml
+from asmc_jax.spec.toml import to_toml
 
 FORMAT = "asmc-jax-sweep/1"
 
@@ -156,7 +160,7 @@ ERROR_KEYS = {"none": (), "scale": ("levels", "fields"),
               "random": ("levels", "fields", "seed", "draws")}
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
 RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla", "allow_large": False}
-ENGINES = ("xla", "fused")
+ENGINES = engine_table.CHOICES
 SUMMARY_DEFAULTS = {"tolerance": paper.TRACKING_BAND}
 
 MAX_LEVEL_POINTS = 10**6
@@ -218,7 +222,7 @@ def _simulation(table: dict) -> dict:
                                  tuple(controllers.SWITCHING)),
       "integrator": schema.choice("simulation.integrator", s["integrator"], tuple(INTEGRATORS)),
       "plant_substeps": schema.integer("simulation.plant_substeps", s["plant_substeps"], 1),
-      "plant": schema.choice("simulation.plant", s["plant"], BACKENDS),
+      "plant": schema.choice("simulation.plant", s["plant"], PLANTS),
       "position_limit": schema.positive("simulation.position_limit", s["position_limit"]),
       "velocity_limit": schema.positive("simulation.velocity_limit", s["velocity_limit"]),
   }
@@ -256,11 +260,11 @@ def paper_gains(kind: str, num_joints: int = paper.NUM_JOINTS) -> dict[str, list
 
 
 def _gains_file(path: str, robot: RobotRef) -> dict[str, dict[str, list[float]]]:
-  """The gains of a gains file (``asmc_jax.gains_io``) as lists, by controller; its
+  """The gains of a gains file (``asmc_jax.io.gains``) as lists, by controller; its
   number of joints must be the robot's."""
   # pylint: disable=import-outside-toplevel
   import jax
-  from asmc_jax.gains_io import load_gains
+  from asmc_jax.io.gains import load_gains
   with jax.enable_x64(True):  # the file's numbers exactly, whatever the session's dtype
     by_controller = load_gains(path, dtype=np.float64, num_joints=robot.num_joints,
                                robot=robot.name)
@@ -466,14 +470,19 @@ def _run(table: dict) -> dict:
           "allow_large": schema.boolean("run.allow_large", t["allow_large"])}
 
 
+# An engine's requirements (``engines.table.Unmet``) in this spec's terms.
+_SPEC_TERMS = {"plant": lambda m: f"simulation.plant={m.needs}, got {m.got}",
+               "record_every": lambda m: "output.series = false (it computes metrics only)"}
+
+
 def _check_engine(run: dict, simulation: dict, output: dict) -> None:
-  if run["engine"] != "fused":
+  if run["engine"] == "auto":  # falls back to the XLA engine wherever the fused one does not run
     return
-  if simulation["plant"] != "jax":
-    schema.fail("run.engine", "fused",
-                f"it needs simulation.plant='jax', got {simulation['plant']!r}")
-  if output["series"]:
-    schema.fail("run.engine", "fused", "it computes metrics only; set output.series = false")
+  missing = engine_table.unmet(run["engine"], plant=simulation["plant"],
+                               record_every=int(output["series"]))
+  if missing:
+    schema.fail("run.engine", run["engine"],
+                "it needs " + "; ".join(_SPEC_TERMS[m.option](m) for m in missing))
 
 
 def _summary(table: dict) -> dict:
@@ -606,7 +615,7 @@ class SweepSpec:
 
   @functools.cached_property
   def robot(self) -> RobotRef:
-    """The sweep's robot (``asmc_jax.spec_robot``)."""
+    """The sweep's robot (``asmc_jax.spec.robot``)."""
     return spec_robot.of_spec(self.spec.get("robot"))
 
   @property

@@ -61,8 +61,8 @@ import numpy as np
 import xarray as xr
 import zarr
 
-from asmc_jax.metrics import Metrics
-from asmc_jax.rollout import Series
+from asmc_jax.control.metrics import Metrics
+from asmc_jax.engines.config import Series
 from asmc_jax.sweep.spec import differences, identity
 
 STORE_FORMAT = "asmc-jax-sweep-store/2"

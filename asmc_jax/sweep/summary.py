@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 import xarray as xr
 
-from asmc_jax import paper
+from asmc_jax.model import paper
 from asmc_jax.sweep.api import SweepRun
 
 

@@ -73,8 +73,9 @@ from asmc_jax.tuning.loss import (LossAux, RolloutCost, Terms, batch_loss, bound
 from asmc_jax.tuning.loss import _batch_loss_and_grad, _direct_stability_ratio
 from asmc_jax.tuning.params import (Params, gains_from_params, guarded_update, init_params,
                                     make_optimizer, make_step)
-from asmc_jax.tuning.loop import (Run, Setup, StepRecord, TuneResult, device_shardings,
-                                  prepare_run, setup, tune)
+from asmc_jax.tuning.run import (Run, Setup, StepRecord, TuneResult, device_shardings,
+                                 prepare_run, setup)
+from asmc_jax.tuning.loop import tune
 from asmc_jax.tuning.report import (Comparison, candidate_gains, compare,
                                     discrete_time_report, evaluate_paper_cases,
                                     half_dt_check, half_dt_config, run_metadata, run_report,

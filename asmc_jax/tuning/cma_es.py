@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from asmc_jax.tuning.loop import BestSoFar, Run, StepRecord, TuneResult, finish, out_of_time
+from asmc_jax.tuning.run import BestSoFar, Run, StepRecord, TuneResult, finish, out_of_time
 from asmc_jax.tuning.params import gains_from_params, init_params
 from asmc_jax.tuning.spec import BUDGETED
 
@@ -54,7 +54,7 @@ def search(run: Run, on_step: Optional[Callable[[StepRecord], None]] = None,
   """CMA-ES generations until ``optimizer.steps``, patience or ``max_seconds``.
 
   Args:
-    run: the prepared problem (``loop.prepare_run``).
+    run: the prepared problem (``run.prepare_run``).
     on_step: called after every generation with its ``StepRecord``.
     resample: allow ``optimizer.resample`` (False when the caller fixed the
       training batch).

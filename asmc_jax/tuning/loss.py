@@ -18,11 +18,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asmc_jax import controllers, program_cache
-from asmc_jax.faults import Fault
-from asmc_jax.metrics import Metrics
+from asmc_jax.control import controllers
+from asmc_jax.engines import program_cache
+from asmc_jax.model.faults import Fault
+from asmc_jax.control.metrics import Metrics
 from asmc_jax.plants import plant_params
-from asmc_jax.rollout import RolloutConfig, rollout, simulate
+from asmc_jax.engines.config import RolloutConfig
+from asmc_jax.engines.xla import rollout
+from asmc_jax.engines.simulate import simulate
 from asmc_jax.tuning.scenarios import Scenarios
 from asmc_jax.tuning.spec import BUDGETED, WEIGHTS, LossSpec
 
@@ -273,13 +276,9 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model,
     () loss and diagnostics.
   """
   multipliers = _multipliers(multipliers, normalizers.dtype)
-  if engine == "fused":
-    tiled = _tile(gains, scenarios.fault.onset.shape[0])
-    _, parts = _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0)
-    return _loss_from_parts(parts, loss, multipliers)
-  one = lambda plant, fault: rollout_cost(gains, plant, fault, model, reference, normalizers,
-                                          config, loss, q0)[1]
-  return _loss_from_parts(jax.vmap(one)(scenarios.plant, scenarios.fault), loss, multipliers)
+  _, parts = SHARED_GAIN_COSTS[engine](gains, scenarios, model, reference, normalizers, config,
+                                       loss, q0)
+  return _loss_from_parts(parts, loss, multipliers)
 
 
 def _tile(gains: controllers.Gains, batch: int) -> controllers.Gains:
@@ -293,15 +292,39 @@ def _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, 
   return jax.vmap(lambda g, m: metrics_cost(g, m, normalizers, config, loss))(tiled, metrics)
 
 
-def _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config, loss, engine,
-                       q0=None):
-  """(costs (B,), parts) with rollout b run with gains ``tiled[b]`` ((B, n) leaves)."""
-  if engine == "fused":
-    return _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0)
-
+def _xla_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0=None):
+  """(costs (B,), parts) with per-rollout gains, on the XLA engine (``vmap`` of the rollout)."""
   def one(g, plant, fault):
     return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
   return jax.vmap(one)(tiled, scenarios.plant, scenarios.fault)
+
+
+def _xla_shared_gain_costs(gains, scenarios, model, reference, normalizers, config, loss,
+                           q0=None):
+  """(costs (B,), parts) with (n,) gains shared by the batch, on the XLA engine."""
+  def one(plant, fault):
+    return rollout_cost(gains, plant, fault, model, reference, normalizers, config, loss, q0)
+  return jax.vmap(one)(scenarios.plant, scenarios.fault)
+
+
+def _fused_shared_gain_costs(gains, scenarios, model, reference, normalizers, config, loss,
+                             q0=None):
+  """(costs (B,), parts) with shared gains on the fused engine (which takes them per rollout)."""
+  tiled = _tile(gains, scenarios.fault.onset.shape[0])
+  return _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0)
+
+
+# Per engine of ``engines.table.ENGINES``: the batch's costs with gains per rollout, and
+# with gains shared by the batch.
+PER_ROLLOUT_COSTS = {"xla": _xla_costs, "fused": _fused_costs}
+SHARED_GAIN_COSTS = {"xla": _xla_shared_gain_costs, "fused": _fused_shared_gain_costs}
+
+
+def _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config, loss, engine,
+                       q0=None):
+  """(costs (B,), parts) with rollout b run with gains ``tiled[b]`` ((B, n) leaves)."""
+  return PER_ROLLOUT_COSTS[engine](tiled, scenarios, model, reference, normalizers, config,
+                                   loss, q0)
 
 
 def _all_finite_per_row(tree) -> jax.Array:

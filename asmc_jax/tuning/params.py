@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from asmc_jax import controllers
+from asmc_jax.control import controllers
 from asmc_jax.tuning.spec import OptimizerSpec, ParamSpec, check_positive_start
 
 Params = dict  # field name -> (n,) or (1,) unconstrained array

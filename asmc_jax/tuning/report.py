@@ -10,9 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import controllers, gains_io, paper
-from asmc_jax.rollout import RolloutConfig
-from asmc_jax.tuning.loop import StepRecord, TuneResult, placements, setup
+from asmc_jax.control import controllers
+from asmc_jax.io import gains as gains_io
+from asmc_jax.model import paper
+from asmc_jax.engines.config import RolloutConfig
+from asmc_jax.tuning.run import StepRecord, TuneResult, placements, setup
 from asmc_jax.tuning.loss import LossAux, Terms, bounded_ratio, evaluate
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
 from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict

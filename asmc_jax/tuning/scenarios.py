@@ -5,9 +5,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from asmc_jax import paper
-from asmc_jax.faults import Fault
-from asmc_jax.robot import random_parameter_errors, scale_parameters
+from asmc_jax.model import paper
+from asmc_jax.model.faults import Fault
+from asmc_jax.model.parameters import random_parameter_errors, scale_parameters
 from asmc_jax.tuning.spec import ScenarioSpec
 
 

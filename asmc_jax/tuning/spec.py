@@ -4,7 +4,7 @@
 recompiles). ``load_spec`` reads ``tuning/*.toml`` through ``spec_from_dict``;
 ``check_spec`` refuses an inconsistent spec, naming the option.
 
-The top-level ``robot`` key (``asmc_jax.spec_robot``: a shipped name or an
+The top-level ``robot`` key (``asmc_jax.spec.robot``: a shipped name or an
 MJCF / URDF file relative to the config's folder; default ``"irb120"``) sets
 the scenarios' plant, the controller's model, the reference and n, the
 length of every per-joint list (``init``, ``scenarios.phi_list``,
@@ -20,13 +20,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from asmc_jax import controllers, paper, schema, spec_robot, validation
-from asmc_jax.robot import INERTIAL_FIELDS
-from asmc_jax.rollout import RolloutConfig, choose_engine
-from asmc_jax.spec_robot import RobotRef
-from asmc_jax.trajectory import Sinusoid
+from asmc_jax import validation
+from asmc_jax.control import controllers
+from asmc_jax.model import paper
+from asmc_jax.spec import schema, robot as spec_robot
+from asmc_jax.model.robot import INERTIAL_FIELDS
+from asmc_jax.engines.config import RolloutConfig
+from asmc_jax.engines import table as engine_table
+from asmc_jax.engines.fused import step as fused_step
+from asmc_jax.spec.robot import RobotRef
+from asmc_jax.model.trajectory import Sinusoid
 
-ENGINES = ("xla", "fused", "auto")
+ENGINES = engine_table.CHOICES
 CONTROLLERS = ("asmc", "smc")
 TUNABLE = {"asmc": ("alpha", "boundary", "delta", "psi0", "psi_max"),
            "smc": ("alpha", "boundary", "psi0")}
@@ -74,11 +79,11 @@ class ScenarioSpec:
       plants).
     phi_low, phi_high: bounds of the uniform distribution, in [0, 1].
     phi_list: fault vectors for ``"list"``, each of length n.
-    onset_low, onset_high: fault onset ~ U[onset_low, onset_high] [s].
+    onset_low, onset_high: fault onset ~ ``U[onset_low, onset_high]`` [s].
     plant_scale: the plants are the nominal robot scaled by this (1.1 is the
       paper's "10 % error in all parameters") ...
     parameter_error: ... then given independent errors U[-e, e].
-    fields: perturbed plant fields (``asmc_jax.robot.perturbable_fields``).
+    fields: perturbed plant fields (``asmc_jax.model.parameters.perturbable_fields``).
   """
 
   phi: str = "uniform"
@@ -233,7 +238,7 @@ class TuneSpec:
 
   Attributes:
     controller: ``"asmc"`` or ``"smc"``.
-    robot: the robot (``asmc_jax.spec_robot.RobotRef``; the irb120 by default).
+    robot: the robot (``asmc_jax.spec.robot.RobotRef``; the irb120 by default).
     init: initial gains (the paper's on the robot's n joints unless the config
       gives others).
     reference: the desired trajectory, (n,) float64 leaves; None: eq. (24) on the
@@ -253,7 +258,7 @@ class TuneSpec:
     engine: ``"xla"`` (reverse mode through ``rollout``; any plant),
       ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
       pure-JAX plant) or ``"auto"`` (fused on a GPU for batches of at least
-      ``rollout.AUTO_FUSED_MIN_BATCH``, else XLA: ``resolve_engine``).
+      ``engines.table.AUTO_FUSED_MIN_BATCH``, else XLA: ``resolve_engine``).
   """
 
   controller: str = "asmc"
@@ -278,9 +283,11 @@ class TuneSpec:
 
 def resolve_engine(spec: TuneSpec) -> str:
   """``"xla"`` or ``"fused"``: ``spec.engine``, with ``"auto"`` decided for the
-  training batch on this process's default backend (``rollout.choose_engine``)."""
+  training batch on this process's default backend (``engines.table.resolve``)."""
   any_sinusoid = Sinusoid(*(jnp.zeros(1),) * len(Sinusoid._fields))
-  return choose_engine(spec.engine, spec.rollout, any_sinusoid, spec.train_size)
+  return engine_table.resolve(spec.engine, plant=spec.rollout.plant,
+                              record_every=spec.rollout.record_every,
+                              reference=any_sinusoid, batch=spec.train_size)
 
 
 def paper_gains(controller: str, dtype=None,
@@ -314,7 +321,7 @@ def check_positive_start(gains: controllers.Gains, params: ParamSpec) -> None:
 def check_spec(spec: TuneSpec) -> None:
   """Raises ``ValueError`` naming the first inconsistent option of ``spec``."""
   if not isinstance(spec.robot, RobotRef):
-    raise ValueError(f"robot={spec.robot!r} is not allowed; give an asmc_jax.spec_robot."
+    raise ValueError(f"robot={spec.robot!r} is not allowed; give an asmc_jax.spec.robot."
                      "RobotRef (spec_robot.resolve('robot', name_or_path))")
   n = spec.robot.num_joints
   note = spec_robot.joints_note(spec.robot)
@@ -418,9 +425,8 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_int("train_size", spec.train_size, minimum=1)
   validation.check_int("validation_size", spec.validation_size, minimum=1)
   validation.check_int("seed", spec.seed, minimum=0)
-  validation.check_choice("engine", spec.engine, ENGINES)
-  if spec.engine == "fused" and spec.rollout.plant != "jax":
-    raise ValueError(f"engine='fused' needs rollout.plant='jax', got {spec.rollout.plant!r}")
+  engine_table.check(spec.engine, plant=spec.rollout.plant, record_every=0,
+                     names={"plant": "rollout.plant"})
   spec_robot.check_plant("rollout.plant", spec.rollout.plant, spec.robot)
   validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
   validation.check_float32_steps(
@@ -462,28 +468,29 @@ def check_spec(spec: TuneSpec) -> None:
 # 0.6 kB per checkpoint (one carry) with rollout.checkpoint_every = K. float64 doubles both.
 XLA_BYTES_PER_SAMPLE = 16_000
 XLA_BYTES_PER_CHECKPOINT = 600
-# The fused engine's adjoint keeps S state rows per rollout per checkpoint and per
-# sample of the replayed segment (S = 81 for 6 joints; rounded up).
-FUSED_STATE_ROWS = 85
 
 
 def estimate_memory(spec: TuneSpec) -> int:
   """Bytes one gradient step over ``spec.train_size`` scenarios holds for its reverse
-  pass (an estimate from measured per-sample costs; see ``XLA_BYTES_PER_SAMPLE``),
-  scaled by n / 6 for a robot of n joints (the costs were measured on 6)."""
+  pass: for the XLA engine an estimate from measured per-sample costs (see
+  ``XLA_BYTES_PER_SAMPLE``) scaled by n / 6 for a robot of n joints (the costs were
+  measured on 6); for the fused engine its adjoint's checkpoints and replayed
+  segment, (T / K + K) samples of ``fused.step.num_state_rows`` rows."""
   steps = spec.rollout.num_steps
   scale = 2 if spec.dtype == "float64" else 1
   every = spec.rollout.checkpoint_every
+  n = spec.robot.num_joints
   engine = resolve_engine(spec)
   if engine == "fused":
     every = every or math.isqrt(steps - 1) + 1
-    per_rollout = (math.ceil(steps / every) + every) * FUSED_STATE_ROWS * 4 * scale
-  elif every:
+    rows = fused_step.num_state_rows(n, jnp.dtype(spec.dtype))
+    itemsize = jnp.dtype(spec.dtype).itemsize
+    return spec.train_size * (math.ceil(steps / every) + every) * rows * itemsize
+  if every:
     per_rollout = (every * XLA_BYTES_PER_SAMPLE
                    + math.ceil(steps / every) * XLA_BYTES_PER_CHECKPOINT) * scale
   else:
     per_rollout = steps * XLA_BYTES_PER_SAMPLE * scale
-  n = spec.robot.num_joints
   if n != paper.NUM_JOINTS:
     per_rollout = -(-per_rollout * n // paper.NUM_JOINTS)
   return spec.train_size * per_rollout

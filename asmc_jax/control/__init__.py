@@ -1,0 +1,1 @@
+"""The controllers (SMC, ASMC), the plant integrators and the per-rollout metrics."""

@@ -1,0 +1,450 @@
+"""Robots from model files: MJCF and URDF through MuJoCo's parser, as ``SerialChain``s.
+
+``from_mjcf(path_or_xml)`` and ``from_urdf(path)`` read a fixed-base serial
+arm of revolute (hinge) joints; ``load_robot`` also takes the names of the
+shipped models (``SHIPPED``: ``"irb120"``, ``"ur5e"``, ``"panda"``) and returns
+the joint names and ranges beside the chain. Both formats are parsed and
+compiled by MuJoCo (``mujoco.MjSpec``; URDF through MuJoCo's URDF import), so
+``fullinertia``, ``diaginertia`` + ``quat``, URDF ``rpy`` origins and the like
+mean exactly what MuJoCo makes of them; nothing here reads XML.
+
+How a file maps onto the chain (``asmc_jax.model.chain``):
+
+* every body with a joint is one link; its joint must be a single hinge. The
+  joint frame J_i sits at the hinge's anchor, its z axis along the hinge axis
+  (turned from the body frame by the shortest rotation), and q_i is MuJoCo's
+  ``qpos`` of the hinge (Pinocchio's q of the same file): the body has its
+  pose in the file at q_i = ``ref`` (qpos0, 0 unless the joint sets ``ref``),
+  and the returned ranges are in the same coordinate;
+* bodies without a joint are welded: between the world and the first link
+  they only place it; below a link their mass joins that link's inertia (as
+  MuJoCo's ``fusestatic`` would);
+* the tool frame is the site named ``tool`` (or the site or body named by
+  ``tool=``), which must be on the last link or a body welded to it, else
+  the one joint-less body welded below the last link (a flange such as the
+  Panda's ``panda_link8``), else the last joint frame;
+* gravity is the file's (MJCF ``<option gravity>``; 9.81 for URDF, MuJoCo's
+  default; 0 where the file disables gravity), and must point along -z of the
+  world.
+
+Refused, with an error naming the element: free, ball and slide joints, more
+than one joint in a body, a tree (two links below one), equality constraints
+(closed chains), tendons, and a body whose inertia MuJoCo would take from mesh
+geoms (meshes are dropped: give the body an ``<inertial>``). Ignored, and
+listed in ``LoadedRobot.notes``: joint damping, armature, friction loss,
+springs, gravity compensation, actuators and joint limits (the ranges are
+returned for the reference, never enforced), geoms (the inertias come from
+the bodies' inertials as MuJoCo compiled them).
+
+MuJoCo is the optional dependency ``asmc-jax[mujoco]``.
+"""
+
+import os
+import pathlib
+from typing import NamedTuple, Optional, Union
+
+import numpy as np
+
+from asmc_jax.model import chain as chain_lib
+from asmc_jax.model import robot as robot_lib
+
+MODELS_DIR = pathlib.Path(__file__).parents[1] / "data" / "robots"
+SHIPPED = {"irb120": None, "ur5e": "ur5e.xml", "panda": "panda.urdf"}
+
+
+class LoadedRobot(NamedTuple):
+  """A robot read by ``load_robot``.
+
+  Attributes:
+    robot: the ``SerialChain`` (or, for ``"irb120"``, the DH ``Robot``).
+    name: the model's name.
+    joint_names: n names.
+    joint_range: (n, 2) [rad] lower and upper limits; +-inf where unlimited.
+    notes: what the file holds that the chain ignores.
+  """
+
+  robot: object
+  name: str
+  joint_names: tuple[str, ...]
+  joint_range: np.ndarray
+  notes: tuple[str, ...]
+
+
+def _mujoco():
+  try:
+    import mujoco  # pylint: disable=import-outside-toplevel
+  except ImportError as err:
+    raise ImportError("reading MJCF or URDF needs MuJoCo: pip install 'asmc-jax[mujoco]'") \
+        from err
+  return mujoco
+
+
+# --- Rigid transforms (rotation, translation) in float64 ------------------------
+
+
+def _quat_to_mat(q) -> np.ndarray:
+  w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
+  return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                   [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                   [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+_FLIP_X = np.diag([1.0, -1.0, -1.0])  # Rx(pi)
+
+
+def _z_to(axis) -> np.ndarray:
+  """A rotation taking z onto the unit ``axis``: the shortest one for a_z >= 0.
+
+  For a_z < 0 it is Rx(pi) times the shortest rotation onto Rx(pi) a (whose
+  z is positive), so no division by 1 + a_z near 0 occurs.
+  """
+  a = np.asarray(axis, float) / np.linalg.norm(axis)
+  if np.array_equal(a, [0.0, 0.0, 1.0]):
+    return np.eye(3)
+  if a[2] < 0.0:
+    return _FLIP_X @ _z_to(_FLIP_X @ a)
+  v = np.cross([0.0, 0.0, 1.0], a)
+  skew = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+  return np.eye(3) + skew + skew @ skew / (1.0 + a[2])
+
+
+def _rot_z(angle: float) -> np.ndarray:
+  if angle == 0.0:
+    return np.eye(3)
+  c, s = np.cos(angle), np.sin(angle)
+  return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class _Frame(NamedTuple):
+  rot: np.ndarray
+  pos: np.ndarray
+
+  def __matmul__(self, other: "_Frame") -> "_Frame":
+    return _Frame(self.rot @ other.rot, self.pos + self.rot @ other.pos)
+
+  def inverse(self) -> "_Frame":
+    return _Frame(self.rot.T, -self.rot.T @ self.pos)
+
+
+_IDENTITY = _Frame(np.eye(3), np.zeros(3))
+
+
+def _body_frame(model, b: int) -> _Frame:
+  return _Frame(_quat_to_mat(model.body_quat[b]), np.array(model.body_pos[b], float))
+
+
+def _body_inertia(model, b: int, frame: _Frame):
+  """(mass, centroid, central inertia) of body b, expressed in ``frame`` (which places b)."""
+  principal = _quat_to_mat(model.body_iquat[b])
+  rot = frame.rot @ principal
+  return (float(model.body_mass[b]), frame.pos + frame.rot @ model.body_ipos[b],
+          rot @ np.diag(model.body_inertia[b]) @ rot.T)
+
+
+def _combine(parts):
+  """Mass, centroid and central inertia of rigidly joined parts [(m, c, I), ...]."""
+  mass = sum(m for m, _, _ in parts)
+  if mass <= 0:
+    return 0.0, np.zeros(3), np.zeros((3, 3))
+  com = sum(m * c for m, c, _ in parts) / mass
+  inertia = np.zeros((3, 3))
+  for m, c, i in parts:
+    r = c - com
+    inertia += i + m * (r @ r * np.eye(3) - np.outer(r, r))
+  return mass, com, inertia
+
+
+# --- The chain from a compiled MjModel --------------------------------------------
+
+
+_JOINT_TYPES = {0: "free", 1: "ball", 2: "slide", 3: "hinge"}
+
+
+def _name(mujoco, model, kind, i: int) -> str:
+  return mujoco.mj_id2name(model, kind, i) or f"#{i}"
+
+
+def _chain_bodies(mujoco, model) -> list[int]:
+  """The bodies with a joint, base to tip; errors for what a serial revolute chain is not."""
+  body_name = lambda b: _name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, b)
+  for j in range(model.njnt):
+    kind = _JOINT_TYPES.get(int(model.jnt_type[j]), str(model.jnt_type[j]))
+    if kind != "hinge":
+      what = "a floating base" if kind == "free" else f"a {kind} joint"
+      raise ValueError(f"joint {_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j)!r} of body "
+                       f"{body_name(int(model.jnt_bodyid[j]))!r} is {what}; only hinge "
+                       "(revolute) joints in a fixed-base serial chain are supported")
+  for b in range(model.nbody):
+    if model.body_jntnum[b] > 1:
+      raise ValueError(f"body {body_name(b)!r} has {int(model.body_jntnum[b])} joints; a "
+                       "serial chain needs one hinge per body")
+  if model.neq:
+    raise ValueError(f"the model has {model.neq} equality constraint(s) (a closed chain); only "
+                     "open serial chains are supported")
+  if model.ntendon:
+    raise ValueError(f"the model has {model.ntendon} tendon(s); tendons are not supported")
+  moving = [b for b in range(1, model.nbody) if model.body_jntnum[b] == 1]
+  if not moving:
+    raise ValueError("the model has no joint; a serial chain needs at least one hinge")
+
+  def moving_parent(b: int) -> int:
+    p = int(model.body_parentid[b])
+    while p and model.body_jntnum[p] == 0:
+      p = int(model.body_parentid[p])
+    return p
+
+  order, children = [], {}
+  for b in moving:
+    children.setdefault(moving_parent(b), []).append(b)
+  parent = 0
+  while parent in children:
+    below = children[parent]
+    if len(below) > 1:
+      names = ", ".join(repr(body_name(b)) for b in below)
+      raise ValueError(f"bodies {names} both hang below {body_name(parent)!r}: the model is a "
+                       "tree, not a serial chain")
+    parent = below[0]
+    order.append(parent)
+  if len(order) != len(moving):
+    raise ValueError("the jointed bodies do not form one chain from the world")
+  return order
+
+
+def _placement_in(model, b: int, ancestor: int) -> _Frame:
+  """Body b's frame in ``ancestor``'s (at qpos0), through the bodies between them.
+
+  ``ancestor`` must be b or above it, with no joint in between.
+  """
+  frame = _IDENTITY
+  while b != ancestor:
+    frame = _body_frame(model, b) @ frame
+    b = int(model.body_parentid[b])
+  return frame
+
+
+def _first_link_at_or_above(model, b: int) -> int:
+  """The first body with a joint at or above b (0, the world, if none)."""
+  while b and model.body_jntnum[b] == 0:
+    b = int(model.body_parentid[b])
+  return b
+
+
+def _welded_below(model, link: int) -> list[int]:
+  """Joint-less bodies welded to ``link`` (not below another jointed body)."""
+  out = []
+  for b in range(1, model.nbody):
+    if model.body_jntnum[b]:
+      continue
+    p = int(model.body_parentid[b])
+    while p and model.body_jntnum[p] == 0:
+      p = int(model.body_parentid[p])
+    if p == link:
+      out.append(b)
+  return out
+
+
+def _on_last_link(mujoco, model, body: int, last: int, what: str) -> int:
+  if _first_link_at_or_above(model, body) != last:
+    raise ValueError(f"{what} is on body {_name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, body)!r}, "
+                     "which does not move with the last link "
+                     f"{_name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, last)!r}; the tool must "
+                     "be on the last link or a body welded to it")
+  return body
+
+
+def _tool_frame(mujoco, model, last: int, tool: Optional[str]) -> _Frame:
+  """The tool frame in the last link's body frame."""
+  names = [tool] if tool else ["tool"]
+  for name in names:
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    if site >= 0:
+      frame = _Frame(_quat_to_mat(model.site_quat[site]), np.array(model.site_pos[site], float))
+      body = _on_last_link(mujoco, model, int(model.site_bodyid[site]), last, f"site {name!r}")
+      return _placement_in(model, body, last) @ frame
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if body >= 0:
+      return _placement_in(model, _on_last_link(mujoco, model, body, last, f"body {name!r}"),
+                           last)
+  if tool:
+    raise ValueError(f"tool={tool!r} names no site or body of the model")
+  welded = _welded_below(model, last)
+  leaves = [b for b in welded if not any(int(model.body_parentid[c]) == b for c in welded)]
+  if len(leaves) == 1:
+    return _placement_in(model, leaves[0], last)
+  return _IDENTITY
+
+
+def _joint_anchor(model, b: int) -> _Frame:
+  """J in body b's frame: at the hinge anchor, z on its axis (fixed to the body)."""
+  j = int(model.body_jntadr[b])
+  return _Frame(_z_to(model.jnt_axis[j]), np.array(model.jnt_pos[j], float))
+
+
+def _joint_ref(model, b: int) -> float:
+  """The hinge's qpos at which body b has its pose in the file (MuJoCo's ref, qpos0)."""
+  j = int(model.body_jntadr[b])
+  return float(model.qpos0[model.jnt_qposadr[j]])
+
+
+def _notes(mujoco, model) -> tuple[str, ...]:
+  notes = []
+  for label, values in (("damping", model.dof_damping), ("armature", model.dof_armature),
+                        ("friction loss", model.dof_frictionloss),
+                        ("stiffness", model.jnt_stiffness)):
+    if np.any(np.asarray(values) != 0):
+      notes.append(f"joint {label} {np.asarray(values).tolist()} is ignored")
+  if np.any(np.asarray(model.body_gravcomp) != 0):
+    notes.append(f"gravity compensation (body gravcomp) {np.asarray(model.body_gravcomp).tolist()} "
+                 "is ignored")
+  if model.nu:
+    notes.append(f"{model.nu} actuator(s) ignored: torques are applied directly")
+  if np.any(model.jnt_limited):
+    notes.append("joint ranges are read for the reference only, never enforced")
+  return tuple(notes)
+
+
+def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
+                dtype) -> tuple[chain_lib.SerialChain, tuple[str, ...], np.ndarray]:
+  g = np.asarray(model.opt.gravity, float)
+  if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+    g = np.zeros(3)
+  if gravity is None:
+    if g[0] != 0.0 or g[1] != 0.0 or g[2] > 0.0:
+      raise ValueError(f"gravity {g.tolist()} is not allowed; it must point along -z of the "
+                       "world (or pass gravity=)")
+    gravity = -g[2]
+  links = _chain_bodies(mujoco, model)
+  anchors = [_joint_anchor(model, b) for b in links]
+  rotation, translation, mass, com, inertia = [], [], [], [], []
+  parent, parent_anchor = 0, _IDENTITY
+  for b, anchor in zip(links, anchors):
+    # MuJoCo turns the body about the hinge by qpos - ref; for q_i = qpos, J_i at q_i = 0
+    # is the body-fixed anchor frame of the file pose turned back by ref.
+    placement = parent_anchor.inverse() @ _placement_in(model, b, parent) @ anchor
+    placement = placement @ _Frame(_rot_z(-_joint_ref(model, b)), np.zeros(3))
+    rotation.append(placement.rot)
+    translation.append(placement.pos)
+    to_joint = anchor.inverse()
+    parts = [_body_inertia(model, w, to_joint @ _placement_in(model, w, b))
+             for w in [b] + _welded_below(model, b)]
+    m, c, i = _combine(parts)
+    body_name = _name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, b)
+    if m <= 0:
+      raise ValueError(f"body {body_name!r} (with its welded bodies) has mass {m}; every "
+                       "link needs a mass > 0")
+    mass.append(m)
+    com.append(c)
+    inertia.append(0.5 * (i + i.T))
+    parent, parent_anchor = b, anchor
+  tool_frame = parent_anchor.inverse() @ _tool_frame(mujoco, model, parent, tool)
+  result = chain_lib.chain(np.stack(rotation), np.stack(translation), np.array(mass),
+                           np.stack(com), np.stack(inertia), gravity, tool_frame.rot,
+                           tool_frame.pos, dtype=dtype)
+  joints = [int(model.body_jntadr[b]) for b in links]
+  names = tuple(_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints)
+  ranges = np.array([model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
+                     for j in joints], float)
+  return result, names, ranges
+
+
+def _check_no_mesh_inertia(mujoco, spec) -> None:
+  """Refuses a body whose compiled inertia would come from the mesh geoms dropped here."""
+  mode = spec.compiler.inertiafromgeom
+  for geom in spec.geoms:
+    if geom.type != mujoco.mjtGeom.mjGEOM_MESH or geom.mass == 0 or geom.density == 0:
+      continue
+    body = geom.parent
+    if mode == mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_TRUE or (
+        mode == mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_AUTO and not body.explicitinertial):
+      raise ValueError(f"body {body.name or '#' + str(body.id)!r} takes its inertia from mesh "
+                       f"geom {geom.name or geom.meshname!r}, and meshes are not loaded; give the "
+                       "body an <inertial> (and compiler inertiafromgeom other than \"true\")")
+
+
+def _compile(source: Union[str, os.PathLike], is_path: bool):
+  mujoco = _mujoco()
+  where = source if is_path else "the model"
+  try:
+    spec = mujoco.MjSpec.from_file(str(source)) if is_path else mujoco.MjSpec.from_string(source)
+  except ValueError as err:
+    raise ValueError(f"MuJoCo cannot read {where}: {err}") from None
+  _check_no_mesh_inertia(mujoco, spec)
+  spec.compiler.fusestatic = False
+  spec.compiler.discardvisual = True
+  for geom in list(spec.geoms):
+    if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+      spec.delete(geom)
+  for mesh in list(spec.meshes):
+    spec.delete(mesh)
+  try:
+    model = spec.compile()
+  except ValueError as err:
+    raise ValueError(f"MuJoCo cannot compile {where}: {err}") from None
+  return mujoco, model
+
+
+def _is_path(source) -> bool:
+  return isinstance(source, os.PathLike) or (isinstance(source, str)
+                                             and not source.lstrip().startswith("<"))
+
+
+def _load(source, tool, gravity, dtype):
+  if _is_path(source) and not pathlib.Path(source).is_file():
+    raise ValueError(f"model file {str(source)!r} does not exist")
+  mujoco, model = _compile(source, _is_path(source))
+  chain, names, ranges = _from_model(mujoco, model, tool, gravity, dtype)
+  return chain, names, ranges, _notes(mujoco, model), model
+
+
+def from_mjcf(source: Union[str, os.PathLike], tool: Optional[str] = None,
+              gravity: Optional[float] = None, dtype=None) -> chain_lib.SerialChain:
+  """The ``SerialChain`` of an MJCF model: a path or the XML text itself.
+
+  Args:
+    source: path to an ``.xml`` file, or MJCF text (starting with ``<``).
+    tool: site or body that is the tool frame (default: see the module doc).
+    gravity: magnitude along -z [m/s^2]; default the file's.
+    dtype: the chain's floating dtype (JAX's default float).
+  """
+  return _load(source, tool, gravity, dtype)[0]
+
+
+def from_urdf(path: Union[str, os.PathLike], tool: Optional[str] = None,
+              gravity: Optional[float] = None, dtype=None) -> chain_lib.SerialChain:
+  """The ``SerialChain`` of a URDF file (MuJoCo's URDF import; meshes are dropped)."""
+  return _load(path, tool, gravity, dtype)[0]
+
+
+def model_path(name: str) -> pathlib.Path:
+  """The file of a shipped model (``"ur5e"``, ``"panda"``)."""
+  if name not in SHIPPED or SHIPPED[name] is None:
+    files = [k for k, v in SHIPPED.items() if v]
+    raise ValueError(f"robot {name!r} is not a shipped model file; choose one of {files}")
+  return MODELS_DIR / SHIPPED[name]
+
+
+def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
+               gravity: Optional[float] = None, dtype=None) -> LoadedRobot:
+  """A robot by shipped name (``SHIPPED``) or from an MJCF / URDF file.
+
+  ``"irb120"`` is the paper's DH ``Robot`` (``asmc_jax.irb120``, no ranges:
+  its reference is the paper's eq. (24)); other names and files give a
+  ``SerialChain``.
+  """
+  if isinstance(source, str) and source in SHIPPED:
+    if SHIPPED[source] is None:
+      names = tuple(f"joint{i + 1}" for i in range(6))
+      unlimited = np.full((6, 2), [-np.inf, np.inf])
+      return LoadedRobot(robot_lib.irb120(dtype), "irb120", names, unlimited, ())
+    source = model_path(source)
+  elif isinstance(source, str) and not _is_path(source):
+    raise ValueError("load_robot takes a shipped name or a file path; pass MJCF text to "
+                     "from_mjcf")
+  elif not pathlib.Path(source).is_file():
+    raise ValueError(f"robot={str(source)!r} is neither a file nor a shipped model; "
+                     f"choose a path or one of {list(SHIPPED)}")
+  chain, names, ranges, notes, model = _load(source, tool, gravity, dtype)
+  mujoco = _mujoco()
+  name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MODEL, 0) or pathlib.Path(source).stem
+  return LoadedRobot(chain, name, names, ranges, notes)
+

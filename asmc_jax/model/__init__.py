@@ -1,0 +1,5 @@
+"""The robot, its faults and its reference: parameter pytrees and their constructors.
+
+Nothing here imports JAX at package import: ``asmc_jax.model.paper`` (the paper's
+numbers) is read by the command line before JAX loads.
+"""

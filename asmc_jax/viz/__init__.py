@@ -1,0 +1,1 @@
+"""Figures and animations of rollouts and sweeps (matplotlib, MuJoCo rendering)."""
