@@ -124,16 +124,25 @@ def check_nonnegative(name: str, value) -> None:
 
 
 def check_floating(name: str, tree) -> None:
-  """Every leaf of ``tree`` is a floating-point array (Python floats allowed)."""
+  """Every leaf of ``tree`` is a float32 or float64 array (Python floats allowed).
+
+  Narrower floats (float16, bfloat16, float8) are refused rather than upcast: at
+  three significant digits the dynamics and the metrics would be silently wrong,
+  and an upcast would hide that the caller's arrays are not what they meant.
+  """
   leaves, _ = jax.tree.flatten_with_path(tree)
   for path, leaf in leaves:
     if isinstance(leaf, float):
       continue
     dtype = _dtype(leaf)
+    label = name + jax.tree_util.keystr(path)
     if not jnp.issubdtype(dtype, jnp.floating):
-      label = name + jax.tree_util.keystr(path)
       raise ValueError(f"{label} has dtype {dtype}; parameters must be floating-point "
                        "arrays (float32 or float64), e.g. jnp.asarray(x, jnp.float32)")
+    if jnp.finfo(dtype).bits < 32:
+      raise ValueError(f"{label} has dtype {dtype}, which is not allowed; parameters must be "
+                       "float32 or float64 (narrower floats keep about three digits), e.g. "
+                       "jnp.asarray(x, jnp.float32)")
 
 
 def check_batch_axes(name: str, tree, unbatched_ndim) -> None:

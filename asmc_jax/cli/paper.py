@@ -64,14 +64,17 @@ def _config(args):
                        transient=args.transient, record_every=1)
 
 
-def _load_gains(path, dtype):
+def _load_gains(path, dtype, robot=None):
+  """The gains file's gains, by controller, for ``robot`` (None: the paper's IRB 120)."""
   if path is None:
     return None
   if not os.path.isfile(path):
     raise FileNotFoundError(f"--gains {path}: no such file")
   from asmc_jax.io.gains import load_gains  # pylint: disable=import-outside-toplevel
 
-  loaded = load_gains(path, num_joints=paper.NUM_JOINTS, robot="irb120")
+  num_joints = paper.NUM_JOINTS if robot is None else robot.robot.num_joints
+  name = "irb120" if robot is None else robot.name
+  loaded = load_gains(path, dtype=dtype, num_joints=num_joints, robot=name)
   renamed = {name.upper(): g for name, g in loaded.items()}
   unknown = set(renamed) - {"SMC", "ASMC"}
   if unknown:
@@ -160,8 +163,8 @@ def run(args: argparse.Namespace) -> int:
   out = args.out
   if os.path.exists(out) and not os.path.isdir(out):
     raise NotADirectoryError(f"--out {out} exists and is not a folder")
-  gains = _load_gains(args.gains, args.dtype)
   loaded = _load_robot(args)
+  gains = _load_gains(args.gains, args.dtype, loaded)
   from asmc_jax.studies import paper_case as case_study  # pylint: disable=import-outside-toplevel
 
   case_study.check_inputs(config, gains, args.plant_error, loaded)  # before anything is written

@@ -85,6 +85,9 @@ class RolloutConfig:
     validation.check_int("plant_substeps", self.plant_substeps, minimum=1)
     validation.check_int("record_every", self.record_every, minimum=0)
     validation.check_finite_scalar("transient", self.transient)
+    if self.transient < 0:
+      raise ValueError(f"transient={self.transient} is not allowed; the metrics' window starts "
+                       "at transient >= 0 s")
     validation.check_positive_scalar("position_limit", self.position_limit)
     validation.check_positive_scalar("velocity_limit", self.velocity_limit)
     validation.check_int("checkpoint_every", self.checkpoint_every, minimum=0)

@@ -82,6 +82,7 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
     batched).
   """
   validation.check_choice("engine", engine, table.CHOICES)
+  validation.check_robot("model", model)  # before its fields are read
   n = model.num_joints
   dtype = model.mass.dtype
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)

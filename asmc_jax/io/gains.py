@@ -19,7 +19,8 @@ robot's name and n). For SMC
 ``psi0`` is psi_hat(0) of eq. (8) and ``delta`` the adaptation speeds of
 eq. (11). ``alpha`` and ``boundary`` must be > 0, ``psi0`` and ``delta`` >= 0.
 ASMC gains may also hold ``psi_max`` (``Gains.psi_max``: the bound of the
-projected adaptive law, >= psi0); a file without it is the paper's unbounded law.
+projected adaptive law, > 0 and >= psi0); a file without it is the paper's
+unbounded law. Every number must be finite in the dtype it is loaded as.
 """
 
 import collections
@@ -56,10 +57,32 @@ def _check_values(where: str, values, num_joints: Optional[int]) -> list[float]:
     raise ValueError(f"{where} must be {expected} numbers (one per joint); got {length!r}")
   out = []
   for i, v in enumerate(values):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
       raise ValueError(f"{where}[{i}]={v!r} is not a finite number")
-    out.append(float(v))
+    try:
+      value = float(v)
+    except OverflowError:  # an integer of hundreds of digits
+      raise ValueError(f"{where}[{i}]={_short(v)} is not allowed; it is beyond the range of "
+                       "a float64") from None
+    if not math.isfinite(value):
+      raise ValueError(f"{where}[{i}]={v!r} is not a finite number")
+    out.append(value)
   return out
+
+
+def _short(value) -> str:
+  text = repr(value)
+  return text if len(text) <= 40 else f"{text[:20]}...({len(text)} digits)"
+
+
+def _check_dtype_range(controller: str, values: dict[str, list[float]], dtype) -> None:
+  """Every gain representable (finite) in ``dtype``: 1e300 is no float32 gain."""
+  largest = float(np.finfo(dtype).max)
+  for field, column in values.items():
+    for i, v in enumerate(column):
+      if abs(v) > largest:
+        raise ValueError(f"{controller}.{field}[{i}]={v:g} is not allowed in "
+                         f"{np.dtype(dtype).name}; its largest number is {largest:.4g}")
 
 
 def _check_gains_dict(controller: str, entry,
@@ -69,6 +92,10 @@ def _check_gains_dict(controller: str, entry,
   if not isinstance(entry, Mapping):
     raise ValueError(f"gains[{controller!r}] must be an object with keys {REQUIRED}")
   missing = [f for f in REQUIRED if f not in entry]
+  nulls = [f for f in REQUIRED if f in entry and entry[f] is None]
+  if nulls:
+    raise ValueError(f"{controller}.{nulls[0]}=null is not allowed; it must be a list of "
+                     "numbers (one per joint)")
   unknown = [k for k in entry if k not in REQUIRED + OPTIONAL]
   if missing or unknown:
     raise ValueError(f"gains[{controller!r}]: missing keys {missing}, unknown keys "
@@ -91,6 +118,10 @@ def _check_gains_dict(controller: str, entry,
                      "(use the 'asmc' key for adaptive gains)")
   if "psi_max" in values:
     for i, (cap, start) in enumerate(zip(values["psi_max"], values["psi0"])):
+      if cap <= 0:
+        raise ValueError(f"{controller}.psi_max[{i}]={cap} is not allowed; it must be > 0 "
+                         "(a bound of 0 switches the adaptive term off; leave psi_max out "
+                         "for the paper's unbounded law)")
       if cap < start:
         raise ValueError(f"{controller}.psi_max[{i}]={cap} is not allowed; it must be >= "
                          f"{controller}.psi0[{i}]={start}")
@@ -153,8 +184,9 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
   Raises:
     FileNotFoundError: no such file.
     ValueError: not JSON, unknown format, no controller, lists of different
-      lengths or not of ``num_joints``, alpha or boundary <= 0, psi0 or
-      delta < 0, SMC with delta != 0, psi_max < psi0.
+      lengths or not of ``num_joints``, a null or a number beyond float64 or
+      beyond ``dtype``, alpha or boundary <= 0, psi0 or delta < 0, SMC with
+      delta != 0, psi_max <= 0 or < psi0.
   """
   path = os.fspath(path)
   with open(path, encoding="utf-8") as f:
@@ -188,6 +220,9 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
               if isinstance(made_for, Mapping) and "name" in made_for else "")
     raise ValueError(f"{path} holds gains for {n} joints{origin}; {what} has {num_joints} "
                      "joints: give a gains file of this robot")
+  dtype = jnp.zeros((), dtype).dtype  # None: JAX's default float
+  for c, v in values.items():
+    _check_dtype_range(c, v, dtype)
   return {c: Gains(**{f: jnp.asarray(x, dtype) for f, x in v.items()})
           for c, v in values.items()}
 

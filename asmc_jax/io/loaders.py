@@ -39,8 +39,10 @@ the bodies' inertials as MuJoCo compiled them).
 MuJoCo is the optional dependency ``asmc-jax[mujoco]``.
 """
 
+import math
 import os
 import pathlib
+import re
 from typing import NamedTuple, Optional, Union
 
 import numpy as np
@@ -161,7 +163,25 @@ _JOINT_TYPES = {0: "free", 1: "ball", 2: "slide", 3: "hinge"}
 
 
 def _name(mujoco, model, kind, i: int) -> str:
-  return mujoco.mj_id2name(model, kind, i) or f"#{i}"
+  """The name of object ``i`` of ``kind`` (``#i`` if it has none); a name whose bytes
+  are not UTF-8 is kept, its odd bytes written as ``\\xNN``."""
+  try:
+    return mujoco.mj_id2name(model, kind, i) or f"#{i}"
+  except UnicodeDecodeError:
+    addresses = {mujoco.mjtObj.mjOBJ_MODEL: [0], mujoco.mjtObj.mjOBJ_BODY: model.name_bodyadr,
+                 mujoco.mjtObj.mjOBJ_JOINT: model.name_jntadr,
+                 mujoco.mjtObj.mjOBJ_SITE: model.name_siteadr}
+    start = int(addresses[kind][i])
+    raw = bytes(model.names[start:]).split(b"\0", 1)[0]
+    return raw.decode("utf-8", errors="backslashreplace") or f"#{i}"
+
+
+def _check_finite(what: str, **values) -> None:
+  """Refuses a quantity of the file that is not finite (MuJoCo compiles inf and NaN)."""
+  for name, value in values.items():
+    if not np.all(np.isfinite(value)):
+      raise ValueError(f"{what} has {name} {np.asarray(value).tolist()}, which is not "
+                       "allowed; every mass, inertia, centroid and origin must be finite")
 
 
 def _chain_bodies(mujoco, model) -> list[int]:
@@ -322,13 +342,18 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
     # is the body-fixed anchor frame of the file pose turned back by ref.
     placement = parent_anchor.inverse() @ _placement_in(model, b, parent) @ anchor
     placement = placement @ _Frame(_rot_z(-_joint_ref(model, b)), np.zeros(3))
+    body_name = _name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, b)
+    _check_finite(f"body {body_name!r}", **{"origin (position in its parent)": placement.pos,
+                                            "orientation in its parent": placement.rot})
     rotation.append(placement.rot)
     translation.append(placement.pos)
     to_joint = anchor.inverse()
     parts = [_body_inertia(model, w, to_joint @ _placement_in(model, w, b))
              for w in [b] + _welded_below(model, b)]
-    m, c, i = _combine(parts)
-    body_name = _name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, b)
+    with np.errstate(invalid="ignore", over="ignore"):
+      m, c, i = _combine(parts)
+    _check_finite(f"body {body_name!r} (with its welded bodies)", mass=m, centroid=c,
+                  inertia=i)
     if m <= 0:
       raise ValueError(f"body {body_name!r} (with its welded bodies) has mass {m}; every "
                        "link needs a mass > 0")
@@ -337,6 +362,7 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
     inertia.append(0.5 * (i + i.T))
     parent, parent_anchor = b, anchor
   tool_frame = parent_anchor.inverse() @ _tool_frame(mujoco, model, parent, tool)
+  _check_finite("the tool frame", position=tool_frame.pos, orientation=tool_frame.rot)
   result = chain_lib.chain(np.stack(rotation), np.stack(translation), np.array(mass),
                            np.stack(com), np.stack(inertia), gravity, tool_frame.rot,
                            tool_frame.pos, dtype=dtype)
@@ -361,14 +387,53 @@ def _check_no_mesh_inertia(mujoco, spec) -> None:
                        "body an <inertial> (and compiler inertiafromgeom other than \"true\")")
 
 
+# Attributes that hold names or words, never numbers (a joint may be named "nan").
+_WORD_ATTRIBUTES = {"name", "model", "class", "childclass", "joint", "joint1", "joint2", "link",
+                    "parent", "child", "body", "body1", "body2", "site", "material", "mesh",
+                    "file", "filename", "meshdir", "texturedir", "assetdir", "type", "target",
+                    "texture", "hfield", "tendon", "actuator", "prefix", "key"}
+_ATTRIBUTE = re.compile(r'([\w:.-]+)\s*=\s*(?:"([^"]*)"|\'([^\']*)\')')
+
+
+def _check_numbers_finite(text: str, where: str) -> None:
+  """Refuses an attribute of numbers holding inf or NaN: MuJoCo compiles both, reading a
+  NaN as "not given" (a NaN centroid becomes 0) and an inf as itself."""
+  for match in _ATTRIBUTE.finditer(text):
+    attribute, value = match.group(1), match.group(2) if match.group(2) is not None else match.group(3)
+    if attribute.split(":")[-1] in _WORD_ATTRIBUTES:
+      continue
+    try:
+      numbers = [float(token) for token in value.split()]
+    except ValueError:
+      continue
+    if numbers and not all(math.isfinite(x) for x in numbers):
+      line = text.count("\n", 0, match.start()) + 1
+      raise ValueError(f"{where}, line {line}: {attribute}=\"{value}\" is not allowed; every "
+                       "number of a model file must be finite")
+
+
+def _check_joint_ranges(spec) -> None:
+  """Refuses a joint range with lower > upper (MuJoCo would read it as no limit)."""
+  for joint in spec.joints:
+    lower, upper = (float(x) for x in joint.range)
+    if lower > upper:
+      raise ValueError(f"joint {joint.name or '#' + str(joint.id)!r} has the range "
+                       f"lower={lower:g} > upper={upper:g}, which is not allowed; the lower "
+                       "limit must not exceed the upper")
+
+
 def _compile(source: Union[str, os.PathLike], is_path: bool):
   mujoco = _mujoco()
   where = source if is_path else "the model"
+  text = (pathlib.Path(source).read_bytes().decode("utf-8", errors="replace") if is_path
+          else source)
+  _check_numbers_finite(text, str(where))
   try:
     spec = mujoco.MjSpec.from_file(str(source)) if is_path else mujoco.MjSpec.from_string(source)
   except ValueError as err:
     raise ValueError(f"MuJoCo cannot read {where}: {err}") from None
   _check_no_mesh_inertia(mujoco, spec)
+  _check_joint_ranges(spec)
   spec.compiler.fusestatic = False
   spec.compiler.discardvisual = True
   for geom in list(spec.geoms):
@@ -445,6 +510,7 @@ def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
                      f"choose a path or one of {list(SHIPPED)}")
   chain, names, ranges, notes, model = _load(source, tool, gravity, dtype)
   mujoco = _mujoco()
-  name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MODEL, 0) or pathlib.Path(source).stem
+  name = _name(mujoco, model, mujoco.mjtObj.mjOBJ_MODEL, 0)
+  name = pathlib.Path(source).stem if name == "#0" else name
   return LoadedRobot(chain, name, names, ranges, notes)
 

@@ -330,6 +330,16 @@ def _controllers(table: dict, base_dir: Optional[str], gains_override: Optional[
   return out
 
 
+def _check_gains_fit(controllers: dict, dtype: str) -> None:
+  """Every finite gain representable in the sweep's dtype (1e300 is no float32 gain)."""
+  largest = float(np.finfo(dtype).max)
+  for label in controllers["names"]:
+    for field, values in controllers[label].items():
+      if field != "kind" and any(math.isfinite(v) and abs(v) > largest for v in values):
+        schema.fail(f"controllers.{label}.{field}", values,
+                    f"simulation.dtype = {dtype!r} holds numbers up to {largest:.4g}")
+
+
 def _phi(table: dict, size: Optional[int], robot: RobotRef) -> dict:
   n = robot.num_joints
   note = spec_robot.joints_note(robot)
@@ -582,6 +592,7 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
       "run": run,
       "summary": _summary(raw.get("summary", {})),
   }
+  _check_gains_fit(spec["controllers"], simulation["dtype"])
   check_size(spec)
   return spec
 

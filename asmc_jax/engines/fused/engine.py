@@ -988,6 +988,10 @@ def simulate_fused(plant: Robot, model: Robot, gains: controllers.Gains,
     raise ValueError(f"backward_form={backward_form!r} must be one of {list(BACKWARD_FORMS)}")
   if derivatives not in DERIVATIVES:
     raise ValueError(f"derivatives={derivatives!r} must be one of {list(DERIVATIVES)}")
+  if validate:  # the types first: what follows reads their fields
+    validation.check_robot("plant", plant)
+    validation.check_robot("model", model)
+    validation.check_gains(gains, model.num_joints)
   batch = gains.alpha.shape[0]
   if type(plant) is not type(model):  # one prepared form for the kernel's columns
     plant, model = dh.as_chain(plant), dh.as_chain(model)
