@@ -58,6 +58,7 @@ nav:
       - Using the library: guide/library.md
       - Robustness sweeps: guide/sweeps.md
       - Gain autotuning: guide/tuning.md
+      - The real loop: guide/real-loop.md
       - Bring your own robot: guide/robots.md
       - The MJX plant: guide/mjx.md
       - The command line: guide/cli.md
@@ -78,6 +79,7 @@ nav:
       - Headline numbers: results/index.md
       - Benchmarks: results/benchmarks.md
       - Tuning experiments: results/tuning.md
+      - The real loop: results/real-loop.md
       - Optimisation log: results/optimisation-log.md
   - API reference:
       - asmc_jax: api/index.md

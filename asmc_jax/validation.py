@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.model import chain as chain_lib
+from asmc_jax.model import world as world_lib
 
 MIN_DT = 1e-9  # [s]
 MAX_NUM_STEPS = 10**8
@@ -275,15 +276,75 @@ def check_gains(gains, n: int) -> None:
 
 
 def check_fault(fault, n: int) -> None:
-  """phi in [0, 1] with last axis n; finite onset."""
+  """phi in [0, 1] with last axis n; finite onset; and where given, ramp >= 0, period
+  > 0, duty in (0, 1], lock 0 or 1 and a finite bias, per joint ones with last axis n."""
   if not all(hasattr(fault, f) for f in ("phi", "onset")):
     raise ValueError(f"fault={type(fault).__name__} is not allowed; give an "
                      "asmc_jax.Fault (e.g. asmc_jax.pdt(phi))")
   check_floating("fault", fault)
   check_last_axis("fault.phi", fault.phi, n)
-  check_batch_axes("fault", fault, [1, 0])
+  given = [name for name, value in zip(fault._fields, fault) if value is not None]
+  ndim = dict(zip(fault._fields, (1, 0, 0, 0, 0, 1, 1)))
+  check_batch_axes("fault", fault, [ndim[name] for name in given])
   check_in_range("fault.phi", fault.phi, 0.0, 1.0)
-  check_finite("fault.onset", fault.onset)
+  check_finite("fault", fault)
+  if getattr(fault, "ramp", None) is not None:
+    check_nonnegative("fault.ramp", fault.ramp)
+  if (getattr(fault, "period", None) is None) != (getattr(fault, "duty", None) is None):
+    raise ValueError("fault.period and fault.duty go together (an intermittent fault); "
+                     "give both or neither")
+  if getattr(fault, "period", None) is not None:
+    check_positive("fault.period", fault.period)
+    check_positive("fault.duty", fault.duty)
+    check_in_range("fault.duty", fault.duty, 0.0, 1.0)
+  for name in ("lock", "bias"):
+    if getattr(fault, name, None) is not None:
+      check_last_axis(f"fault.{name}", getattr(fault, name), n)
+  if getattr(fault, "lock", None) is not None and not _is_traced(fault.lock):
+    values = np.asarray(fault.lock)
+    bad = (values != 0) & (values != 1)
+    if bad.any():
+      index, v = _first_bad(values, bad)
+      raise ValueError(f"fault.lock{list(index)}={v} is not allowed; it must be 0 (free) or "
+                       "1 (locked)")
+
+
+def check_world(world, n: int, config=None) -> None:
+  """A ``World``: torque and rate limits > 0 (inf: none), lags, encoder counts and
+  noise >= 0 and finite, counts whole, cutoffs > 0, a known velocity estimate, delays
+  whole and >= 0 and shorter than the horizon; per-joint fields with last axis n (as
+  ``world.as_arrays`` makes them)."""
+  if not isinstance(world, world_lib.World):
+    raise ValueError(f"world={type(world).__name__} is not allowed; give an "
+                     "asmc_jax.World (e.g. asmc_jax.realistic_world())")
+  check_choice("world.velocity", world.velocity, world_lib.VELOCITY_ESTIMATES)
+  check_int("world.measurement_delay", world.measurement_delay, minimum=0)
+  check_int("world.command_delay", world.command_delay, minimum=0)
+  if config is not None:
+    for name in ("measurement_delay", "command_delay"):
+      delay = getattr(world, name)
+      if delay >= config.num_steps:
+        raise ValueError(f"world.{name}={delay} is not allowed; a delay must be shorter "
+                         f"than the horizon's {config.num_steps} control periods")
+  for name in world_lib.PER_JOINT:
+    value = getattr(world, name)
+    check_last_axis(f"world.{name}", value, n)
+    if not _is_traced(value) and np.isnan(np.asarray(value)).any():
+      index, v = _first_bad(np.asarray(value), np.isnan(np.asarray(value)))
+      raise ValueError(f"world.{name}{list(index)}={v} is not allowed; it must be a number")
+  check_positive("world.torque_limit", world.torque_limit)
+  check_positive("world.rate_limit", world.rate_limit)
+  check_positive("world.velocity_cutoff", world.velocity_cutoff)
+  for name in ("drive_lag", "encoder_counts", "noise_std"):
+    check_nonnegative(f"world.{name}", getattr(world, name))
+    check_finite(f"world.{name}", getattr(world, name))
+  if not _is_traced(world.encoder_counts):
+    counts = np.asarray(world.encoder_counts)
+    bad = counts != np.round(counts)
+    if bad.any():
+      index, v = _first_bad(counts, bad)
+      raise ValueError(f"world.encoder_counts{list(index)}={v} is not allowed; it must be a "
+                       "whole number of counts per revolution (0: exact angles)")
 
 
 def check_state(name: str, value, n: int) -> None:

@@ -60,6 +60,12 @@ def _compile_fast_in_this_process() -> str:
 
 # A subprocess whose numbers must equal this process's bit for bit compiles with these.
 IN_PROCESS_XLA_FLAGS = _compile_fast_in_this_process()
+
+
+@pytest.fixture(name="in_process_xla_flags")
+def _in_process_xla_flags() -> str:
+  """``IN_PROCESS_XLA_FLAGS`` for a test that starts such a subprocess."""
+  return IN_PROCESS_XLA_FLAGS
 jax.config.update("jax_enable_x64", True)
 
 

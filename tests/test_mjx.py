@@ -293,3 +293,21 @@ def test_sweep_with_the_mjx_plant_matches_the_jax_plant():
   assert not with_mjx["diverged"].values.any()
   iae = with_mjx["iae"].values.reshape(2, -1)
   assert np.abs(iae[0] - iae[1]).max() > 0  # two different plants and faults
+
+
+def test_a_world_runs_with_the_mjx_plant_as_with_the_jax_plant():
+  """A two-link chain of the IRB 120 in a world with every element on and a lock fault:
+  the MJX plant's states equal the pure-JAX plant's within 1e-6 rad."""
+  nominal, gains, fault, reference = _paper_setup(joints=(0, 1))
+  fault = aj.lock_fault([1], 2, onset=0.02, dtype=jnp.float64)
+  world = aj.World(torque_limit=20.0, rate_limit=5e3, drive_lag=2e-3, encoder_counts=2.0**16,
+                   noise_std=1e-5, velocity="filtered", velocity_cutoff=100.0,
+                   measurement_delay=1, command_delay=1, seed=4)
+  q = {}
+  for backend in ("mjx", "jax"):
+    config = aj.RolloutConfig(plant=backend, record_every=1, **SHORT)
+    result = aj.simulate(aj.scale_parameters(nominal, 1.1), nominal, gains, fault,
+                         reference, config, world=world)
+    q[backend] = np.asarray(result.series.q)
+  np.testing.assert_allclose(q["mjx"], q["jax"], rtol=0, atol=1e-6)
+  assert np.abs(q["jax"][0, -1] - q["jax"][0, 0]).max() > 1e-4  # the arm moved

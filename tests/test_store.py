@@ -19,7 +19,6 @@ from asmc_jax import sweep
 from asmc_jax.sweep.plan import expand
 from asmc_jax.sweep.store import ChunkGrid, StoreDamagedError, ZarrStore
 
-from conftest import IN_PROCESS_XLA_FLAGS  # pylint: disable=wrong-import-order
 from test_sweep import TINY, TINY_TOML, _env, run_concurrently  # pylint: disable=wrong-import-order
 
 SUBPROCESS_TIMEOUT = 600
@@ -139,7 +138,8 @@ def test_stale_creation_folders_are_removed(tmp_path):
   assert not stale.exists() and live.exists()
 
 
-def test_two_concurrent_runs_into_one_store_split_the_chunks(good, tmp_path):
+def test_two_concurrent_runs_into_one_store_split_the_chunks(good, tmp_path,
+                                                            in_process_xla_flags):
   """Two `asmc sweep` processes at once: each chunk runs once, the result is identical."""
   (tmp_path / "tiny.toml").write_text(TINY_TOML)
   out = tmp_path / "shared.zarr"
@@ -157,7 +157,7 @@ sys.exit(main(sys.argv[1:]))
 """
   # Compiled as the fixture's in-process run was, so that the datasets compare bitwise.
   env = _env(tmp_path,
-             XLA_FLAGS=f"{IN_PROCESS_XLA_FLAGS} --xla_force_host_platform_device_count=1")
+             XLA_FLAGS=f"{in_process_xla_flags} --xla_force_host_platform_device_count=1")
   run_concurrently(
       [[sys.executable, "-c", code, "sweep", "tiny.toml", "--out", str(out), "--no-progress",
         "--cpu-devices", "1", "--summary-json", str(tmp_path / f"run{i}.json")]

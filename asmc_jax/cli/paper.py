@@ -68,9 +68,10 @@ def _load_gains(path, dtype, robot=None):
   """The gains file's gains, by controller, for ``robot`` (None: the paper's IRB 120)."""
   if path is None:
     return None
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f"--gains {path}: no such file")
-  from asmc_jax.io.gains import load_gains  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io.gains import SHIPPED, load_gains  # pylint: disable=import-outside-toplevel
+  if path not in SHIPPED and not os.path.isfile(path):
+    raise FileNotFoundError(f"--gains {path}: no such file (nor a shipped set: "
+                            f"{', '.join(SHIPPED)})")
 
   num_joints = paper.NUM_JOINTS if robot is None else robot.robot.num_joints
   name = "irb120" if robot is None else robot.name

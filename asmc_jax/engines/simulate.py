@@ -12,7 +12,9 @@ from asmc_jax.engines.config import RolloutConfig, RolloutResult
 from asmc_jax.engines.fused import engine as fused
 from asmc_jax.model import faults as faults_lib
 from asmc_jax.model.parameters import unbatched_ndim
+from asmc_jax.model import world as world_lib
 from asmc_jax.model.robot import Robot
+from asmc_jax.model.world import World
 from asmc_jax.plants import plant_params
 
 
@@ -50,7 +52,8 @@ def _broadcast(tree, ndims, batch: int, dtype):
 def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
              fault: faults_lib.Fault, reference, config: RolloutConfig = RolloutConfig(),
              q0=None, qd0=None, engine: str = "xla",
-             batch_bucket: Optional[int] = None) -> RolloutResult:
+             batch_bucket: Optional[int] = None,
+             world: Optional[World] = None) -> RolloutResult:
   """Validated, batched, jit-compiled rollouts on either engine; differentiable.
 
   Every argument may carry one leading batch axis on any of its leaves (e.g.
@@ -76,6 +79,9 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
     batch_bucket: the fused engine's batch buckets (``fused.bucket_size``):
       None, its default; 0, none (inside a jit of your own, whose shapes are
       fixed anyway). The XLA engine compiles once per B.
+    world: the loop's non-idealities (``asmc_jax.World``: torque limits, sensing,
+      delay), its numeric fields scalars, (n,) or (B, n); None: the paper's ideal
+      loop. The fused engine runs the ideal loop only (``engines.table``).
 
   Returns:
     ``RolloutResult`` with a leading batch axis of size B (1 if nothing was
@@ -88,22 +94,28 @@ def simulate(plant: Robot, model: Robot, gains: controllers.Gains,
   q0 = jnp.zeros(n, dtype) if q0 is None else jnp.asarray(q0, dtype)
   qd0 = jnp.zeros(n, dtype) if qd0 is None else jnp.asarray(qd0, dtype)
   validation.check_rollout_inputs(plant, model, gains, fault, q0, qd0, reference)
+  if world is not None:
+    if not isinstance(world, World):
+      validation.check_world(world, n)  # names the wrong type
+    world = world_lib.as_arrays(world, n, dtype)
+    validation.check_world(world, n, config)
   validation.check_float32_steps(config.num_steps, dtype,
                                  f"horizon={config.horizon} with dt={config.dt}")
   args = [("plant", plant, list(unbatched_ndim(plant))),
           ("model", model, list(unbatched_ndim(model))),
           ("gains", gains, [1] * len(jax.tree.leaves(gains))),
-          ("fault", fault, list(faults_lib.UNBATCHED_NDIM)),
+          ("fault", fault, faults_lib.unbatched_ndim(fault)),
           ("reference", reference, [1] * len(jax.tree.leaves(reference))),
-          ("q0", q0, [1]), ("qd0", qd0, [1])]
+          ("q0", q0, [1]), ("qd0", qd0, [1]),
+          ("world", world, [] if world is None else world_lib.ndims(world))]
   batch = max(_batch_size(args), 1)
-  plant, model, gains, fault, reference, q0, qd0 = (
+  plant, model, gains, fault, reference, q0, qd0, world = (
       _broadcast(tree, ndims, batch, dtype) for _, tree, ndims in args)
   chosen = table.resolve(engine, plant=config.plant, record_every=config.record_every,
-                         reference=reference, batch=batch)
+                         reference=reference, batch=batch, world=world, fault=fault)
   if chosen == "fused":
     return fused.simulate_fused(plant, model, gains, fault, reference, config, q0, qd0,
                                 validate=False, batch_bucket=batch_bucket)
   if config.plant != "jax":
     plant = jax.vmap(lambda r: plant_params(config.plant, r))(plant)
-  return xla.simulate_batch(plant, model, gains, fault, reference, config, q0, qd0)
+  return xla.simulate_batch(plant, model, gains, fault, reference, config, q0, qd0, world)

@@ -7,6 +7,12 @@ Each control sample k (t_k = k dt):
   3. the plant integrates eq. (1) from t_k to t_k + dt (RK4 by default, in
      ``plant_substeps`` equal sub-steps).
 
+In a ``World`` (``model.world``) the controller reads what ``control.sensing`` gives
+(encoder, noise, delay, an estimated q') instead of (q_k, q'_k), and the drive
+(``control.actuation``: delay, limits, lag) stands between tau_c and the fault.
+The metrics are then of the true error q_d - q and of the drive's torque (tau_c in
+the ideal world).
+
 ``rollout`` is written for one closed loop; ``simulate_xla`` runs a batch of them.
 """
 
@@ -17,12 +23,13 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax import dynamics
-from asmc_jax.control import controllers
+from asmc_jax.control import actuation, controllers, sensing
 from asmc_jax.control import metrics as metrics_lib
 from asmc_jax.control.integrators import INTEGRATORS
 from asmc_jax.engines.config import RolloutConfig, RolloutResult, Series
 from asmc_jax.model import faults as faults_lib
 from asmc_jax.model.robot import Robot
+from asmc_jax.model.world import World
 from asmc_jax.plants import plant_dynamics
 
 
@@ -32,6 +39,13 @@ class _Carry(NamedTuple):
   qd: jax.Array
   controller: controllers.ControllerState
   metrics: metrics_lib.Accumulator
+  loop: Optional["_LoopState"] = None  # None: the paper's ideal loop and PDT fault
+
+
+class _LoopState(NamedTuple):
+  sensor: sensing.SensorState
+  drive: actuation.DriveState
+  held: jax.Array  # (n,) the torque a locking actuator keeps (faults.locked_torque)
 
 
 def _plant_step(config: RolloutConfig, plant, q, qd, tau_a):
@@ -75,7 +89,8 @@ def _scan_unrecorded(control_step, carry, num_steps: int, block: int):
 def rollout(plant, model: Robot, gains: controllers.Gains,
             fault: faults_lib.Fault, reference, config: RolloutConfig,
             q0: Optional[jax.Array] = None,
-            qd0: Optional[jax.Array] = None) -> RolloutResult:
+            qd0: Optional[jax.Array] = None,
+            world: Optional[World] = None) -> RolloutResult:
   """One closed-loop rollout; pure, so ``vmap`` and ``grad`` apply.
 
   Args:
@@ -87,6 +102,8 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     reference: desired trajectory, any pytree with ``at(t)``.
     config: static options.
     q0, qd0: (n,) initial state; zero by default (the paper's q(0) = q'(0) = 0).
+    world: the loop's non-idealities (``model.world.World``, its per-joint fields
+      (n,), as ``world.as_arrays`` gives them); None: the paper's ideal loop.
 
   Returns:
     metrics and, if ``config.record_every``, the time series.
@@ -100,33 +117,52 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
   if config.plant == "jax":
     plant = dynamics.prepare(plant)
 
+  ideal = world is None and faults_lib.is_pdt(fault)
+  world = World() if world is None else world
+  index = jnp.zeros((), jnp.uint32) if world.rollout is None else world.rollout
+
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
     desired = reference.at(t)
+    if ideal:
+      q_seen, qd_seen = carry.q, carry.qd
+    else:
+      (q_seen, qd_seen), sensor = sensing.observe(world, carry.loop.sensor, carry.q,
+                                                  carry.qd, dt, index, carry.step)
     out, controller_next = controllers.step(
-        gains, carry.controller, model, carry.q, carry.qd, desired, dt,
+        gains, carry.controller, model, q_seen, qd_seen, desired, dt,
         config.switching)
-    tau_a = faults_lib.actuator_torque(fault, t, out.tau)
+    if ideal:
+      tau, error = out.tau, out.error
+      tau_a = faults_lib.actuator_torque(fault, t, tau)
+    else:
+      tau, drive = actuation.drive(world, carry.loop.drive, out.tau, dt)
+      error = desired[0] - carry.q
+      tau_a, held = faults_lib.locked_torque(
+          fault, t, faults_lib.actuator_torque(fault, t, tau), carry.loop.held)
     q_next, qd_next = _plant_step(config, plant, carry.q, carry.qd, tau_a)
-    ok = _in_bounds(config, q_next, qd_next, out.tau)
+    ok = _in_bounds(config, q_next, qd_next, tau)
     diverged = carry.metrics.diverged | ~ok
-    acc = metrics_lib.update(carry.metrics, t, out.error, out.tau, dt,
+    acc = metrics_lib.update(carry.metrics, t, error, tau, dt,
                              config.transient, carry.step == 0, ~ok)
     record = Series(t=t, q=carry.q, qd=carry.qd, q_desired=desired[0],
-                    error=out.error, surface=out.surface, tau_c=out.tau,
+                    error=error, surface=out.surface, tau_c=out.tau,
                     tau_a=tau_a, psi_hat=carry.controller.psi_hat)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new, old)
+    loop = None if ideal else keep(_LoopState(sensor, drive, held), carry.loop)
     carry = _Carry(
         step=carry.step + 1,
         q=jnp.where(diverged, carry.q, q_next),
         qd=jnp.where(diverged, carry.qd, qd_next),
-        controller=jax.tree.map(lambda new, old: jnp.where(diverged, old, new),
-                                controller_next, carry.controller),
-        metrics=acc)
+        controller=keep(controller_next, carry.controller),
+        metrics=acc, loop=loop)
     return carry, record
 
+  loop = None if ideal else _LoopState(sensing.init(world, q0, qd0),
+                                       actuation.init(world, n, dtype), jnp.zeros(n, dtype))
   carry = _Carry(step=jnp.zeros((), jnp.int32), q=q0, qd=qd0,
                  controller=controllers.init(gains),
-                 metrics=metrics_lib.init(n, dtype))
+                 metrics=metrics_lib.init(n, dtype), loop=loop)
 
   if config.record_every:
     def recorded_block(carry, _):
@@ -149,6 +185,10 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def simulate_batch(plant, model, gains, fault, reference, config, q0, qd0):
-  return jax.vmap(rollout, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
-      plant, model, gains, fault, reference, config, q0, qd0)
+def simulate_batch(plant, model, gains, fault, reference, config, q0, qd0, world=None):
+  """``vmap(rollout)`` over a batch whose every leaf has a leading axis B; a world's
+  ``rollout`` (None) becomes each row's index, 0 to B - 1."""
+  if world is not None and world.rollout is None:
+    world = world.replace(rollout=jnp.arange(q0.shape[0], dtype=jnp.uint32))
+  return jax.vmap(rollout, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0))(
+      plant, model, gains, fault, reference, config, q0, qd0, world)

@@ -27,6 +27,7 @@ import collections
 import json
 import math
 import os
+import pathlib
 import re
 from typing import Any, Mapping, Optional
 
@@ -38,6 +39,9 @@ from asmc_jax.model import paper
 from asmc_jax.control.controllers import Gains
 
 FORMAT = "asmc-jax-gains/1"
+GAINS_DIR = pathlib.Path(__file__).resolve().parent.parent / "data" / "gains"
+# Named gain sets shipped in the package (``load_gains("irb120-realistic")``).
+SHIPPED = {"irb120-realistic": "irb120-realistic.json"}
 CONTROLLERS = ("asmc", "smc")
 NUM_JOINTS = paper.NUM_JOINTS  # the paper's robot; a file holds any n >= 1
 _POSITIVE = ("alpha", "boundary")
@@ -167,12 +171,20 @@ def save_gains(path, gains_by_controller: Mapping[str, Gains],
     f.write(text + "\n")
 
 
+def gains_path(path_or_name) -> str:
+  """The file of a shipped gain set's name (``SHIPPED``), else ``path_or_name`` itself."""
+  if isinstance(path_or_name, str) and path_or_name in SHIPPED:
+    return str(GAINS_DIR / SHIPPED[path_or_name])
+  return os.fspath(path_or_name)
+
+
 def load_gains(path, dtype=None, num_joints: Optional[int] = None,
                robot: Optional[str] = None) -> dict[str, Gains]:
-  """Reads a gains file written by ``save_gains`` (or by hand).
+  """Reads a gains file written by ``save_gains`` (or by hand), or a shipped set by name.
 
   Args:
-    path: a JSON file in the ``asmc-jax-gains/1`` format.
+    path: a JSON file in the ``asmc-jax-gains/1`` format, or the name of a shipped set
+      (``SHIPPED``: ``"irb120-realistic"``, tuned in ``model.world.realistic``'s world).
     dtype: dtype of the returned leaves; JAX's default float if None.
     num_joints: the n the gains must have (the robot's); None takes the file's.
     robot: the robot's name, for the message of a wrong n.
@@ -188,7 +200,7 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
       beyond ``dtype``, alpha or boundary <= 0, psi0 or delta < 0, SMC with
       delta != 0, psi_max <= 0 or < psi0.
   """
-  path = os.fspath(path)
+  path = gains_path(path)
   with open(path, encoding="utf-8") as f:
     try:
       document = json.load(f)
@@ -228,7 +240,7 @@ def load_gains(path, dtype=None, num_joints: Optional[int] = None,
 
 
 def load_metadata(path) -> dict[str, Any]:
-  """The ``metadata`` object of a gains file ({} if absent)."""
-  with open(os.fspath(path), encoding="utf-8") as f:
+  """The ``metadata`` object of a gains file or shipped set ({} if absent)."""
+  with open(gains_path(path), encoding="utf-8") as f:
     document = json.load(f)
   return dict(document.get("metadata") or {})

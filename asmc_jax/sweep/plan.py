@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.spec import robot as spec_robot
+from asmc_jax.spec import world as spec_world
 from asmc_jax import validation
 from asmc_jax.control.controllers import Gains
 from asmc_jax.model.faults import Fault
@@ -70,6 +71,8 @@ class Plan:
       (k, n) phi, the model's type).
     q0: (n,) initial angles q_d(0), or None for the rollout's zero start (the
       paper's reference starts at 0).
+    world: the ``[world]`` table as a ``World`` ((n,) leaves, no ``rollout``: each
+      rollout's noise is keyed by its flat index in the sweep), or None: the ideal loop.
   """
 
   spec: SweepSpec
@@ -84,6 +87,7 @@ class Plan:
   phi: Table
   plant: Table
   q0: Any = None
+  world: Any = None
 
   @property
   def num_joints(self) -> int:
@@ -301,4 +305,4 @@ def expand(spec: SweepSpec) -> Plan:
       reference=jax.tree.map(np.asarray, reference),
       gains=gains, onset=Table(onset_dims, onsets), phi=Table(phi_dims, phi_table),
       plant=Table(plant_dims, plant_table),
-      q0=None if q0 is None else np.asarray(q0))
+      q0=None if q0 is None else np.asarray(q0), world=spec_world.to_world(s.get("world"), dtype))

@@ -110,20 +110,25 @@ def initialize_distributed(coordinator: Optional[str] = None,
 def batched_rollout(config: RolloutConfig, mesh: Mesh):
   """``jit(vmap(rollout))`` over (plant, gains, fault), sharded on ``mesh``.
 
-  Signature of the result: ``(plant, model, gains, fault, reference, q0) ->
-  RolloutResult``; plant, gains and fault carry the batch axis (sharded),
-  model, reference and q0 ((n,) initial angles, or None: zeros) are shared
-  (replicated). The plant and model are a ``Robot`` or a ``SerialChain``.
+  Signature of the result: ``(plant, model, gains, fault, reference, q0, world, index)
+  -> RolloutResult``; plant, gains, fault and ``index`` (each rollout's flat index in
+  the sweep, the key of its noise) carry the batch axis (sharded), model, reference,
+  q0 ((n,) initial angles, or None: zeros) and world (a ``World``, or None: the ideal
+  loop) are shared (replicated). The plant and model are a ``Robot`` or a
+  ``SerialChain``.
   """
   batch = NamedSharding(mesh, P(BATCH_AXIS))
   replicated = NamedSharding(mesh, P())
 
-  def one(robot, model, gains, fault, reference, q0):
+  def one(robot, model, gains, fault, reference, q0, world, index):
+    if world is not None:
+      world = world.replace(rollout=index)
     return rollout(plant_params(config.plant, robot), model, gains, fault, reference, config,
-                   q0=q0)
+                   q0=q0, world=world)
 
-  return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, None, None)),
-                 in_shardings=(batch, replicated, batch, batch, replicated, replicated),
+  return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, None, None, None, 0)),
+                 in_shardings=(batch, replicated, batch, batch, replicated, replicated,
+                               replicated, batch),
                  out_shardings=batch)
 
 
@@ -138,18 +143,17 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
 
   batch = P(BATCH_AXIS)
 
-  def local(plant, model, gains, fault, reference, q0):
+  def local(plant, model, gains, fault, reference, q0, world, index):
+    del world, index  # the fused engine runs the ideal loop (the spec refuses a [world])
     rows = gains.alpha.shape[0]
     tile = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (rows,) + x.shape), tree)
     return fused.simulate_fused(plant, tile(model), gains, fault, tile(reference), config,
                                 q0=None if q0 is None else tile(q0), backend=backend,
                                 validate=False, batch_bucket=0)  # chunks are padded already
 
-  sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch, P(), batch, batch, P(), P()),
-                          out_specs=batch, check_vma=False)
-  return jax.jit(sharded,
-                 in_shardings=tuple(NamedSharding(mesh, s) for s in (batch, P(), batch, batch,
-                                                                      P(), P())),
+  specs = (batch, P(), batch, batch, P(), P(), P(), batch)
+  sharded = jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=batch, check_vma=False)
+  return jax.jit(sharded, in_shardings=tuple(NamedSharding(mesh, s) for s in specs),
                  out_shardings=NamedSharding(mesh, batch))
 
 
@@ -161,11 +165,12 @@ def padded_batch(batch_size: int, num_devices: int) -> int:
 
 
 def chunk_inputs(plan, index: int, batch_size: int, padded: int):
-  """(start, stop, (plant, gains, fault)) of chunk ``index``, padded to ``padded`` rows."""
+  """(start, stop, (plant, gains, fault, rows)) of chunk ``index``, padded to ``padded``
+  rows; ``rows`` (padded,) uint32 are the rollouts' flat indices (the noise's key)."""
   start, stop = chunk_range(index, plan.shape, batch_size)
   rows = np.arange(start, stop)
   rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
-  return start, stop, plan.inputs(rows)
+  return start, stop, (*plan.inputs(rows), rows.astype(np.uint32))
 
 
 def my_chunks(num_chunks: int, completed: np.ndarray, process: int, processes: int):
@@ -212,16 +217,17 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   model = jax.device_put(plan.model, replicated)
   reference = jax.device_put(plan.reference, replicated)
   q0 = jax.device_put(plan.q0, replicated)
+  world = jax.device_put(plan.world, replicated)
   layout = result_layout(plan)
   engine = engine_table.resolve(plan.spec.engine, plant=plan.config.plant,
                                record_every=plan.config.record_every, reference=plan.reference,
-                               batch=padded)
+                               batch=padded, world=plan.world)
   fn = RUNNERS[engine](plan.config, mesh)
 
   def launch(index):
     start, stop, inputs = chunk_inputs(plan, index, batch_size, padded)
-    plant, gains, fault = jax.device_put(inputs, batch)
-    return index, stop - start, fn(plant, model, gains, fault, reference, q0)
+    plant, gains, fault, rows = jax.device_put(inputs, batch)
+    return index, stop - start, fn(plant, model, gains, fault, reference, q0, world, rows)
 
   # The first call compiles (or finds the executable in a cache) and returns
   # once its chunk is dispatched; later calls return at once.

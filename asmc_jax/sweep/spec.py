@@ -29,6 +29,12 @@ plant = "jax"                   # ["jax"], "mjx"
 position_limit = 1000.0         # [1e3] rad, divergence bound
 velocity_limit = 10000.0        # [1e4] rad/s, divergence bound
 
+[world]                         # optional: the loop's non-idealities, keys as in
+torque_limit = 150.0            # asmc_jax.spec.world (limits, encoder, noise, q'
+noise_std = 1e-5                # estimate, delays); [the paper's ideal loop]
+velocity = "difference"
+measurement_delay = 1
+
 [controllers]                   # dim "controller"
 names = ["smc", "asmc", "smc_hard"]  # [["smc", "asmc"]]; a label other than
                                 # "smc"/"asmc" needs a table with its kind
@@ -126,10 +132,13 @@ from asmc_jax.spec import robot as spec_robot
 from asmc_jax import validation
 from asmc_jax.control.integrators import INTEGRATORS
 from asmc_jax.engines import table as engine_table
+from asmc_jax.io import gains as gains_io
 from asmc_jax.plants import PLANTS
 from asmc_jax.model.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
+from asmc_jax.model.world import World
 from asmc_jax.spec.robot import RobotRef
 from asmc_jax.sweep.size import check_size
+from asmc_jax.spec import world as spec_world
 from asmc_jax.spec.toml import to_toml
 
 FORMAT = "asmc-jax-sweep/1"
@@ -141,9 +150,10 @@ DTYPES = ("float32", "float64")
 ERROR_FIELDS = PERTURBABLE_FIELDS  # the irb120's; a model file's: spec_robot.perturbable_fields
 DEFAULT_ERROR_FIELDS = INERTIAL_FIELDS
 
-TOP_KEYS = ("format", "name", "description", "robot", "reference", "simulation",
+TOP_KEYS = ("format", "name", "description", "robot", "reference", "simulation", "world",
             "controllers", "phi", "onset", "parameter_error", "output", "run", "summary",
             "quick")
+
 SIMULATION_DEFAULTS = {
     "horizon": paper.HORIZON, "dt": paper.DT, "transient": paper.TRANSIENT,
     "dtype": "float64", "switching": "sat", "integrator": "rk4", "plant_substeps": 1,
@@ -321,8 +331,11 @@ def _controllers(table: dict, base_dir: Optional[str], gains_override: Optional[
       gains_file = os.path.join(base_dir, gains_file)
   from_file = {}
   if gains_file is not None:
+    if os.path.basename(gains_file) in gains_io.SHIPPED and not os.path.isfile(gains_file):
+      gains_file = gains_io.gains_path(os.path.basename(gains_file))
     if not os.path.isfile(gains_file):
-      raise FileNotFoundError(f"gains file {gains_file!r} does not exist")
+      raise FileNotFoundError(f"gains file {gains_file!r} does not exist (nor is it a "
+                              f"shipped set: {', '.join(gains_io.SHIPPED)})")
     from_file = _gains_file(gains_file, robot)
   out = {"names": list(names)}
   for label in names:
@@ -482,14 +495,16 @@ def _run(table: dict) -> dict:
 
 # An engine's requirements (``engines.table.Unmet``) in this spec's terms.
 _SPEC_TERMS = {"plant": lambda m: f"simulation.plant={m.needs}, got {m.got}",
-               "record_every": lambda m: "output.series = false (it computes metrics only)"}
+               "record_every": lambda m: "output.series = false (it computes metrics only)",
+               "world": lambda m: "no [world] table (it runs the ideal loop)"}
 
 
-def _check_engine(run: dict, simulation: dict, output: dict) -> None:
+def _check_engine(run: dict, simulation: dict, output: dict, world) -> None:
   if run["engine"] == "auto":  # falls back to the XLA engine wherever the fused one does not run
     return
   missing = engine_table.unmet(run["engine"], plant=simulation["plant"],
-                               record_every=int(output["series"]))
+                               record_every=int(output["series"]),
+                               world=None if world is None else World())
   if missing:
     schema.fail("run.engine", run["engine"],
                 "it needs " + "; ".join(_SPEC_TERMS[m.option](m) for m in missing))
@@ -569,7 +584,10 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
       schema.fail("allow_large", allow_large, "it must be True or False")
     run["allow_large"] = allow_large
   output = _output(raw.get("output", {}))
-  _check_engine(run, simulation, output)
+  num_steps = int(round(simulation["horizon"] / simulation["dt"]))
+  world = (None if "world" not in raw
+           else spec_world.normalise("world", raw["world"], robot_ref, num_steps))
+  _check_engine(run, simulation, output, world)
   spec = {
       "format": FORMAT,
       "name": spec_name,
@@ -582,6 +600,8 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
   reference = spec_robot.reference_table("reference", raw.get("reference", {}), robot_ref)
   if reference is not None:
     spec["reference"] = reference
+  if world is not None:  # specs without a [world] keep their form (and their stores)
+    spec["world"] = world
   spec |= {
       "simulation": simulation,
       "controllers": _controllers(raw.get("controllers", {}), base_dir, gains_file, robot_ref),

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from asmc_jax import validation
 from asmc_jax.control import controllers
 from asmc_jax.engines import program_cache
 from asmc_jax.model.faults import Fault
@@ -207,15 +208,15 @@ class RolloutCost(NamedTuple):
 
 def rollout_cost(gains: controllers.Gains, plant, fault: Fault, model, reference,
                  normalizers: jax.Array, config: RolloutConfig,
-                 loss: LossSpec, q0=None) -> tuple[jax.Array, RolloutCost]:
+                 loss: LossSpec, q0=None, world=None) -> tuple[jax.Array, RolloutCost]:
   """One rollout's cost: weighted normalised terms + divergence + stability penalty.
 
   A diverged rollout adds ``divergence_penalty`` x (1 + the share of the
-  horizon lost), with no gradient. ``q0``: (n,) initial angles (None: zeros).
-  Returns (cost, its parts).
+  horizon lost), with no gradient. ``q0``: (n,) initial angles (None: zeros);
+  ``world``: the loop's ``World`` (None: the ideal loop). Returns (cost, its parts).
   """
   metrics = rollout(plant_params(config.plant, plant), model, gains, fault, reference,
-                    config, q0=q0).metrics
+                    config, q0=q0, world=world).metrics
   return metrics_cost(gains, metrics, normalizers, config, loss)
 
 
@@ -276,7 +277,7 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model,
     () loss and diagnostics.
   """
   multipliers = _multipliers(multipliers, normalizers.dtype)
-  _, parts = SHARED_GAIN_COSTS[engine](gains, scenarios, model, reference, normalizers, config,
+  _, parts = _by_engine(SHARED_GAIN_COSTS, engine)(gains, scenarios, model, reference, normalizers, config,
                                        loss, q0)
   return _loss_from_parts(parts, loss, multipliers)
 
@@ -294,17 +295,21 @@ def _fused_costs(tiled, scenarios, model, reference, normalizers, config, loss, 
 
 def _xla_costs(tiled, scenarios, model, reference, normalizers, config, loss, q0=None):
   """(costs (B,), parts) with per-rollout gains, on the XLA engine (``vmap`` of the rollout)."""
-  def one(g, plant, fault):
-    return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
-  return jax.vmap(one)(tiled, scenarios.plant, scenarios.fault)
+  def one(g, plant, fault, world):
+    return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0,
+                        world)
+  return jax.vmap(one, in_axes=(0, 0, 0, 0))(
+      tiled, scenarios.plant, scenarios.fault, scenarios.world)
 
 
 def _xla_shared_gain_costs(gains, scenarios, model, reference, normalizers, config, loss,
                            q0=None):
   """(costs (B,), parts) with (n,) gains shared by the batch, on the XLA engine."""
-  def one(plant, fault):
-    return rollout_cost(gains, plant, fault, model, reference, normalizers, config, loss, q0)
-  return jax.vmap(one)(scenarios.plant, scenarios.fault)
+  def one(plant, fault, world):
+    return rollout_cost(gains, plant, fault, model, reference, normalizers, config, loss, q0,
+                        world)
+  return jax.vmap(one, in_axes=(0, 0, 0))(
+      scenarios.plant, scenarios.fault, scenarios.world)
 
 
 def _fused_shared_gain_costs(gains, scenarios, model, reference, normalizers, config, loss,
@@ -320,10 +325,17 @@ PER_ROLLOUT_COSTS = {"xla": _xla_costs, "fused": _fused_costs}
 SHARED_GAIN_COSTS = {"xla": _xla_shared_gain_costs, "fused": _fused_shared_gain_costs}
 
 
+def _by_engine(functions: dict, engine: str):
+  """``functions[engine]`` for an engine that runs (``"auto"`` is resolved before here:
+  ``tuning.resolve_engine``)."""
+  validation.check_choice("engine", engine, tuple(functions))
+  return functions[engine]
+
+
 def _per_rollout_costs(tiled, scenarios, model, reference, normalizers, config, loss, engine,
                        q0=None):
   """(costs (B,), parts) with rollout b run with gains ``tiled[b]`` ((B, n) leaves)."""
-  return PER_ROLLOUT_COSTS[engine](tiled, scenarios, model, reference, normalizers, config,
+  return _by_engine(PER_ROLLOUT_COSTS, engine)(tiled, scenarios, model, reference, normalizers, config,
                                    loss, q0)
 
 
@@ -380,11 +392,13 @@ def _batch_loss_and_grad(gains: controllers.Gains, scenarios: Scenarios, model,
     # The same rows as below, weighted after: vmap of value_and_grad compiles faster on a
     # CPU than the reverse pass through the tiled batch (40 s against 47 s for a tuning
     # run of asmc tune's tests).
-    def one(g, plant, fault):
-      return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0)
-    (costs, parts), grads = jax.vmap(jax.value_and_grad(one, has_aux=True),
-                                     in_axes=(None, 0, 0))(gains, scenarios.plant,
-                                                           scenarios.fault)
+    def one(g, plant, fault, world):
+      return rollout_cost(g, plant, fault, model, reference, normalizers, config, loss, q0,
+                          world)
+    (costs, parts), grads = jax.vmap(
+        jax.value_and_grad(one, has_aux=True),
+        in_axes=(None, 0, 0, 0))(gains, scenarios.plant,
+                                                            scenarios.fault, scenarios.world)
     weights = jax.grad(lambda c: _risk(c, loss))(costs)
     rows = jax.tree.map(lambda g: weights.reshape((-1,) + (1,) * (g.ndim - 1)) * g, grads)
   else:

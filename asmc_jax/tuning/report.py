@@ -3,6 +3,7 @@ paper's cases, and the record of a run (``report.json``, ``log.jsonl``).
 """
 
 import dataclasses
+import hashlib
 import os
 from typing import Any, NamedTuple, Optional
 
@@ -16,8 +17,9 @@ from asmc_jax.model import paper
 from asmc_jax.engines.config import RolloutConfig
 from asmc_jax.tuning.run import StepRecord, TuneResult, placements, setup
 from asmc_jax.tuning.loss import LossAux, Terms, bounded_ratio, evaluate
+from asmc_jax.spec import world as spec_world
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
-from asmc_jax.tuning.spec import TuneSpec, paper_gains, spec_to_dict
+from asmc_jax.tuning.spec import TuneSpec, paper_gains, resolve_engine, spec_to_dict
 
 
 def half_dt_config(config: RolloutConfig) -> RolloutConfig:
@@ -39,9 +41,9 @@ def half_dt_check(gains: controllers.Gains, scenarios: Scenarios, model, referen
     "loss", "loss_half_dt"}``.
   """
   loss, aux = evaluate(gains, scenarios, model, reference, normalizers, spec.rollout,
-                       spec.loss, spec.engine, q0)
+                       spec.loss, resolve_engine(spec), q0)
   loss_half, aux_half = evaluate(gains, scenarios, model, reference, normalizers,
-                                 half_dt_config(spec.rollout), spec.loss, spec.engine, q0)
+                                 half_dt_config(spec.rollout), spec.loss, resolve_engine(spec), q0)
   base, half = float(aux.performance), float(aux_half.performance)
   change = abs(half - base) / max(abs(base), 1e-30)
   return dict(performance=base, performance_half_dt=half, relative_change=change,
@@ -108,9 +110,9 @@ def evaluate_paper_cases(gains: controllers.Gains, model, reference,
   """
   config = dataclasses.replace(spec.rollout, horizon=spec.paper_horizon,
                                transient=paper.TRANSIENT, checkpoint_every=0)
-  scenarios = paper_scenarios(model)
+  scenarios = paper_scenarios(model, spec_world.to_world(spec.world, model.mass.dtype))
   ones = jnp.ones(len(Terms._fields), model.mass.dtype)
-  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss, spec.engine,
+  _, aux = evaluate(gains, scenarios, model, reference, ones, config, spec.loss, resolve_engine(spec),
                     q0)
   out = {}
   for i, case in enumerate(paper.CASES):
@@ -222,23 +224,35 @@ def stress_scenarios(spec: TuneSpec, model, key) -> Optional[Scenarios]:
   if not spec.stress_parameter_error:
     return None
   scenarios = dataclasses.replace(spec.scenarios, parameter_error=spec.stress_parameter_error)
-  return sample_scenarios(jax.random.fold_in(key, 1), model, scenarios, spec.validation_size)
+  return sample_scenarios(jax.random.fold_in(key, 1), model, scenarios, spec.validation_size,
+                          spec_world.to_world(spec.world, model.mass.dtype))
+
+
+def _sha256(path: str) -> Optional[str]:
+  try:
+    with open(path, "rb") as f:
+      return hashlib.sha256(f.read()).hexdigest()
+  except OSError:
+    return None
 
 
 def run_metadata(spec: TuneSpec, result: TuneResult, config_path: str,
                  quick: bool) -> dict[str, Any]:
   """What ``gains.json`` records of the run that tuned its gains (the robot: its name,
-  number of joints and, for a model file, the file's sha256, and path unless shipped)."""
+  number of joints and, for a model file, the file's sha256 and name; the config's name
+  and sha256). No absolute path of the machine it ran on is kept: the files are named by
+  their base names and identified by their contents."""
   robot = dict(name=spec.robot.name, num_joints=spec.robot.num_joints)
   if spec.robot.sha256:
     robot["sha256"] = spec.robot.sha256
   if not spec.robot.shipped:
-    robot["path"] = spec.robot.path
+    robot["path"] = os.path.basename(spec.robot.path)
   history = result.history
   # The training loss at the kept gains: the loss of the step after the one that made them.
   best_train = next((r.loss for r in history if r.step == result.best_step + 1), None)
   return dict(
-      config=os.path.abspath(config_path), quick=quick, robot=robot,
+      config=os.path.basename(config_path), config_sha256=_sha256(config_path),
+      quick=quick, robot=robot, world=spec.world,
       controller=spec.controller,
       tuned=list(spec.params.tune), shared=list(spec.params.shared),
       optimizer=spec.optimizer.name, engine=result.engine, seed=spec.seed,

@@ -17,6 +17,7 @@ from asmc_jax.model import trajectory
 from asmc_jax.engines.devices import BATCH_AXIS, local_mesh
 from asmc_jax.tuning.loss import Terms, evaluate, loss_and_grad, normalizers_for, population_loss
 from asmc_jax.tuning.params import Params
+from asmc_jax.spec import world as spec_world
 from asmc_jax.tuning.scenarios import Scenarios, sample_scenarios
 from asmc_jax.tuning.spec import (BUDGETED, TuneSpec, check_spec, paper_gains,
                                   resolve_engine)
@@ -125,7 +126,8 @@ def setup(spec: TuneSpec) -> Setup:
           else paper_gains(spec.controller, num_joints=spec.robot.num_joints))
   init = jax.tree.map(lambda x: jnp.asarray(x, dtype), init)
   key_train, key_val = jax.random.split(jax.random.key(spec.seed))
-  val = sample_scenarios(key_val, model, spec.scenarios, spec.validation_size)
+  val = sample_scenarios(key_val, model, spec.scenarios, spec.validation_size,
+                         spec_world.to_world(spec.world, dtype))
   return Setup(model, reference, init, key_train, val, q0)
 
 
@@ -194,7 +196,8 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
 
   def draw():
     keys["key"], sub = jax.random.split(keys["key"])
-    return sample_scenarios(sub, model, spec.scenarios, spec.train_size)
+    return sample_scenarios(sub, model, spec.scenarios, spec.train_size,
+                            spec_world.to_world(spec.world, model.mass.dtype))
 
   if train is None:
     train = draw()

@@ -28,6 +28,8 @@ from asmc_jax.model.robot import INERTIAL_FIELDS
 from asmc_jax.engines.config import RolloutConfig
 from asmc_jax.engines import table as engine_table
 from asmc_jax.engines.fused import step as fused_step
+from asmc_jax.model.world import World
+from asmc_jax.spec import world as spec_world
 from asmc_jax.spec.robot import RobotRef
 from asmc_jax.model.trajectory import Sinusoid
 
@@ -259,6 +261,9 @@ class TuneSpec:
       ``"fused"`` (the fused engine's adjoint: one thread per rollout on a GPU;
       pure-JAX plant) or ``"auto"`` (fused on a GPU for batches of at least
       ``engines.table.AUTO_FUSED_MIN_BATCH``, else XLA: ``resolve_engine``).
+    world: the training world, a normalised ``[world]`` table (``spec.world``: torque
+      limits, sensing, delays), the same for training, validation and the paper's
+      cases; None: the paper's ideal loop. The fused engine runs the ideal loop only.
   """
 
   controller: str = "asmc"
@@ -279,6 +284,7 @@ class TuneSpec:
   stress_parameter_error: float = 0.0
   allow_large: bool = False
   engine: str = "xla"
+  world: Optional[dict] = None
 
 
 def resolve_engine(spec: TuneSpec) -> str:
@@ -287,7 +293,8 @@ def resolve_engine(spec: TuneSpec) -> str:
   any_sinusoid = Sinusoid(*(jnp.zeros(1),) * len(Sinusoid._fields))
   return engine_table.resolve(spec.engine, plant=spec.rollout.plant,
                               record_every=spec.rollout.record_every,
-                              reference=any_sinusoid, batch=spec.train_size)
+                              reference=any_sinusoid, batch=spec.train_size,
+                              world=None if spec.world is None else World())
 
 
 def paper_gains(controller: str, dtype=None,
@@ -426,7 +433,8 @@ def check_spec(spec: TuneSpec) -> None:
   validation.check_int("validation_size", spec.validation_size, minimum=1)
   validation.check_int("seed", spec.seed, minimum=0)
   engine_table.check(spec.engine, plant=spec.rollout.plant, record_every=0,
-                     names={"plant": "rollout.plant"})
+                     world=None if spec.world is None else World(),
+                     names={"plant": "rollout.plant", "world": "[world]"})
   spec_robot.check_plant("rollout.plant", spec.rollout.plant, spec.robot)
   validation.check_choice("dtype", spec.dtype, ("float32", "float64"))
   validation.check_float32_steps(
@@ -516,7 +524,7 @@ def check_memory(spec: TuneSpec) -> None:
 # --- TOML ------------------------------------------------------------------------
 
 _SECTIONS = ("rollout", "init", "reference", "params", "scenarios", "loss", "optimizer",
-             "batch", "evaluation", "quick")
+             "batch", "evaluation", "world", "quick")
 _TOP = ("controller", "dtype", "seed", "engine", "robot")
 _ROLLOUT_KEYS = ("dt", "horizon", "integrator", "plant_substeps", "switching",
                  "plant", "transient", "position_limit", "velocity_limit",
@@ -615,6 +623,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   batch_kw = _section(config, "batch", ("train", "validation", "allow_large"))
   eval_kw = _section(config, "evaluation", ("paper_horizon", "half_dt_tolerance",
                                             "stress_parameter_error"))
+  world = (None if "world" not in config
+           else spec_world.normalise("world", config["world"], robot_ref, rollout_cfg.num_steps))
   try:
     spec = TuneSpec(
         controller=controller, robot=robot_ref, init=init, reference=reference,
@@ -624,7 +634,7 @@ def spec_from_dict(config: Mapping, quick: bool = False,
         train_size=batch_kw.get("train", 16),
         validation_size=batch_kw.get("validation", 16),
         seed=config.get("seed", 0), dtype=dtype, engine=config.get("engine", "xla"),
-        allow_large=batch_kw.get("allow_large", False), **eval_kw)
+        allow_large=batch_kw.get("allow_large", False), world=world, **eval_kw)
   except TypeError as err:
     raise ValueError(str(err)) from None
   check_spec(spec)
