@@ -232,7 +232,10 @@ def test_load_robot_of_a_file_gives_joint_names_and_ranges(tmp_path):
   # Ranges in the chain's coordinate, MuJoCo's qpos (j2's ref does not shift them).
   np.testing.assert_array_equal(loaded.joint_range, [[-1.0, 1.0], [-0.5, 1.5],
                                                      [-np.inf, np.inf], [-np.inf, np.inf]])
-  assert loaded.notes == ("joint ranges are read for the reference only, never enforced",)
+  assert loaded.notes == ("body 'spacer' (0.7 kg) is welded into link 'l1'",
+                          "body 'tip' (0.2 kg) is welded into link 'l4'",
+                          "tool frame: site 'tool'",
+                          "joint ranges are read for the reference only, never enforced")
 
 
 @pytest.mark.parametrize("name, num_joints", [("ur5e", 6), ("panda", 7)])
@@ -330,7 +333,8 @@ def test_notes_list_what_the_chain_ignores(tmp_path):
   assert "joint damping [0.0, 0.5] is ignored" in notes
   assert "joint armature [0.0, 0.01] is ignored" in notes
   path.write_text(_arm())
-  assert aj.load_robot(path).notes == ()
+  assert aj.load_robot(path).notes == (
+      "tool frame: the last joint's frame (no tool site or body found)",)
 
 
 def test_gravity_from_the_file_or_the_argument():

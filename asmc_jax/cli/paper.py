@@ -14,6 +14,7 @@ import os
 import sys
 import threading
 import time
+from typing import Optional
 
 from asmc_jax.model import paper
 from asmc_jax.cli.main import (DTYPES, INTEGRATORS, PLANTS, SWITCHINGS, choices_metavar,
@@ -35,7 +36,15 @@ def add_parser(subparsers) -> None:
                            "URDF file of a serial revolute arm")
   parser.add_argument("--tool", default=None, metavar="SITE",
                       help="site or body of the model file that is the tool frame (default: "
-                           "a site named tool, else the flange body, else the last joint)")
+                           "the first of tool, tool0, flange, tcp, ee_link, end_effector, "
+                           "attachment_site, pinch_site; else the one body welded below the "
+                           "last link; else the last joint)")
+  parser.add_argument("--tip", default=None, metavar="BODY",
+                      help="cut the chain at this body of the model file: the joints below "
+                           "it (a gripper's) and off its path are welded at the file's pose")
+  parser.add_argument("--lock", nargs="+", default=None, metavar="JOINT[=RAD]",
+                      help="freeze these hinges of the model file, at the file's pose or at "
+                           "the angle given")
   parser.add_argument("--plant", default="jax", metavar=choices_metavar(PLANTS),
                       help="plant backend")
   parser.add_argument("--dtype", default="float32", metavar=choices_metavar(DTYPES),
@@ -117,14 +126,30 @@ def write_figures(study, out: str) -> list[str]:
   return written
 
 
+def _locks(items) -> Optional[dict]:
+  """``--lock NAME[=RAD] ...`` as {name: angle or None}."""
+  if not items:
+    return None
+  locks = {}
+  for item in items:
+    name, _, angle = item.partition("=")
+    try:
+      locks[name] = float(angle) if angle else None
+    except ValueError:
+      raise ValueError(f"--lock {item}: the angle {angle!r} is not a number (JOINT=RAD)") from None
+  return locks
+
+
 def _load_robot(args):
   """``loaders.load_robot(--robot, --tool)``; its errors as ValueError (one line, status 2)."""
   from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
 
-  if args.tool is not None and args.robot == "irb120":
-    raise ValueError("--tool names a site of a model file; irb120 is the paper's DH robot")
+  if args.robot == "irb120" and (args.tool, args.tip, args.lock) != (None, None, None):
+    raise ValueError("--tool, --tip and --lock name parts of a model file; irb120 is the "
+                     "paper's DH robot")
   try:
-    return loaders.load_robot(args.robot, tool=args.tool, dtype=args.dtype)
+    return loaders.load_robot(args.robot, tool=args.tool, dtype=args.dtype, tip=args.tip,
+                              lock=_locks(args.lock))
   except (ImportError, ValueError) as err:  # MuJoCo's parse errors span lines
     raise ValueError(f"--robot {args.robot}: {' '.join(str(err).split())}") from None
 
@@ -133,7 +158,7 @@ def _finite_or_none(values) -> list:
   return [[float(v) if math.isfinite(v) else None for v in row] for row in values]
 
 
-def robot_summary(study, source: str, tool) -> dict:
+def robot_summary(study, source: str, tool, tip=None, lock=None) -> dict:
   """The ``robot`` entry of summary.json for an arm other than the paper's."""
   import numpy as np  # pylint: disable=import-outside-toplevel
   from asmc_jax.studies import paper_case as case_study  # pylint: disable=import-outside-toplevel
@@ -146,7 +171,7 @@ def robot_summary(study, source: str, tool) -> dict:
   reference["formula"] = "q_d = offset + amplitude sin(omega t + phase)"
   reference.update({k: np.asarray(v).tolist() for k, v in study.reference._asdict().items()})
   return dict(
-      name=study.robot_name, source=source, tool=tool,
+      name=study.robot_name, source=source, tool=tool, tip=tip, lock=lock,
       joint_names=list(study.joint_names),
       joint_range=_finite_or_none(np.asarray(study.joint_range, float)),
       reference=reference,
@@ -189,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
                   plant_error=args.plant_error, gains=args.gains),
       rows=study.table, claims=claims)
   if other is not None:  # the paper's summary.json stays as it was
-    summary["robot"] = robot_summary(study, args.robot, args.tool)
+    summary["robot"] = robot_summary(study, args.robot, args.tool, args.tip, _locks(args.lock))
   with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as f:
     json.dump(summary, f, indent=2)
   with open(os.path.join(out, "summary.md"), "w", encoding="utf-8") as f:

@@ -19,16 +19,23 @@ How a file maps onto the chain (``asmc_jax.model.chain``):
 * bodies without a joint are welded: between the world and the first link
   they only place it; below a link their mass joins that link's inertia (as
   MuJoCo's ``fusestatic`` would);
-* the tool frame is the site named ``tool`` (or the site or body named by
-  ``tool=``), which must be on the last link or a body welded to it, else
-  the one joint-less body welded below the last link (a flange such as the
-  Panda's ``panda_link8``), else the last joint frame;
+* the tool frame is the site or body named by ``tool=``, else the first site
+  or body of the last link (or welded to it) named as tools and flanges are
+  (``TOOL_NAMES``: ``tool``, ``tool0``, ``flange``, ``tcp``, ``ee_link``,
+  ``end_effector``, ``attachment_site``, ``pinch_site``), else the one
+  joint-less body welded below the last link (a flange such as the Panda's
+  ``panda_link8``), else the last joint frame; ``notes`` say which;
+* ``tip=`` cuts the chain at a body: every joint off the path from the world to
+  it (a gripper's fingers, of any kind, another branch of a tree) is welded at
+  the file's pose, so what hangs below the tip is its payload; ``lock=`` freezes
+  hinges of the chain, at the file's pose or at a given angle;
 * gravity is the file's (MJCF ``<option gravity>``; 9.81 for URDF, MuJoCo's
   default; 0 where the file disables gravity), and must point along -z of the
   world.
 
-Refused, with an error naming the element: free, ball and slide joints, more
-than one joint in a body, a tree (two links below one), equality constraints
+Refused, with an error naming the element (and, for a joint that is not a
+hinge or a tree, the ``tip=`` that would cut it off): free, ball and slide
+joints, more than one joint in a body, a tree (two links below one), equality constraints
 (closed chains), tendons, and a body whose inertia MuJoCo would take from mesh
 geoms (meshes are dropped: give the body an ``<inertial>``). Ignored, and
 listed in ``LoadedRobot.notes``: joint damping, armature, friction loss,
@@ -191,9 +198,11 @@ def _chain_bodies(mujoco, model) -> list[int]:
     kind = _JOINT_TYPES.get(int(model.jnt_type[j]), str(model.jnt_type[j]))
     if kind != "hinge":
       what = "a floating base" if kind == "free" else f"a {kind} joint"
+      above = body_name(int(model.body_parentid[int(model.jnt_bodyid[j])]))
       raise ValueError(f"joint {_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j)!r} of body "
                        f"{body_name(int(model.jnt_bodyid[j]))!r} is {what}; only hinge "
-                       "(revolute) joints in a fixed-base serial chain are supported")
+                       "(revolute) joints in a fixed-base serial chain are supported: cut the "
+                       f"chain above it with tip= (asmc paper --tip), e.g. tip={above!r}")
   for b in range(model.nbody):
     if model.body_jntnum[b] > 1:
       raise ValueError(f"body {body_name(b)!r} has {int(model.body_jntnum[b])} joints; a "
@@ -222,7 +231,8 @@ def _chain_bodies(mujoco, model) -> list[int]:
     if len(below) > 1:
       names = ", ".join(repr(body_name(b)) for b in below)
       raise ValueError(f"bodies {names} both hang below {body_name(parent)!r}: the model is a "
-                       "tree, not a serial chain")
+                       "tree, not a serial chain; keep one branch with tip= (asmc paper "
+                       "--tip) naming a body of it")
     parent = below[0]
     order.append(parent)
   if len(order) != len(moving):
@@ -272,26 +282,35 @@ def _on_last_link(mujoco, model, body: int, last: int, what: str) -> int:
   return body
 
 
-def _tool_frame(mujoco, model, last: int, tool: Optional[str]) -> _Frame:
-  """The tool frame in the last link's body frame."""
-  names = [tool] if tool else ["tool"]
+# Sites or bodies that mark a tool or flange, in the order they are looked for: ours, ROS
+# (ros-industrial's tool0 / flange, ee_link, end_effector, tcp), MuJoCo Menagerie's sites.
+_DEFAULT_MODEL_NAME = "MuJoCo Model"  # MjSpec.modelname of a file that names none
+TOOL_NAMES = ("tool", "tool0", "flange", "tcp", "ee_link", "end_effector",
+              "attachment_site", "pinch_site")
+
+
+def _tool_frame(mujoco, model, last: int, tool: Optional[str]) -> tuple[_Frame, str]:
+  """(the tool frame in the last link's body frame, which frame it is, in words)."""
+  names = [tool] if tool else list(TOOL_NAMES)
   for name in names:
     site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
     if site >= 0:
       frame = _Frame(_quat_to_mat(model.site_quat[site]), np.array(model.site_pos[site], float))
       body = _on_last_link(mujoco, model, int(model.site_bodyid[site]), last, f"site {name!r}")
-      return _placement_in(model, body, last) @ frame
+      return _placement_in(model, body, last) @ frame, f"site {name!r}"
     body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-    if body >= 0:
-      return _placement_in(model, _on_last_link(mujoco, model, body, last, f"body {name!r}"),
-                           last)
+    if body >= 0 and (tool or _first_link_at_or_above(model, body) == last):
+      return (_placement_in(model, _on_last_link(mujoco, model, body, last, f"body {name!r}"),
+                            last), f"body {name!r}")
   if tool:
     raise ValueError(f"tool={tool!r} names no site or body of the model")
   welded = _welded_below(model, last)
   leaves = [b for b in welded if not any(int(model.body_parentid[c]) == b for c in welded)]
   if len(leaves) == 1:
-    return _placement_in(model, leaves[0], last)
-  return _IDENTITY
+    return (_placement_in(model, leaves[0], last),
+            f"body {_name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, leaves[0])!r}, the one body "
+            "welded below the last link")
+  return _IDENTITY, "the last joint's frame (no tool site or body found)"
 
 
 def _joint_anchor(model, b: int) -> _Frame:
@@ -324,7 +343,7 @@ def _notes(mujoco, model) -> tuple[str, ...]:
 
 
 def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
-                dtype) -> tuple[chain_lib.SerialChain, tuple[str, ...], np.ndarray]:
+                dtype) -> tuple[chain_lib.SerialChain, tuple[str, ...], np.ndarray, list]:
   g = np.asarray(model.opt.gravity, float)
   if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
     g = np.zeros(3)
@@ -336,6 +355,7 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
   links = _chain_bodies(mujoco, model)
   anchors = [_joint_anchor(model, b) for b in links]
   rotation, translation, mass, com, inertia = [], [], [], [], []
+  notes = []
   parent, parent_anchor = 0, _IDENTITY
   for b, anchor in zip(links, anchors):
     # MuJoCo turns the body about the hinge by qpos - ref; for q_i = qpos, J_i at q_i = 0
@@ -350,6 +370,11 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
     to_joint = anchor.inverse()
     parts = [_body_inertia(model, w, to_joint @ _placement_in(model, w, b))
              for w in [b] + _welded_below(model, b)]
+    for w in _welded_below(model, b):
+      if float(model.body_mass[w]) > 0:
+        notes.append(f"body {_name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, w)!r} "
+                     f"({float(model.body_mass[w]):.4g} kg) is welded into link "
+                     f"{_name(mujoco, model, mujoco.mjtObj.mjOBJ_BODY, b)!r}")
     with np.errstate(invalid="ignore", over="ignore"):
       m, c, i = _combine(parts)
     _check_finite(f"body {body_name!r} (with its welded bodies)", mass=m, centroid=c,
@@ -361,7 +386,9 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
     com.append(c)
     inertia.append(0.5 * (i + i.T))
     parent, parent_anchor = b, anchor
-  tool_frame = parent_anchor.inverse() @ _tool_frame(mujoco, model, parent, tool)
+  tool_in_link, tool_label = _tool_frame(mujoco, model, parent, tool)
+  tool_frame = parent_anchor.inverse() @ tool_in_link
+  notes.append(f"tool frame: {tool_label}")
   _check_finite("the tool frame", position=tool_frame.pos, orientation=tool_frame.rot)
   result = chain_lib.chain(np.stack(rotation), np.stack(translation), np.array(mass),
                            np.stack(com), np.stack(inertia), gravity, tool_frame.rot,
@@ -370,7 +397,7 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
   names = tuple(_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints)
   ranges = np.array([model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
                      for j in joints], float)
-  return result, names, ranges
+  return result, names, ranges, notes
 
 
 def _check_no_mesh_inertia(mujoco, spec) -> None:
@@ -422,7 +449,79 @@ def _check_joint_ranges(spec) -> None:
                        "limit must not exceed the upper")
 
 
-def _compile(source: Union[str, os.PathLike], is_path: bool):
+def _joint_names(spec) -> list[str]:
+  return [j.name for j in spec.joints if j.name]
+
+
+def _ancestors(body) -> list:
+  """``body`` and the bodies above it, up to the world (excluded)."""
+  out = []
+  while body is not None and body.name != "world":
+    out.append(body)
+    body = body.parent
+  return out
+
+
+def _cut_at_tip(spec, tip: str) -> list[str]:
+  """Welds every joint not on the path from the world to body ``tip`` at the file's pose
+  (the bodies below the tip become its payload, other branches are fixed where they
+  are); returns the welded joints' names."""
+  body = spec.body(tip)
+  if body is None:
+    names = [b.name for b in spec.bodies if b.name and b.name != "world"]
+    raise ValueError(f"tip={tip!r} names no body of the model; bodies: {names}")
+  path = _ancestors(body)  # spec elements compare by what they wrap, not by identity
+  welded = [j for j in spec.joints if not any(j.parent == b for b in path)]
+  names = [j.name or f"#{i}" for i, j in enumerate(welded)]
+  for joint in welded:
+    spec.delete(joint)
+  return names
+
+
+def _lock_joints(mujoco, spec, lock) -> list[str]:
+  """Freezes the hinges named in ``lock`` (names, or a mapping name -> angle [rad]; None:
+  the file's reference pose, qpos0): each body is welded to its parent at that angle."""
+  items = lock.items() if isinstance(lock, dict) else [(name, None) for name in lock]
+  notes = []
+  for name, angle in items:
+    joint = spec.joint(name)
+    if joint is None:
+      raise ValueError(f"lock names joint {name!r}, which the model does not have; joints: "
+                       f"{_joint_names(spec)}")
+    if joint.type != mujoco.mjtJoint.mjJNT_HINGE:
+      raise ValueError(f"lock names joint {name!r}, which is not a hinge; give tip= to weld "
+                       "the joints below a body instead")
+    body = joint.parent
+    if angle is not None:
+      angle = float(angle)
+      lower, upper = (float(x) for x in joint.range)
+      if not math.isfinite(angle) or (lower < upper and not lower <= angle <= upper):
+        raise ValueError(f"lock={name!r} at {angle} rad is not allowed; the joint's range is "
+                         f"[{lower:g}, {upper:g}]")
+      model = spec.compile()
+      data = mujoco.MjData(model)
+      j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+      data.qpos[:] = model.qpos0
+      data.qpos[model.jnt_qposadr[j]] = angle
+      mujoco.mj_kinematics(model, data)
+      b = int(model.jnt_bodyid[j])
+      p = int(model.body_parentid[b])
+      rot_p = data.xmat[p].reshape(3, 3)
+      pos = rot_p.T @ (data.xpos[b] - data.xpos[p])
+      quat = np.zeros(4)
+      mujoco.mju_negQuat(quat, data.xquat[p])
+      rel = np.zeros(4)
+      mujoco.mju_mulQuat(rel, quat, data.xquat[b])
+      body.pos, body.quat = pos, rel
+      body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    spec.delete(joint)
+    notes.append(f"joint {name!r} locked at "
+                 + ("the file's pose" if angle is None else f"{angle:g} rad"))
+  return notes
+
+
+def _compile(source: Union[str, os.PathLike], is_path: bool, tip: Optional[str] = None,
+             lock=None):
   mujoco = _mujoco()
   where = source if is_path else "the model"
   text = (pathlib.Path(source).read_bytes().decode("utf-8", errors="replace") if is_path
@@ -441,11 +540,18 @@ def _compile(source: Union[str, os.PathLike], is_path: bool):
       spec.delete(geom)
   for mesh in list(spec.meshes):
     spec.delete(mesh)
+  cut = []
+  if tip is not None:
+    welded = _cut_at_tip(spec, tip)
+    if welded:
+      cut.append(f"cut at body {tip!r}: joints {welded} welded at the file's pose")
+  if lock:
+    cut.extend(_lock_joints(mujoco, spec, lock))
   try:
     model = spec.compile()
   except ValueError as err:
     raise ValueError(f"MuJoCo cannot compile {where}: {err}") from None
-  return mujoco, model
+  return mujoco, model, spec.modelname, tuple(cut)
 
 
 def _is_path(source) -> bool:
@@ -453,31 +559,41 @@ def _is_path(source) -> bool:
                                              and not source.lstrip().startswith("<"))
 
 
-def _load(source, tool, gravity, dtype):
+def _load(source, tool, gravity, dtype, tip=None, lock=None):
   if _is_path(source) and not pathlib.Path(source).is_file():
     raise ValueError(f"model file {str(source)!r} does not exist")
-  mujoco, model = _compile(source, _is_path(source))
-  chain, names, ranges = _from_model(mujoco, model, tool, gravity, dtype)
-  return chain, names, ranges, _notes(mujoco, model), model
+  mujoco, model, model_name, cut = _compile(source, _is_path(source), tip, lock)
+  chain, names, ranges, notes = _from_model(mujoco, model, tool, gravity, dtype)
+  notes = cut + tuple(notes) + _notes(mujoco, model)
+  return chain, names, ranges, notes, model_name
 
 
 def from_mjcf(source: Union[str, os.PathLike], tool: Optional[str] = None,
-              gravity: Optional[float] = None, dtype=None) -> chain_lib.SerialChain:
+              gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
+              lock=None) -> chain_lib.SerialChain:
   """The ``SerialChain`` of an MJCF model: a path or the XML text itself.
 
   Args:
     source: path to an ``.xml`` file, or MJCF text (starting with ``<``).
-    tool: site or body that is the tool frame (default: see the module doc).
+    tool: site or body that is the tool frame (default: ``TOOL_NAMES``, see the module
+      doc).
     gravity: magnitude along -z [m/s^2]; default the file's.
     dtype: the chain's floating dtype (JAX's default float).
+    tip: a body where the chain ends: every joint off the path from the world to it is
+      welded at the file's pose (a gripper below it becomes its payload; joints of any
+      kind there are allowed).
+    lock: hinges of the chain to freeze, names (at the file's pose) or a mapping name
+      -> angle [rad] (within the joint's range).
   """
-  return _load(source, tool, gravity, dtype)[0]
+  return _load(source, tool, gravity, dtype, tip, lock)[0]
 
 
 def from_urdf(path: Union[str, os.PathLike], tool: Optional[str] = None,
-              gravity: Optional[float] = None, dtype=None) -> chain_lib.SerialChain:
-  """The ``SerialChain`` of a URDF file (MuJoCo's URDF import; meshes are dropped)."""
-  return _load(path, tool, gravity, dtype)[0]
+              gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
+              lock=None) -> chain_lib.SerialChain:
+  """The ``SerialChain`` of a URDF file (MuJoCo's URDF import; meshes are dropped);
+  arguments as for ``from_mjcf``."""
+  return _load(path, tool, gravity, dtype, tip, lock)[0]
 
 
 def model_path(name: str) -> pathlib.Path:
@@ -489,15 +605,21 @@ def model_path(name: str) -> pathlib.Path:
 
 
 def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
-               gravity: Optional[float] = None, dtype=None) -> LoadedRobot:
+               gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
+               lock=None) -> LoadedRobot:
   """A robot by shipped name (``SHIPPED``) or from an MJCF / URDF file.
 
   ``"irb120"`` is the paper's DH ``Robot`` (``asmc_jax.irb120``, no ranges:
   its reference is the paper's eq. (24)); other names and files give a
-  ``SerialChain``.
+  ``SerialChain``, named by the model's own name (MJCF ``<mujoco model>``, URDF
+  ``<robot name>``; else the file's stem). ``tool``, ``tip``, ``lock``: as for
+  ``from_mjcf``; ``notes`` say which tool frame was taken, which bodies were welded
+  into a link, what was cut or locked and what the file holds that is ignored.
   """
   if isinstance(source, str) and source in SHIPPED:
     if SHIPPED[source] is None:
+      if tip is not None or lock:
+        raise ValueError("tip= and lock= cut a model file; irb120 is the paper's DH robot")
       names = tuple(f"joint{i + 1}" for i in range(6))
       unlimited = np.full((6, 2), [-np.inf, np.inf])
       return LoadedRobot(robot_lib.irb120(dtype), "irb120", names, unlimited, ())
@@ -508,9 +630,8 @@ def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
   elif not pathlib.Path(source).is_file():
     raise ValueError(f"robot={str(source)!r} is neither a file nor a shipped model; "
                      f"choose a path or one of {list(SHIPPED)}")
-  chain, names, ranges, notes, model = _load(source, tool, gravity, dtype)
-  mujoco = _mujoco()
-  name = _name(mujoco, model, mujoco.mjtObj.mjOBJ_MODEL, 0)
-  name = pathlib.Path(source).stem if name == "#0" else name
-  return LoadedRobot(chain, name, names, ranges, notes)
+  chain, names, ranges, notes, model_name = _load(source, tool, gravity, dtype, tip, lock)
+  if model_name in ("", _DEFAULT_MODEL_NAME):
+    model_name = pathlib.Path(source).stem
+  return LoadedRobot(chain, model_name, names, ranges, notes)
 

@@ -1,0 +1,162 @@
+"""Robot files with grippers and locked joints: the chain cut at a tip body, hinges locked
+at an angle, tool-frame conventions, model names, and what the notes report.
+
+The dynamics of a cut or locked chain are checked against MuJoCo C on the *original*
+file: freezing a joint removes its degree of freedom, so M(q) of the cut chain is the
+block of the full model's M at the frozen joints' positions, and its bias forces are the
+full model's rows with the frozen joints at rest (float64).
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import asmc_jax as aj
+from asmc_jax.cli.main import main
+from helpers import mujoco_mass_and_bias
+
+ATOL = 1e-10
+
+GRIPPER_ARM = """
+<mujoco model="gripper_arm">
+  <worldbody>
+    <body name="l1" pos="0 0 0.1">
+      <joint name="j1" axis="0 0 1" range="-3 3"/>
+      <inertial pos="0 0 0.1" mass="2" diaginertia="0.02 0.02 0.01"/>
+      <body name="l2" pos="0 0 0.2">
+        <joint name="j2" axis="0 1 0" range="-2 2"/>
+        <inertial pos="0.15 0 0" mass="1.5" diaginertia="0.01 0.02 0.02"/>
+        <body name="l3" pos="0.3 0 0" quat="0.9 0.1 0.2 0.3">
+          <joint name="j3" axis="1 0 0" range="-2 2" ref="0.2"/>
+          <inertial pos="0.05 0.01 0" mass="0.8" diaginertia="0.004 0.005 0.006"/>
+          <site name="attachment_site" pos="0.1 0 0.02" quat="0.7 0.7 0 0"/>
+          <body name="hand" pos="0.12 0 0">
+            <inertial pos="0.03 0 0" mass="0.6" diaginertia="0.002 0.002 0.002"/>
+            <body name="left_finger" pos="0.05 0.02 0">
+              <joint name="finger_left" type="slide" axis="0 1 0" range="0 0.04"/>
+              <inertial pos="0.01 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
+            </body>
+            <body name="right_finger" pos="0.05 -0.02 0">
+              <joint name="finger_right" type="slide" axis="0 -1 0" range="0 0.04"/>
+              <inertial pos="0.01 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+@pytest.fixture(name="arm_file")
+def _arm_file(tmp_path):
+  path = tmp_path / "arm.xml"
+  path.write_text(GRIPPER_ARM)
+  return path
+
+
+def _states(num, n, seed=0):
+  keys = jax.random.split(jax.random.key(seed), 2)
+  q = np.asarray(jax.random.uniform(keys[0], (num, n), jnp.float64, -1.0, 1.0))
+  qd = np.asarray(jax.random.uniform(keys[1], (num, n), jnp.float64, -2.0, 2.0))
+  return q, qd
+
+
+def _check_against_full_model(chain, kept, frozen, path):
+  """M and C q' + g of ``chain`` equal the full file's at the dofs ``kept``, the others at
+  ``frozen`` (qpos by dof index) and at rest."""
+  model = mujoco.MjModel.from_xml_path(str(path))
+  data = mujoco.MjData(model)
+  q, qd = _states(4, len(kept))
+  for qi, vi in zip(q, qd):
+    full_q, full_v = np.array(frozen, float), np.zeros(model.nv)
+    full_q[kept], full_v[kept] = qi, vi
+    mass, bias = mujoco_mass_and_bias(mujoco, model, data, full_q, full_v)
+    np.testing.assert_allclose(np.asarray(aj.mass_matrix(chain, jnp.asarray(qi))),
+                               mass[np.ix_(kept, kept)], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(aj.bias_forces(chain, jnp.asarray(qi),
+                                                         jnp.asarray(vi))),
+                               bias[kept], rtol=0, atol=ATOL)
+
+
+def test_a_gripper_arm_is_refused_with_the_way_on(arm_file):
+  with pytest.raises(ValueError, match=r"joint 'finger_left' of body 'left_finger' is a slide "
+                     r"joint; .* cut the chain above it with tip= \(asmc paper --tip\), "
+                     r"e.g. tip='hand'"):
+    aj.load_robot(arm_file)
+
+
+def test_the_chain_cut_at_a_tip_carries_the_gripper_as_payload(arm_file):
+  loaded = aj.load_robot(arm_file, tip="hand", dtype=jnp.float64)
+  assert loaded.joint_names == ("j1", "j2", "j3") and loaded.name == "gripper_arm"
+  assert ("cut at body 'hand': joints ['finger_left', 'finger_right'] welded at the file's "
+          "pose") in loaded.notes
+  assert "body 'hand' (0.6 kg) is welded into link 'l3'" in loaded.notes
+  assert "body 'left_finger' (0.05 kg) is welded into link 'l3'" in loaded.notes
+  assert "tool frame: site 'attachment_site'" in loaded.notes
+  model = mujoco.MjModel.from_xml_path(str(arm_file))
+  _check_against_full_model(loaded.robot, [0, 1, 2], model.qpos0, arm_file)
+
+
+def test_a_locked_joint_is_frozen_at_its_angle(arm_file):
+  loaded = aj.load_robot(arm_file, tip="hand", lock={"j2": 0.7}, dtype=jnp.float64)
+  assert loaded.joint_names == ("j1", "j3")
+  assert "joint 'j2' locked at 0.7 rad" in loaded.notes
+  model = mujoco.MjModel.from_xml_path(str(arm_file))
+  frozen = np.array(model.qpos0)
+  frozen[1] = 0.7
+  _check_against_full_model(loaded.robot, [0, 2], frozen, arm_file)
+  at_pose = aj.load_robot(arm_file, tip="hand", lock=["j2"], dtype=jnp.float64)
+  assert "joint 'j2' locked at the file's pose" in at_pose.notes
+  _check_against_full_model(at_pose.robot, [0, 2], model.qpos0, arm_file)
+
+
+@pytest.mark.parametrize("options, fragment", [
+    (dict(tip="palm"), "tip='palm' names no body of the model; bodies: ['l1', 'l2', 'l3', "
+                       "'hand', 'left_finger', 'right_finger']"),
+    (dict(tip="hand", lock=["j9"]), "lock names joint 'j9', which the model does not have; "
+                                    "joints: ['j1', 'j2', 'j3']"),
+    (dict(tip="hand", lock={"j2": 2.5}), "lock='j2' at 2.5 rad is not allowed; the joint's "
+                                         "range is [-2, 2]"),
+    (dict(tip="hand", tool="nothing"), "tool='nothing' names no site or body"),
+])
+def test_bad_cuts_are_refused_naming_the_candidates(arm_file, options, fragment):
+  with pytest.raises(ValueError) as info:
+    aj.load_robot(arm_file, **options)
+  assert fragment in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("convention", ["tool0", "flange", "ee_link", "attachment_site"])
+def test_tool_frames_of_ros_and_menagerie_conventions_are_found(tmp_path, convention):
+  xml = GRIPPER_ARM.replace('name="attachment_site"', f'name="{convention}"')
+  path = tmp_path / "arm.xml"
+  path.write_text(xml)
+  loaded = aj.load_robot(path, tip="hand", dtype=jnp.float64)
+  assert f"tool frame: site '{convention}'" in loaded.notes
+  model = mujoco.MjModel.from_xml_path(str(path))
+  data = mujoco.MjData(model)
+  q = np.array([0.3, -0.4, 0.5])
+  data.qpos[:3] = q
+  mujoco.mj_kinematics(model, data)
+  np.testing.assert_allclose(np.asarray(aj.tool_position(loaded.robot, jnp.asarray(q))),
+                             data.site(convention).xpos, rtol=0, atol=1e-12)
+
+
+def test_a_file_without_a_model_name_is_named_by_its_stem(tmp_path):
+  path = tmp_path / "my_arm.xml"
+  path.write_text(GRIPPER_ARM.replace(' model="gripper_arm"', ""))
+  assert aj.load_robot(path, tip="hand").name == "my_arm"
+
+
+def test_cli_paper_cuts_and_locks_and_reports_it(arm_file, tmp_path, capsys):
+  out = tmp_path / "out"
+  code = main(["paper", "--robot", str(arm_file), "--tip", "hand", "--lock", "j9", "--out",
+               str(out), "--no-figures"])
+  err = capsys.readouterr().err
+  assert code == 2 and "joint 'j9'" in err and "Traceback" not in err and not out.exists()
+  code = main(["paper", "--robot", "irb120", "--tip", "hand", "--out", str(out),
+               "--no-figures"])
+  assert code == 2 and "irb120 is the paper's DH robot" in capsys.readouterr().err
