@@ -8,6 +8,11 @@ export and the noise's draws, which are the generator the world is defined by
 (``sensing.noise``, keyed by seed, rollout and step).
 """
 
+import json
+import pathlib
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -202,8 +207,9 @@ def test_noise_is_keyed_by_rollout_not_by_batch_position_or_size():
   assert not np.array_equal(np.asarray(three.iae[0]), np.asarray(three.iae[1]))
 
 
-def test_gradients_in_a_world_match_central_differences():
-  """d ISE / d (alpha, boundary, delta) with every element of the world on, and a lock."""
+def gradient_and_differences() -> tuple[list, list]:
+  """(d ISE / d (alpha, boundary, delta) scales, their central differences) with every
+  element of the world on and a lock fault."""
   plant, model, gains, reference = _inputs()
   fault = FAULTS["lock"]
   world = REAL.replace(torque_limit=60.0, encoder_counts=0.0)  # quantization: see below
@@ -217,10 +223,24 @@ def test_gradients_in_a_world_match_central_differences():
 
   x = jnp.ones(3)
   grad = np.asarray(jax.grad(ise)(x))
-  for i in range(3):
-    step = 1e-6 * np.eye(3)[i]
-    fd = (float(ise(x + step)) - float(ise(x - step))) / 2e-6
-    np.testing.assert_allclose(grad[i], fd, rtol=FD_RTOL, atol=1e-12 * abs(fd))
+  steps = 1e-6 * np.eye(3)
+  fd = [(float(ise(x + s)) - float(ise(x - s))) / 2e-6 for s in steps]
+  return grad.tolist(), fd
+
+
+def test_gradients_in_a_world_match_central_differences():
+  """``gradient_and_differences`` in a fresh process: in the full suite's long-lived
+  workers XLA's CPU compile of this gradient aborted (twice, never alone or in a process
+  of its own; docs/design/tests.md), so it compiles where nothing ran before it."""
+  code = ("import json, sys, jax; jax.config.update('jax_enable_x64', True); "
+          f"sys.path.insert(0, {str(pathlib.Path(__file__).parent)!r}); "
+          "import test_world; print(json.dumps(test_world.gradient_and_differences()))")
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                        timeout=600, check=False)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  grad, fd = json.loads(proc.stdout.strip().splitlines()[-1])
+  for g, d in zip(grad, fd):
+    np.testing.assert_allclose(g, d, rtol=FD_RTOL, atol=1e-12 * abs(d))
 
 
 def test_quantization_passes_derivatives_straight_through():
