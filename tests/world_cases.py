@@ -1,0 +1,388 @@
+"""The loop in a non-ideal world (``asmc_jax.World``) and faults beyond PDT, against an
+independent serial loop with Pinocchio (float64).
+
+Run by ``test_world.py`` in a pytest process of its own (see there).
+
+The reference is ``test_closed_loop``'s NumPy loop with the world written out from
+its definitions (the encoder, the noise, the delays, the velocity estimates, the
+drive's limits and lag, the fault types): nothing of ``asmc_jax`` but the parameter
+export and the noise's draws, which are the generator the world is defined by
+(``sensing.noise``, keyed by seed, rollout and step).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import asmc_jax as aj
+from asmc_jax.control import sensing
+from asmc_jax.model import faults
+from asmc_jax.model.world import World
+
+pin = pytest.importorskip("pinocchio")
+from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
+
+STEPS = 60
+DT = 1e-3
+STATE_ATOL = 1e-9  # [rad], [rad/s]
+TORQUE_ATOL = 1e-7  # [N m]
+FD_RTOL = 1e-5
+
+
+def _inputs():
+  model = aj.irb120()
+  plant = aj.scale_parameters(model, 1.1)
+  gains = aj.asmc_gains()._replace(psi0=np.full(6, 5.0))
+  return plant, model, gains, aj.paper_reference()
+
+
+def _fault_in_force(fault, t):
+  """The reference's reading of the fault types (``faults`` module docstring)."""
+  onset = float(fault.onset)
+  level = 1.0 if t >= onset else 0.0
+  if fault.ramp is not None and float(fault.ramp) > 0:
+    level = min(max((t - onset) / float(fault.ramp), 0.0), 1.0)
+  if fault.period is not None:
+    period, duty = float(fault.period), float(fault.duty)
+    if ((t - onset) % period) >= duty * period:
+      level = 0.0
+  return level
+
+
+def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt=DT, row=0):
+  """(q, tau_a) per sample (steps, n) of the loop in ``world``, in NumPy and Pinocchio."""
+  arr = lambda x: np.asarray(x, np.float64)
+  plant_pin, model_pin = to_pinocchio(plant), to_pinocchio(model)
+  plant_data, model_data = plant_pin.createData(), model_pin.createData()
+  alpha, boundary, delta = arr(gains.alpha), arr(gains.boundary), arr(gains.delta)
+  psi = arr(gains.psi0).copy()
+  amp, omega, phase, offset = (arr(x) for x in reference)
+  n = alpha.shape[0]
+  full = lambda x: np.broadcast_to(arr(x), (n,)).copy()
+  limit, rate, lag = full(world.torque_limit), full(world.rate_limit), full(world.drive_lag)
+  counts, std, cutoff = full(world.encoder_counts), full(world.noise_std), \
+      full(world.velocity_cutoff)
+
+  def encoder(q_):
+    res = 2 * np.pi / np.where(counts > 0, counts, 1.0)
+    return np.where(counts > 0, np.round(q_ / res) * res, q_)
+
+  q, qd = np.zeros(n), np.zeros(n)
+  readings = [encoder(q)] * world.measurement_delay
+  rates = [qd.copy()] * world.measurement_delay
+  previous, velocity = encoder(q), qd.copy()
+  commands = [np.zeros(n)] * world.command_delay
+  drive_torque, held = np.zeros(n), np.zeros(n)
+  out = {"q": [], "tau_a": []}
+  accel = lambda q_, v_, tau_: pin.aba(plant_pin, plant_data, q_, v_, tau_).copy()
+  for k in range(steps):
+    t = k * dt
+    arg = omega * t + phase
+    q_d, qd_d, qdd_d = offset + amp * np.sin(arg), amp * omega * np.cos(arg), \
+        -amp * omega**2 * np.sin(arg)
+    z = np.asarray(sensing.noise(world, row, k, n, jnp.float64))
+    y = encoder(q) + std * z
+    readings.append(y)
+    rates.append(qd.copy())
+    seen, rate_seen = readings.pop(0), rates.pop(0)
+    difference = (seen - previous) / dt
+    if world.velocity == "exact":
+      v = rate_seen
+    elif world.velocity == "difference":
+      v = difference
+    else:
+      v = velocity + (1 - np.exp(-2 * np.pi * cutoff * dt)) * (difference - velocity)
+    previous, velocity = seen, v
+    e, e_rate = q_d - seen, qd_d - v
+    s = alpha * e + e_rate
+    mass = pin.crba(model_pin, model_data, seen)
+    mass = np.triu(mass) + np.triu(mass, 1).T
+    tau_c = mass @ (qdd_d + alpha * e_rate + psi * np.clip(s / boundary, -1.0, 1.0)) \
+        + pin.nonLinearEffects(model_pin, model_data, seen, v)
+    psi = psi + dt * delta * np.abs(s)
+    commands.append(tau_c)
+    command = commands.pop(0)
+    tau = np.clip(command, -limit, limit)
+    tau = np.where(np.isfinite(rate),
+                   drive_torque + np.clip(tau - drive_torque, -rate * dt, rate * dt), tau)
+    tau = np.where(lag > 0, drive_torque + (1 - np.exp(-dt / np.where(lag > 0, lag, 1.0)))
+                   * (tau - drive_torque), tau)
+    drive_torque = tau
+    level = _fault_in_force(fault, t)
+    tau_a = (1.0 + level * (arr(fault.phi) - 1.0)) * tau
+    if fault.bias is not None and t >= float(fault.onset):
+      tau_a = tau_a + arr(fault.bias)
+    if fault.lock is not None:
+      if t < float(fault.onset):
+        held = tau_a.copy()
+      else:
+        tau_a = np.where(arr(fault.lock) > 0, held, tau_a)
+    out["q"].append(q.copy())
+    out["tau_a"].append(tau_a.copy())
+    h = dt
+    k1v, k1a = qd, accel(q, qd, tau_a)
+    k2v, k2a = qd + 0.5 * h * k1a, accel(q + 0.5 * h * k1v, qd + 0.5 * h * k1a, tau_a)
+    k3v, k3a = qd + 0.5 * h * k2a, accel(q + 0.5 * h * k2v, qd + 0.5 * h * k2a, tau_a)
+    k4v, k4a = qd + h * k3a, accel(q + h * k3v, qd + h * k3a, tau_a)
+    q = q + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    qd = qd + h / 6 * (k1a + 2 * k2a + 2 * k3a + k4a)
+  return {k: np.asarray(v) for k, v in out.items()}
+
+
+REAL = World(torque_limit=40.0, rate_limit=2e4, drive_lag=4e-3, encoder_counts=2.0 ** 16,
+             noise_std=1e-4, velocity_cutoff=150.0, seed=7, velocity="filtered",
+             measurement_delay=2, command_delay=1)
+WORLDS = {
+    "limit_noise_difference_delay": World(torque_limit=40.0, noise_std=1e-5, seed=3,
+                                          velocity="difference", measurement_delay=1),
+    "everything": REAL,
+    "exact_velocity_delayed": World(velocity="exact", measurement_delay=3, command_delay=2),
+}
+FAULTS = {
+    "pdt": faults.pdt(aj.PAPER_CASES["case2"], onset=0.02),
+    "ramp": faults.ramp(aj.PAPER_CASES["case2"], onset=0.01, duration=0.03),
+    "intermittent": faults.intermittent(aj.PAPER_CASES["case1"], onset=0.0053, period=0.01,
+                                        duty=0.4),
+    "lock": faults.lock([1, 4], 6, onset=0.03),
+    "bias": faults.bias([3.0, -2.0, 1.0, 0.5, 0.0, 0.1], onset=0.015),
+    "loss": faults.loss([2], 6, onset=0.02),
+}
+
+
+def _every_field(fault, n=6):
+  """``fault`` with every optional field given, neutral where it was not (so that faults
+  of every type batch into one call, as a sweep mixes them)."""
+  neutral = dict(ramp=0.0, period=1e9, duty=1.0, lock=np.zeros(n), bias=np.zeros(n))
+  return fault._replace(**{name: jnp.asarray(getattr(fault, name) if getattr(fault, name)
+                                             is not None else value, jnp.float64)
+                           for name, value in neutral.items()})
+
+
+def _check_rows(got, expected_rows):
+  for b, expected in enumerate(expected_rows):
+    np.testing.assert_allclose(np.asarray(got.q[b]), expected["q"], rtol=0, atol=STATE_ATOL,
+                               err_msg=f"row {b}")
+    np.testing.assert_allclose(np.asarray(got.tau_a[b]), expected["tau_a"], rtol=0,
+                               atol=TORQUE_ATOL, err_msg=f"row {b}")
+
+
+@pytest.mark.parametrize("world_name", sorted(WORLDS))
+def test_the_loop_in_a_world_matches_an_independent_pinocchio_loop(world_name):
+  """Each world with the paper's PDT; the fullest one with every fault type, mixed in one
+  batch (row b is fault type b, its noise keyed by rollout b)."""
+  plant, model, gains, reference = _inputs()
+  world = WORLDS[world_name]
+  config = aj.RolloutConfig(dt=DT, horizon=STEPS * DT, transient=0.03, record_every=1)
+  names = sorted(FAULTS) if world_name == "everything" else ["pdt"]
+  rows = [_every_field(FAULTS[name]) for name in names]
+  fault = jax.tree.map(lambda *leaves: jnp.stack(leaves), *rows)
+  got = aj.simulate(plant, model, gains, fault, reference, config, world=world).series
+  _check_rows(got, [reference_loop(plant, model, gains, FAULTS[name], reference, world,
+                                   row=b) for b, name in enumerate(names)])
+
+
+def test_the_default_world_is_the_ideal_loop_to_the_bit():
+  plant, model, gains, reference = _inputs()
+  fault = FAULTS["pdt"]
+  config = aj.RolloutConfig(dt=DT, horizon=0.04, transient=0.01, record_every=0)
+  ideal = aj.simulate(plant, model, gains, fault, reference, config).metrics
+  default = aj.simulate(plant, model, gains, fault, reference, config, world=World()).metrics
+  for name, a, b in zip(ideal._fields, ideal, default):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+
+
+def test_noise_is_keyed_by_rollout_not_by_batch_position_or_size():
+  plant, model, gains, reference = _inputs()
+  config = aj.RolloutConfig(dt=DT, horizon=0.02, transient=0.0, record_every=0)
+  world = World(noise_std=1e-3, velocity="difference", seed=11)
+  fault = aj.pdt(jnp.ones((3, 6)))
+  three = aj.simulate(plant, model, gains, fault, reference, config, world=world).metrics
+  alone = aj.simulate(plant, model, gains, aj.pdt(jnp.ones(6)), reference, config,
+                      world=world.replace(rollout=2)).metrics
+  np.testing.assert_array_equal(np.asarray(three.iae[2]), np.asarray(alone.iae[0]))
+  assert not np.array_equal(np.asarray(three.iae[0]), np.asarray(three.iae[1]))
+
+
+def gradient_and_differences() -> tuple[list, list]:
+  """(d ISE / d (alpha, boundary, delta) scales, their central differences) with every
+  element of the world on and a lock fault."""
+  plant, model, gains, reference = _inputs()
+  fault = FAULTS["lock"]
+  world = REAL.replace(torque_limit=60.0, encoder_counts=0.0)  # quantization: see below
+  config = aj.RolloutConfig(dt=DT, horizon=0.05, transient=0.0, record_every=0)
+
+  def ise(scale):
+    g = gains._replace(alpha=gains.alpha * scale[0], boundary=gains.boundary * scale[1],
+                       delta=gains.delta * scale[2])
+    return jnp.sum(aj.simulate(plant, model, g, fault, reference, config,
+                               world=world).metrics.ise)
+
+  x = jnp.ones(3)
+  grad = np.asarray(jax.grad(ise)(x))
+  steps = 1e-6 * np.eye(3)
+  fd = [(float(ise(x + s)) - float(ise(x - s))) / 2e-6 for s in steps]
+  return grad.tolist(), fd
+
+
+def test_gradients_in_a_world_match_central_differences():
+  grad, fd = gradient_and_differences()
+  for g, d in zip(grad, fd):
+    np.testing.assert_allclose(g, d, rtol=FD_RTOL, atol=1e-12 * abs(d))
+
+
+def test_quantization_passes_derivatives_straight_through():
+  q = jnp.array([0.1, -0.3, 1.7])
+  counts = jnp.array([4096.0, 0.0, 100.0])
+  read = sensing.quantize(q, counts)
+  np.testing.assert_allclose(np.asarray(read[1]), -0.3)
+  assert abs(float(read[0]) - round(0.1 / (2 * np.pi / 4096)) * 2 * np.pi / 4096) < 1e-15
+  np.testing.assert_array_equal(np.asarray(jax.jacfwd(sensing.quantize)(q, counts)),
+                                np.eye(3))
+
+
+@pytest.mark.parametrize("world, fragment", [
+    (World(torque_limit=-1.0), "world.torque_limit[0]=-1.0 is not allowed; it must be > 0"),
+    (World(noise_std=float("nan")), "world.noise_std[0]=nan is not allowed"),
+    (World(noise_std=-1e-5), "world.noise_std[0]=-1e-05 is not allowed"),
+    (World(encoder_counts=10.5), "world.encoder_counts[0]=10.5 is not allowed"),
+    (World(measurement_delay=100), "world.measurement_delay=100 is not allowed"),
+    (World(command_delay=-1), "world.command_delay=-1 is not allowed"),
+    (World(velocity="kalman"), "world.velocity='kalman' is not allowed"),
+    (World(torque_limit=jnp.ones(4)), "world.torque_limit has shape (4,)"),
+])
+def test_bad_worlds_are_refused(world, fragment):
+  plant, model, gains, reference = _inputs()
+  config = aj.RolloutConfig(dt=DT, horizon=0.02, transient=0.0, record_every=0)
+  with pytest.raises(ValueError) as info:
+    aj.simulate(plant, model, gains, FAULTS["pdt"], reference, config, world=world)
+  assert fragment in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("fault, fragment", [
+    (FAULTS["ramp"]._replace(ramp=jnp.asarray(-1.0)), "fault.ramp[]=-1.0 is not allowed"),
+    (FAULTS["intermittent"]._replace(duty=jnp.asarray(1.5)), "fault.duty[]=1.5 is outside"),
+    (FAULTS["intermittent"]._replace(duty=None), "fault.period and fault.duty go together"),
+    (FAULTS["lock"]._replace(lock=jnp.full(6, 0.5)), "fault.lock[0]=0.5 is not allowed"),
+    (FAULTS["bias"]._replace(bias=jnp.full(6, jnp.inf)), "is not finite"),
+])
+def test_bad_fault_types_are_refused(fault, fragment):
+  plant, model, gains, reference = _inputs()
+  config = aj.RolloutConfig(dt=DT, horizon=0.02, transient=0.0, record_every=0)
+  with pytest.raises(ValueError) as info:
+    aj.simulate(plant, model, gains, fault, reference, config)
+  assert fragment in str(info.value), str(info.value)
+
+
+def test_the_fused_engine_refuses_a_world_and_auto_falls_back():
+  plant, model, gains, reference = _inputs()
+  config = aj.RolloutConfig(dt=DT, horizon=0.02, transient=0.0, record_every=0)
+  with pytest.raises(ValueError, match="engine='fused' is not allowed: it needs world=None"):
+    aj.simulate(plant, model, gains, FAULTS["pdt"], reference, config, world=REAL,
+                engine="fused")
+  with pytest.raises(ValueError, match="it needs fault=a PDT fault"):
+    aj.simulate(plant, model, gains, FAULTS["lock"], reference, config, engine="fused")
+  auto = aj.simulate(plant, model, gains, FAULTS["pdt"], reference, config, world=REAL,
+                     engine="auto").metrics
+  xla = aj.simulate(plant, model, gains, FAULTS["pdt"], reference, config, world=REAL).metrics
+  np.testing.assert_array_equal(np.asarray(auto.iae), np.asarray(xla.iae))
+
+
+WORLD_TABLE = {"torque_limit": 40.0, "noise_std": 1e-4, "velocity": "filtered",
+               "velocity_cutoff": 200.0, "measurement_delay": 1, "command_delay": 1,
+               "seed": 5}
+
+
+def test_a_sweep_in_a_world_equals_simulate_with_each_rollout_keyed_by_its_index():
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from asmc_jax.sweep.plan import expand  # pylint: disable=import-outside-toplevel
+  from test_sweep import BATCH_SHAPE_RTOL, TINY  # pylint: disable=import-outside-toplevel
+  spec = sweep.load_spec({**TINY, "world": WORLD_TABLE})
+  ds = sweep.run_sweep(spec)  # 4 chunks of 6, 2, 6, 2 rollouts
+  plan = expand(spec)
+  assert plan.world.velocity == "filtered" and plan.world.command_delay == 1
+  plant, gains, fault = plan.inputs(np.arange(plan.num_rollouts))
+  expected = aj.simulate(plant, plan.model, gains, fault, plan.reference, plan.config,
+                         world=plan.world).metrics
+  for field in ("max_abs_error", "iae", "max_abs_tau", "tau_variation"):
+    want = np.asarray(getattr(expected, field)).reshape(ds[field].shape)
+    np.testing.assert_allclose(ds[field].values, want, rtol=BATCH_SHAPE_RTOL, atol=0,
+                               err_msg=field)
+  assert float(ds["max_abs_tau"].max()) <= 40.0
+  ideal = sweep.run_sweep(sweep.load_spec(TINY))
+  assert not np.array_equal(ds["iae"].values, ideal["iae"].values)
+  assert "world" not in sweep.load_spec(TINY).spec  # specs without a world keep their form
+
+
+@pytest.mark.parametrize("table, fragment", [
+    ({"torque_limit": -5.0}, "world.torque_limit=-5.0 is not allowed"),
+    ({"noise_std": float("nan")}, "world.noise_std=nan is not allowed"),
+    ({"velocity": "kalman"}, "world.velocity='kalman' is not allowed"),
+    ({"measurement_delay": 10**6}, "world.measurement_delay=1000000 is not allowed"),
+    ({"encoder_counts": 0.5}, "world.encoder_counts=0.5 is not allowed"),
+    ({"lag": 0.1}, "world"),
+])
+def test_bad_world_tables_are_refused(table, fragment):
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from test_sweep import TINY  # pylint: disable=import-outside-toplevel
+  with pytest.raises(ValueError) as info:
+    sweep.load_spec({**TINY, "world": table})
+  assert fragment in str(info.value), str(info.value)
+  with pytest.raises(ValueError, match="run.engine='fused' is not allowed; it needs no "
+                     r"\[world\] table"):
+    sweep.load_spec({**TINY, "world": WORLD_TABLE, "run": {"engine": "fused"}})
+
+
+def test_a_tuning_spec_trains_in_its_world_with_each_scenario_keyed_by_its_index():
+  from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
+  from asmc_jax.tuning import loss as tuning_loss  # pylint: disable=import-outside-toplevel
+  document = {"controller": "asmc", "dtype": "float64", "world": WORLD_TABLE,
+              "rollout": {"horizon": 0.05, "transient": 0.02},
+              "batch": {"train": 2, "validation": 3}}
+  spec = tuning.spec_from_dict(document)
+  assert spec.world["velocity"] == "filtered" and tuning.resolve_engine(spec) == "xla"
+  setup = tuning.setup(spec)
+  val = setup.val
+  np.testing.assert_array_equal(np.asarray(val.world.rollout), [0, 1, 2])
+  ones = jnp.ones(len(tuning_loss.Terms._fields))
+  _, aux = tuning_loss.batch_loss(setup.init, val, setup.model, setup.reference, ones,
+                                  spec.rollout, spec.loss)
+  world = jax.tree.map(lambda x: x[0], val.world.replace(rollout=None))
+  expected = aj.simulate(val.plant, setup.model, setup.init, val.fault, setup.reference,
+                         spec.rollout, world=world).metrics
+  np.testing.assert_allclose(np.asarray(aux.metrics.iae), np.asarray(expected.iae),
+                             rtol=1e-12)
+  with pytest.raises(ValueError, match=r"engine='fused' is not allowed: it needs \[world\]"):
+    tuning.spec_from_dict({**document, "engine": "fused"})
+
+
+def test_the_shipped_realistic_gains_load_by_name_and_name_no_machine_path():
+  gains = aj.load_gains("irb120-realistic")["asmc"]
+  assert gains.alpha.shape == (6,) and gains.psi_max is not None
+  from asmc_jax.io import gains as gains_io  # pylint: disable=import-outside-toplevel
+  metadata = gains_io.load_metadata("irb120-realistic")
+  assert metadata["world"]["measurement_delay"] == 1
+  assert metadata["world"]["torque_limit"] == [150.0] * 6
+
+  def strings(value):
+    if isinstance(value, dict):
+      return [s for v in value.values() for s in strings(v)]
+    if isinstance(value, list):
+      return [s for v in value for s in strings(v)]
+    return [value] if isinstance(value, str) else []
+
+  assert not [s for s in strings(metadata) if s.startswith("/") or ":\\" in s]
+
+
+def test_the_cli_and_sweep_specs_take_the_shipped_gains_by_name():
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from asmc_jax.cli import paper as cli_paper  # pylint: disable=import-outside-toplevel
+  from test_sweep import TINY  # pylint: disable=import-outside-toplevel
+  shipped = aj.load_gains("irb120-realistic")["asmc"]
+  loaded = cli_paper._load_gains("irb120-realistic", "float64")  # pylint: disable=protected-access
+  np.testing.assert_array_equal(np.asarray(loaded["ASMC"].alpha), np.asarray(shipped.alpha))
+  spec = sweep.load_spec(TINY, gains="irb120-realistic")
+  np.testing.assert_allclose(spec.spec["controllers"]["asmc"]["alpha"],
+                             np.asarray(shipped.alpha), rtol=1e-7)
+  with pytest.raises(FileNotFoundError, match="nor a shipped set: irb120-realistic"):
+    cli_paper._load_gains("irb120-robust", "float64")  # pylint: disable=protected-access
