@@ -43,8 +43,8 @@ class _Carry(NamedTuple):
 
 
 class _LoopState(NamedTuple):
-  sensor: sensing.SensorState
-  drive: actuation.DriveState
+  sensor: Optional[sensing.SensorState]  # None without a world
+  drive: Optional[actuation.DriveState]
   held: jax.Array  # (n,) the torque a locking actuator keeps (faults.locked_torque)
 
 
@@ -118,13 +118,14 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     plant = dynamics.prepare(plant)
 
   ideal = world is None and faults_lib.is_pdt(fault)
-  world = World() if world is None else world
-  index = jnp.zeros((), jnp.uint32) if world.rollout is None else world.rollout
+  index = None if world is None or world.rollout is None else world.rollout
+  index = jnp.zeros((), jnp.uint32) if index is None else index
 
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
     desired = reference.at(t)
-    if ideal:
+    sensor = drive = None  # no world: the controller sees (q, q'), the drive gives tau_c
+    if world is None:
       q_seen, qd_seen = carry.q, carry.qd
     else:
       (q_seen, qd_seen), sensor = sensing.observe(world, carry.loop.sensor, carry.q,
@@ -132,14 +133,14 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     out, controller_next = controllers.step(
         gains, carry.controller, model, q_seen, qd_seen, desired, dt,
         config.switching)
-    if ideal:
+    if world is None:
       tau, error = out.tau, out.error
-      tau_a = faults_lib.actuator_torque(fault, t, tau)
     else:
       tau, drive = actuation.drive(world, carry.loop.drive, out.tau, dt)
       error = desired[0] - carry.q
-      tau_a, held = faults_lib.locked_torque(
-          fault, t, faults_lib.actuator_torque(fault, t, tau), carry.loop.held)
+    tau_a = faults_lib.actuator_torque(fault, t, tau)
+    if not ideal:
+      tau_a, held = faults_lib.locked_torque(fault, t, tau_a, carry.loop.held)
     q_next, qd_next = _plant_step(config, plant, carry.q, carry.qd, tau_a)
     ok = _in_bounds(config, q_next, qd_next, tau)
     diverged = carry.metrics.diverged | ~ok
@@ -158,8 +159,9 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
         metrics=acc, loop=loop)
     return carry, record
 
-  loop = None if ideal else _LoopState(sensing.init(world, q0, qd0),
-                                       actuation.init(world, n, dtype), jnp.zeros(n, dtype))
+  loop = None if ideal else _LoopState(
+      None if world is None else sensing.init(world, q0, qd0),
+      None if world is None else actuation.init(world, n, dtype), jnp.zeros(n, dtype))
   carry = _Carry(step=jnp.zeros((), jnp.int32), q=q0, qd=qd0,
                  controller=controllers.init(gains),
                  metrics=metrics_lib.init(n, dtype), loop=loop)
