@@ -200,9 +200,12 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
     """The next chunk this process claims; chunks other writers hold go to ``others``."""
     while todo:
       index = todo.pop(0)
-      if store.claim(index):
+      if _claim_unfinished(store, index):
         return index
-      others.append(index)
+      if store.completed()[index]:
+        stats.skipped_chunks += 1
+      else:
+        others.append(index)
     return None
 
   first = next_chunk()
@@ -279,6 +282,18 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   return stats
 
 
+def _claim_unfinished(store, index: int) -> bool:
+  """Claims chunk ``index`` unless it is committed: a writer that committed it and
+  released its claim after this run read the completed mask leaves a claimable chunk
+  that must not run twice (its claim is released again)."""
+  if not store.claim(index):
+    return False
+  if store.completed()[index]:
+    store.release(index)
+    return False
+  return True
+
+
 def _wait_for_others(store, others: list, stats: RunStats, take_over: bool = False
                      ) -> Optional[int]:
   """Waits until the chunks in ``others`` (held by other writers) are committed.
@@ -293,7 +308,7 @@ def _wait_for_others(store, others: list, stats: RunStats, take_over: bool = Fal
       others.remove(index)
       stats.skipped_chunks += 1
     for index in list(others):
-      if take_over and store.claim(index):
+      if take_over and _claim_unfinished(store, index):
         others.remove(index)
         return index
     if others:
