@@ -16,6 +16,7 @@ import asmc_jax as aj
 pin = pytest.importorskip("pinocchio")
 from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
 from asmc_jax.control import metrics as metrics_lib
+from helpers import rk4_step  # pylint: disable=wrong-import-position
 
 STEPS = 60  # 60 ms at 1 ms: far past the first switching, seconds to compile
 DT = 1e-3
@@ -63,12 +64,7 @@ def pinocchio_loop(plant, model, gains, fault, reference, switching, substeps, s
       out[name].append(value.copy())
     tau_a = phi * tau
     for _ in range(substeps):  # RK4 on (q, qd)
-      k1v, k1a = qd, accel_fn(q, qd, tau_a)
-      k2v, k2a = qd + 0.5 * h * k1a, accel_fn(q + 0.5 * h * k1v, qd + 0.5 * h * k1a, tau_a)
-      k3v, k3a = qd + 0.5 * h * k2a, accel_fn(q + 0.5 * h * k2v, qd + 0.5 * h * k2a, tau_a)
-      k4v, k4a = qd + h * k3a, accel_fn(q + h * k3v, qd + h * k3a, tau_a)
-      q = q + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-      qd = qd + h / 6 * (k1a + 2 * k2a + 2 * k3a + k4a)
+      q, qd = rk4_step(accel_fn, q, qd, tau_a, h)
     psi = psi + dt * delta * np.abs(s)
   return {k: np.asarray(v) for k, v in out.items()}
 

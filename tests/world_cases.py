@@ -19,6 +19,7 @@ import asmc_jax as aj
 from asmc_jax.control import sensing
 from asmc_jax.model import faults
 from asmc_jax.model.world import World
+from helpers import rk4_step
 
 pin = pytest.importorskip("pinocchio")
 from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
@@ -120,13 +121,7 @@ def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt
         tau_a = np.where(arr(fault.lock) > 0, held, tau_a)
     out["q"].append(q.copy())
     out["tau_a"].append(tau_a.copy())
-    h = dt
-    k1v, k1a = qd, accel(q, qd, tau_a)
-    k2v, k2a = qd + 0.5 * h * k1a, accel(q + 0.5 * h * k1v, qd + 0.5 * h * k1a, tau_a)
-    k3v, k3a = qd + 0.5 * h * k2a, accel(q + 0.5 * h * k2v, qd + 0.5 * h * k2a, tau_a)
-    k4v, k4a = qd + h * k3a, accel(q + h * k3v, qd + h * k3a, tau_a)
-    q = q + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
-    qd = qd + h / 6 * (k1a + 2 * k2a + 2 * k3a + k4a)
+    q, qd = rk4_step(accel, q, qd, tau_a, dt)
   return {k: np.asarray(v) for k, v in out.items()}
 
 
