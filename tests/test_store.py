@@ -90,16 +90,22 @@ def test_damaged_store_is_refused_on_read_and_redone_on_resume(good, tmp_path, d
     path.write_bytes(path.read_bytes()[:len(path.read_bytes()) // 2])
   else:
     (out / ".asmc" / "commits" / "1.json").unlink()
-  if damage == "record":  # no record: the chunk counts as not committed
+  if damage == "record":  # no record: the chunk is not committed; its values are not shown
     assert not ZarrStore(str(out)).completed()[1]
-    with pytest.raises(StoreDamagedError, match="chunk 1 .*completed"):
-      sweep.load_results(out)
+    got = sweep.load_results(out)
+    block = (slice(0, 1), slice(6, 8))
+    assert not got["completed"].values[block].any()
+    assert np.isnan(got["max_abs_error"].values[block]).all()
+    ok = got["completed"].values
+    assert ok.sum() == 14
+    np.testing.assert_array_equal(got["max_abs_error"].values[ok], ds["max_abs_error"].values[ok])
+    run = sweep.execute(sweep.load_spec(TINY), out)
   else:
     with pytest.raises(StoreDamagedError,
-                       match=r"chunk 1 \(rollouts 6\.\.7\): max_abs_error"):
+                       match=r"chunk 1 \(rollouts 6\.\.7\): 'max_abs_error'"):
       sweep.load_results(out)
-  with pytest.warns(UserWarning, match="chunk 1 is damaged"):
-    run = sweep.execute(sweep.load_spec(TINY), out)
+    with pytest.warns(UserWarning, match="chunk 1 is damaged"):
+      run = sweep.execute(sweep.load_spec(TINY), out)
   assert run.throughput()["chunks_run"] == 1 and run.throughput()["chunks_skipped"] == 3
   xr.testing.assert_identical(sweep.load_results(out), ds)
 

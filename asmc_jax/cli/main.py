@@ -116,6 +116,11 @@ def main(argv=None) -> int:
     progress.stop_all()
     print(f"asmc {args.command}: error: {err}", file=sys.stderr)
     return 2
+  except OSError as err:  # a full disk, an unreadable file: said, not a traceback
+    progress.stop_all()
+    where = f": {err.filename}" if err.filename else ""
+    print(f"asmc {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
+    return 1
   except KeyboardInterrupt:
     progress.stop_all()
     print(f"asmc {args.command}: interrupted; finished results are kept", file=sys.stderr)

@@ -96,6 +96,12 @@ def run(args) -> int:
           f"{est['input_bytes'] / 2**20:.3g} MiB, one chunk's results "
           f"{est['chunk_bytes'] / 2**20:.3g} MiB, results {est['result_bytes'] / 2**20:.3g} "
           "MiB (uncompressed)")
+    if pathlib.Path(args.out).exists():
+      from asmc_jax.sweep.store import store_progress
+      done = store_progress(args.out)
+      print(f"store {args.out}: {done['chunks_committed']} of {done['num_chunks']} chunks "
+            f"committed ({done['rollouts_committed']} of {done['num_rollouts']} rollouts), "
+            f"{done['chunks_claimed']} being run")
     return 0
   configure_runtime("keep")  # the persistent compilation cache
   # Until the bar opens: preparing the store, then compiling (or loading) the chunk's code.

@@ -20,8 +20,8 @@ tolerance), so no NaN reaches a summary.
 
 from asmc_jax.sweep.api import SweepRun, execute, load_spec, run_sweep
 from asmc_jax.sweep.spec import SweepSpec
-from asmc_jax.sweep.store import load_results
+from asmc_jax.sweep.store import load_results, store_progress
 from asmc_jax.sweep.summary import format_summary, summarize, summary_json
 
 __all__ = ("SweepRun", "SweepSpec", "execute", "format_summary", "load_results",
-           "load_spec", "run_sweep", "summarize", "summary_json")
+           "load_spec", "run_sweep", "store_progress", "summarize", "summary_json")

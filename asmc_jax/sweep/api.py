@@ -7,6 +7,7 @@ it (``asmc_jax.sweep.plan``), runs it in sharded chunks
 """
 
 import dataclasses
+import pathlib
 import warnings
 from typing import Optional
 
@@ -15,7 +16,7 @@ import xarray as xr
 
 from asmc_jax.sweep.plan import expand
 from asmc_jax.sweep.run import gather_stats, run_chunks
-from asmc_jax.sweep.size import check_size
+from asmc_jax.sweep.size import check_disk, check_size
 from asmc_jax.sweep.spec import SweepSpec, parse
 from asmc_jax.sweep.store import MemoryStore, ZarrStore
 
@@ -98,7 +99,10 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False,
   Raises:
     FileExistsError: ``out`` holds another sweep (another robot, spec or batch size).
     ValueError: with ``out=None``, the results would not fit the memory limit
-      (``asmc_jax.sweep.size.check_size``).
+      (``asmc_jax.sweep.size.check_size``); the results would not fit the free
+      space at ``out`` (``check_disk``).
+    StoreDamagedError: ``out`` is damaged beyond what a rerun rebuilds.
+    StoreFullError: the disk filled during the sweep (the committed chunks are kept).
   """
   check_size(spec.spec, in_memory=out is None)
   if spec.spec["simulation"]["dtype"] == "float64" and not jax.config.jax_enable_x64:
@@ -110,11 +114,18 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False,
                        "folder under jax.distributed")
     store = MemoryStore(plan, spec.batch_size)
   else:
+    new_store = not pathlib.Path(out).exists()
+    if new_store:
+      check_disk(spec.spec, out)
     store = ZarrStore.open_or_create(out, plan, spec.batch_size)
     damaged = store.verify(repair=True, process=jax.process_index(),
                            processes=jax.process_count())
     for index, problem in sorted(damaged.items()):
       warnings.warn(f"{out}: committed chunk {index} is damaged ({problem}); redoing it")
+    if not new_store:
+      done = store.progress()
+      check_disk(spec.spec, out, 1 - done["rollouts_committed"] / done["num_rollouts"],
+                 new_store=False)
   stats = run_chunks(plan, store, progress=progress, on_compiled=on_compiled)
   all_stats = gather_stats(stats)  # also waits for every process's commits
   if out is not None and jax.process_index() == 0:

@@ -4,10 +4,14 @@ A spec beyond these limits is refused unless ``run.allow_large = true``
 (``asmc sweep --allow-large``): more than ``MAX_ROLLOUTS`` rollouts, more than
 ``MAX_CHUNKS`` chunks, or input tables plus one chunk's results (plus the whole
 result when it is kept in memory) above ``memory_limit()``, half the host's
-physical memory. ``asmc sweep --dry-run`` prints the estimate.
+physical memory. A sweep into a store is also refused when the results still
+to write (uncompressed, an upper bound) do not fit the free space of its disk
+(``check_disk``). ``asmc sweep --dry-run`` prints the estimate.
 """
 
 import math
+import os
+import shutil
 
 from asmc_jax.model.paper import NUM_JOINTS
 from asmc_jax.validation import memory_limit
@@ -126,3 +130,42 @@ def check_size(spec: dict, in_memory: bool = False) -> dict:
                      f"the limit is {_gib(memory_limit())} (half this host's memory); "
                      f"shrink the sweep or run.batch_size, or {override}")
   return sizes
+
+
+def _existing_ancestor(path: str) -> str:
+  path = os.path.abspath(os.fspath(path))
+  while not os.path.exists(path):
+    path = os.path.dirname(path)
+  return path
+
+
+def check_disk(spec: dict, out, remaining: float = 1.0, *, new_store: bool = True) -> int:
+  """Refuses a sweep whose results do not fit the free space at ``out``.
+
+  Args:
+    spec: a normalised spec.
+    out: the store's path (it may not exist yet).
+    remaining: the share of the sweep's rollouts still to run, in [0, 1].
+    new_store: the store is created (its coordinate tables count too).
+
+  Returns:
+    the bytes the estimate needs: the results still to write, uncompressed (an
+    upper bound; zarr compresses them), and the input tables of a new store.
+
+  Raises:
+    ValueError: naming the estimate, the free space and the override, unless
+      ``run.allow_large``.
+  """
+  sizes = estimate(spec)
+  need = int(math.ceil(sizes["result_bytes"] * remaining))
+  if new_store:
+    need += sizes["input_bytes"]
+  free = shutil.disk_usage(_existing_ancestor(out)).free
+  if need > free and not spec["run"]["allow_large"]:
+    raise ValueError(
+        f"the sweep's store at {out} needs up to {_gib(need)} more (results still to write, "
+        f"uncompressed{', and the input tables' if new_store else ''}) and its disk has "
+        f"{_gib(free)} free; free space or choose another --out, or set run.allow_large = "
+        "true (asmc sweep --allow-large) to start anyway (zarr compresses, so it may fit; "
+        "a full disk stops the sweep with its finished chunks kept)")
+  return need

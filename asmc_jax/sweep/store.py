@@ -24,25 +24,41 @@ and writers never share a file.
 
 Integrity (folder ``.asmc`` inside the store, ignored by zarr and xarray):
 
+* ``manifest.json``: a sha256 of every file the store was created with (the
+  attributes and metadata ``zarr.json`` files, the coordinates' chunk files),
+  none of which changes afterwards. Every open checks it and names the file
+  (and so the variable and chunk) that no longer matches; a resumed run
+  rebuilds those files from the spec where it writes them byte for byte and
+  refuses the store where it does not.
 * ``commits/<i>.json``: the commit record of chunk i, a sha256 of each
   variable's values in the chunk. Commit protocol: the chunk's arrays are
   written (zarr writes each file to a temporary name and renames it), then
   the record (renamed into place), then its ``completed`` entries. A process
   killed mid-chunk leaves no record, so a rerun redoes exactly that chunk.
-  ``load_results`` checks every committed chunk against its record and
-  refuses a damaged store (a chunk file deleted, truncated or with flipped
-  bytes) naming the chunk; a resumed run (``verify``) redoes damaged chunks.
+  The records are the truth: ``load_results`` returns the values of the
+  chunks with a record that their values match (a snapshot: chunks committed
+  while it reads are left out), NaN and ``completed = False`` elsewhere, and
+  refuses a damaged store (a chunk file deleted, truncated, torn or with
+  flipped bytes, a record unreadable) naming the chunk and variable; a reader
+  beside a writer never sees values that are not committed. A resumed run
+  (``verify``) redoes damaged chunks and sets ``completed`` from the records.
 * ``claims/<i>``: a chunk being run, created with ``O_EXCL`` (one winner) and
   removed after its commit, so concurrent ``asmc sweep`` runs into one store
   split the chunks between them instead of both running each one. A claim
   whose process is gone (same host: its pid no longer runs; another host: not
   refreshed for ``CLAIM_STALE_S``) is taken over.
 
+A full disk while a chunk is written raises ``StoreFullError`` (an
+``OSError``) naming the chunk; the committed chunks are kept and a rerun
+resumes. ``asmc_jax.sweep.size.check_disk`` refuses a sweep up front when its
+estimate does not fit the free space.
+
 A store is created in a temporary folder (``.<name>.creating-<host>-<pid>-*``)
 and renamed into place, so it exists either whole or not at all; temporary
 folders of creators that are gone are removed.
 """
 
+import errno
 import hashlib
 import importlib
 import json
@@ -52,10 +68,11 @@ import pathlib
 import re
 import shutil
 import socket
+import tempfile
 import time
 import uuid
 import warnings
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import xarray as xr
@@ -65,10 +82,11 @@ from asmc_jax.control.metrics import Metrics
 from asmc_jax.engines.config import Series
 from asmc_jax.sweep.spec import differences, identity
 
-STORE_FORMAT = "asmc-jax-sweep-store/2"
+STORE_FORMAT = "asmc-jax-sweep-store/3"
 COMPLETED = "completed"
 SERIES_FIELDS = tuple(f for f in Series._fields if f != "t")
 INTEGRITY_DIR = ".asmc"
+MANIFEST = f"{INTEGRITY_DIR}/manifest.json"
 CLAIM_STALE_S = 3600.0  # a claim of another host not refreshed for this long is stale
 CLAIM_POLL_S = 0.5  # how often a run waiting for another writer's chunks looks again
 _BREAK_STALE_S = 60.0
@@ -450,6 +468,18 @@ class _Claims:
     self._path(index).unlink(missing_ok=True)
     self.held.discard(index)
 
+  def count(self) -> int:
+    """Chunks claimed now (by any writer)."""
+    try:
+      return sum(name.isdigit() for name in os.listdir(self.folder))
+    except FileNotFoundError:
+      return 0
+
+  def held_by_another(self, index: int) -> bool:
+    """Whether another live writer holds chunk ``index``."""
+    path = self._path(index)
+    return (index not in self.held and path.exists() and not self._stale(path))
+
   def refresh(self) -> None:
     """Marks the held claims as alive (for writers on other hosts)."""
     for index in self.held:
@@ -463,24 +493,212 @@ class _Claims:
 
 
 class StoreDamagedError(ValueError):
-  """A committed chunk of a store no longer matches its commit record."""
+  """A store's file no longer matches its manifest, or a committed chunk its record."""
+
+
+class StoreFullError(OSError):
+  """The disk filled while a chunk was written; the committed chunks are kept."""
+
+
+# ---------------------------------------------------------------- manifest
+
+
+def _file_digest(path: pathlib.Path) -> str:
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    for block in iter(lambda: f.read(1 << 20), b""):
+      h.update(block)
+  return h.hexdigest()
+
+
+def _store_files(root: pathlib.Path) -> list[str]:
+  """The store's files outside ``INTEGRITY_DIR``, as sorted relative POSIX paths."""
+  files = []
+  for folder, subfolders, names in os.walk(root):
+    if pathlib.Path(folder) == root:
+      subfolders[:] = [d for d in subfolders if d != INTEGRITY_DIR]
+    files += [pathlib.Path(folder, name).relative_to(root).as_posix() for name in names]
+  return sorted(files)
+
+
+def _write_text_atomic(path: pathlib.Path, text: str) -> None:
+  tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
+  tmp.write_text(text)
+  os.replace(tmp, path)
+
+
+def _write_manifest(root: pathlib.Path) -> None:
+  files = {rel: _file_digest(root / rel) for rel in _store_files(root)}
+  _write_text_atomic(root / MANIFEST, json.dumps({"format": STORE_FORMAT, "files": files},
+                                                 indent=0, sort_keys=True))
+
+
+def _read_manifest(root: pathlib.Path) -> Optional[dict[str, str]]:
+  """The manifest's file -> sha256 (None: missing or unreadable)."""
+  try:
+    files = json.loads((root / MANIFEST).read_bytes())["files"]
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
+  if not isinstance(files, dict) or not all(
+      isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+    return None
+  return files
+
+
+def manifest_problems(root) -> dict[str, str]:
+  """file -> what is wrong, for the files of the store's manifest (empty: all intact)."""
+  root = pathlib.Path(root)
+  files = _read_manifest(root)
+  if files is None:
+    return {MANIFEST: "is unreadable" if (root / MANIFEST).exists() else "is missing"}
+  problems = {}
+  for rel, digest in files.items():
+    try:
+      if _file_digest(root / rel) != digest:
+        problems[rel] = "does not match the store's manifest"
+    except FileNotFoundError:
+      problems[rel] = "is missing"
+    except OSError as err:
+      problems[rel] = f"cannot be read ({err.strerror})"
+  return problems
+
+
+def describe_file(rel: str) -> str:
+  """What a store file holds, for messages: ``'phi', chunk file c/0/0``."""
+  parts = rel.split("/")
+  if rel == "zarr.json":
+    return "the store's attributes (zarr.json)"
+  if parts[0] == INTEGRITY_DIR:
+    return f"its manifest ({rel})"
+  if parts[-1] == "zarr.json":
+    return f"the metadata of {parts[0]!r} ({rel})"
+  return f"{parts[0]!r}, chunk file {'/'.join(parts[1:])}"
+
+
+def _damage_message(root, problems: dict[str, str], advice: str) -> str:
+  rel, problem = next(iter(sorted(problems.items())))
+  more = f" ({len(problems) - 1} more file(s) too)" if len(problems) > 1 else ""
+  return f"{root} is damaged: {describe_file(rel)} {problem}{more}. {advice}"
+
+
+_RESUME_ADVICE = ("Rerun the same `asmc sweep` command (same spec and --out): it rebuilds "
+                  "what the spec rebuilds and redoes damaged chunks")
+
+
+def check_manifest(root) -> None:
+  """Raises StoreDamagedError if a file of the store's manifest changed or is gone."""
+  problems = manifest_problems(root)
+  if problems:
+    raise StoreDamagedError(_damage_message(root, problems, _RESUME_ADVICE))
+
+
+def rebuild_from_spec(root, plan, batch_size: int) -> list[str]:
+  """Rewrites the damaged files of the manifest where ``plan`` writes them byte for byte.
+
+  Returns:
+    the files rewritten (empty: nothing was damaged).
+
+  Raises:
+    StoreDamagedError: a damaged file that this spec (or this version of
+      asmc_jax) does not rebuild as it was written.
+  """
+  root = pathlib.Path(root)
+  problems = manifest_problems(root)
+  if not problems:
+    return []
+  with tempfile.TemporaryDirectory(dir=root.parent, prefix=f".{root.name}.rebuild-") as tmp:
+    skeleton = pathlib.Path(tmp) / "store"
+    _build_skeleton(skeleton, plan, batch_size)
+    want, stored = _read_manifest(skeleton), _read_manifest(root)
+    rebuilt, cannot, manifest_wrong = [], {}, stored is None
+    for rel, problem in sorted(problems.items()):
+      if rel == MANIFEST:
+        continue
+      if stored is not None and rel in want and want[rel] == stored.get(rel):
+        _copy_atomic(skeleton / rel, root / rel)
+        rebuilt.append(rel)
+      elif _as_written(root, rel, want):
+        manifest_wrong = True  # the file is what this spec writes: its manifest entry is off
+      else:
+        cannot[rel] = problem
+    if cannot:
+      raise StoreDamagedError(_damage_message(
+          root, cannot, "This spec and version of asmc_jax do not write that file as it was "
+          f"written, so it cannot be rebuilt; remove {root} and rerun the sweep"))
+    if manifest_wrong:
+      different = _differences(root, want)
+      if different:
+        raise StoreDamagedError(_damage_message(
+            root, {MANIFEST: "is damaged", **different},
+            f"Its files differ from what this spec writes; remove {root} and rerun"))
+      _copy_atomic(skeleton / MANIFEST, root / MANIFEST)
+      rebuilt.append(MANIFEST)
+  return rebuilt
+
+
+def _as_written(root: pathlib.Path, rel: str, want: dict[str, str]) -> bool:
+  """Whether file ``rel`` of ``root`` is as ``want`` (file -> sha256) has it (absent if
+  ``want`` has no such file)."""
+  if rel not in want:
+    return not (root / rel).exists()
+  try:
+    return _file_digest(root / rel) == want[rel]
+  except OSError:
+    return False
+
+
+def _copy_atomic(source: pathlib.Path, target: pathlib.Path) -> None:
+  target.parent.mkdir(parents=True, exist_ok=True)
+  scratch = target.parent / f".{target.name}.{uuid.uuid4().hex}.tmp"
+  shutil.copyfile(source, scratch)
+  os.replace(scratch, target)
+
+
+def _differences(root: pathlib.Path, files: dict[str, str]) -> dict[str, str]:
+  """file -> what is wrong, for the files of ``files`` (file -> sha256) in ``root``."""
+  problems = {}
+  for rel, digest in files.items():
+    try:
+      if _file_digest(root / rel) != digest:
+        problems[rel] = "differs from what this spec writes"
+    except OSError:
+      problems[rel] = "is missing"
+  return problems
+
+
+# ---------------------------------------------------------------- zarr store
 
 
 class ZarrStore:
-  """A sweep's zarr store; see the module docstring."""
+  """A sweep's zarr store; see the module docstring.
 
-  def __init__(self, path: str):
+  Args:
+    path: the store.
+    writable: open for writing chunks (False: a reader, which writes nothing).
+    check: check the manifest first (False: only to count commits, as
+      ``store_progress`` does without reading the coordinates).
+
+  Attributes:
+    write_hook: None, or ``hook(step, index)`` called before each write step of
+      chunk ``index`` (``"data <variable>"``, ``"record"``, ``"completed"``): the
+      fault-injection point of the tests.
+  """
+
+  def __init__(self, path: str, writable: bool = True, check: bool = True):
     self.path = str(path)
-    self.attrs = _read_attrs(pathlib.Path(path))
-    self.group = zarr.open_group(self.path, mode="r+", use_consolidated=False)
+    self.attrs = _read_attrs(pathlib.Path(path), check=check)
+    self.group = zarr.open_group(self.path, mode="r+" if writable else "r",
+                                 use_consolidated=False)
     self.rollout_variables = list(self.attrs["rollout_variables"])
     self.grid = ChunkGrid(tuple(self.attrs["sweep_shape"]), tuple(self.attrs["chunk_shape"]))
     root = pathlib.Path(self.path) / INTEGRITY_DIR
     self._commits = root / "commits"
     self._claims = _Claims(root / "claims")
-    self._commits.mkdir(parents=True, exist_ok=True)
-    self._claims.folder.mkdir(parents=True, exist_ok=True)
+    if writable:
+      self._commits.mkdir(parents=True, exist_ok=True)
+      self._claims.folder.mkdir(parents=True, exist_ok=True)
     self._chunk_at = None
+    self.write_hook: Optional[Callable[[str, int], None]] = None
 
   @property
   def batch_size(self) -> int:
@@ -488,15 +706,22 @@ class ZarrStore:
 
   @classmethod
   def open_or_create(cls, path, plan, batch_size: int) -> "ZarrStore":
-    """Opens the store of this sweep at ``path``, creating it if absent.
+    """Opens the store of this sweep at ``path``, creating it if absent; damaged
+    files of its manifest that the spec rebuilds are rebuilt (with a warning).
 
     Raises:
       FileExistsError: ``path`` holds something else, or another sweep (its
         spec hash differs), or the same sweep in chunks of another batch size.
+      StoreDamagedError: a damaged file that cannot be rebuilt.
     """
     path = pathlib.Path(path)
     if not path.exists():
       _create(path, plan, batch_size)
+    elif _has_manifest(path):
+      rebuilt = rebuild_from_spec(path, plan, batch_size)
+      if rebuilt:
+        warnings.warn(f"{path} was damaged: rebuilt {', '.join(map(describe_file, rebuilt))} "
+                      "from the spec")
     store = cls(str(path))
     store.check_matches(plan, batch_size)
     return store
@@ -504,8 +729,7 @@ class ZarrStore:
   def check_matches(self, plan, batch_size: int) -> None:
     attrs = self.attrs
     robot = plan.spec.robot
-    # A store from before robots holds the irb120 and no robot attributes. A model file
-    # is known by its content: the same file moved or renamed is the same robot.
+    # A model file is known by its content: the same file moved or renamed is the same robot.
     stored_name, stored_sha = attrs.get("robot", "irb120"), attrs.get("robot_sha256", "")
     if stored_sha != robot.sha256 or (not stored_sha and stored_name != robot.name):
       other = "" if stored_name != robot.name else " (another version of its model file)"
@@ -544,13 +768,32 @@ class ZarrStore:
   def _record_path(self, index: int) -> pathlib.Path:
     return self._commits / f"{index}.json"
 
+  def _records(self) -> dict[int, Optional[dict]]:
+    """chunk index -> its commit record (None: unreadable), read once: a snapshot."""
+    records = {}
+    try:
+      names = os.listdir(self._commits)
+    except FileNotFoundError:
+      return records
+    for name in names:
+      stem, ext = os.path.splitext(name)
+      if ext != ".json" or not stem.isdigit() or int(stem) >= self.grid.num_chunks:
+        continue
+      try:
+        record = json.loads(self._record_path(int(stem)).read_bytes())
+        if not isinstance(record.get("checksums"), dict):
+          record = None
+      except FileNotFoundError:
+        continue  # removed since the listing (a repair)
+      except (OSError, ValueError, AttributeError):
+        record = None
+      records[int(stem)] = record
+    return records
+
   def completed(self) -> np.ndarray:
     """(num_chunks,) bool: the chunks with a commit record."""
     done = np.zeros(self.grid.num_chunks, bool)
-    for name in os.listdir(self._commits):
-      stem, ext = os.path.splitext(name)
-      if ext == ".json" and stem.isdigit() and int(stem) < len(done):
-        done[int(stem)] = True
+    done[list(self._records())] = True
     return done
 
   def claim(self, index: int) -> bool:
@@ -560,18 +803,40 @@ class ZarrStore:
   def release(self, index: int) -> None:
     self._claims.release(index)
 
+  def _step(self, step: str, index: int) -> None:
+    if self.write_hook is not None:
+      self.write_hook(step, index)
+
   def write_chunk(self, index: int, values: dict[str, np.ndarray]) -> None:
-    """Writes chunk ``index`` of every array, its commit record, then ``completed``."""
+    """Writes chunk ``index`` of every array, its commit record, then ``completed``.
+
+    Raises:
+      StoreFullError: the disk filled (nothing of this chunk counts as committed).
+    """
+    try:
+      self._write_chunk(index, values)
+    except OSError as err:
+      if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+        raise
+      start, stop = self.grid.range(index)
+      done = int(self.completed().sum())
+      raise StoreFullError(
+          err.errno, f"no space left on the disk of {self.path} while writing chunk {index} "
+          f"(rollouts {start}..{stop - 1}); {done} of {self.grid.num_chunks} chunks are "
+          "committed and kept: free space and rerun the same command to resume") from err
+
+  def _write_chunk(self, index: int, values: dict[str, np.ndarray]) -> None:
     start, stop = self.grid.range(index)
     checksums = {}
     for name in self.rollout_variables:
+      self._step(f"data {name}", index)
       value = _grid_value(values[name], self.grid, index)
       self._write(name, start, stop, values[name])
       checksums[name] = _digest(value)
+    self._step("record", index)
     record = {"chunk": index, "rollouts": [start, stop], "checksums": checksums}
-    tmp = self._commits / f".{index}.{uuid.uuid4().hex}.tmp"
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, self._record_path(index))
+    _write_text_atomic(self._record_path(index), json.dumps(record))
+    self._step("completed", index)
     self.group[COMPLETED][self.grid.slices(index)] = True
     self._claims.refresh()
 
@@ -582,35 +847,37 @@ class ZarrStore:
     index = self._chunk_at[start]
     self.group[name][self.grid.slices(index)] = _grid_value(value, self.grid, index)
 
-  def check_chunk(self, index: int) -> Optional[str]:
-    """None if chunk ``index`` matches its commit record, else what is wrong."""
-    try:
-      record = json.loads(self._record_path(index).read_text())
-      checksums = record["checksums"]
-    except (OSError, ValueError, KeyError):
-      return "its commit record is missing or unreadable"
+  def _read_chunk(self, index: int, record: Optional[dict], check: bool = True
+                  ) -> tuple[Optional[str], dict[str, np.ndarray]]:
+    """(None or what is wrong, the chunk's values) of a committed chunk."""
+    if record is None:
+      return "its commit record is unreadable", {}
     slices = self.grid.slices(index)
+    values = {}
     for name in self.rollout_variables:
       try:
-        value = self.group[name][slices]
+        values[name] = self.group[name][slices]
       except Exception as err:  # pylint: disable=broad-except
-        return f"{name} cannot be read ({type(err).__name__}: {err})"
-      if _digest(value) != checksums.get(name):
-        return f"{name} does not match its checksum"
-    try:
-      if not np.all(self.group[COMPLETED][slices]):
-        return f"its {COMPLETED!r} entries are not set"
-    except Exception as err:  # pylint: disable=broad-except
-      return f"{COMPLETED} cannot be read ({type(err).__name__})"
-    return None
+        return f"{name!r} cannot be read ({type(err).__name__}: {err})", {}
+      if check and _digest(values[name]) != record["checksums"].get(name):
+        return f"{name!r} does not match its checksum", {}
+    return None, values
 
-  def _check_uncommitted(self, index: int) -> Optional[str]:
-    """None unless chunk ``index`` has no commit record but is marked completed."""
+  def _record_changed(self, index: int, record: Optional[dict]) -> bool:
+    """Whether chunk ``index``'s record is no longer ``record`` (a writer repaired it)."""
     try:
-      marked = np.any(self.group[COMPLETED][self.grid.slices(index)])
-    except Exception as err:  # pylint: disable=broad-except
-      return f"{COMPLETED} cannot be read ({type(err).__name__})"
-    return (f"it is marked {COMPLETED!r} but has no commit record" if marked else None)
+      return json.loads(self._record_path(index).read_bytes()) != record
+    except FileNotFoundError:
+      return True
+    except (OSError, ValueError):
+      return record is not None
+
+  def check_chunk(self, index: int) -> Optional[str]:
+    """None if chunk ``index`` matches its commit record, else what is wrong."""
+    record = self._records().get(index, False)
+    if record is False:
+      return "it has no commit record"
+    return self._read_chunk(index, record)[0]
 
   def verify(self, repair: bool = False, process: int = 0, processes: int = 1
              ) -> dict[int, str]:
@@ -618,29 +885,83 @@ class ZarrStore:
     their commit records.
 
     Args:
-      repair: un-commit the damaged chunks, so that a run redoes them.
+      repair: un-commit the damaged chunks, so that a run redoes them, and set
+        these chunks' ``completed`` entries from the records.
       process, processes: which chunks to check (each process checks its own).
 
     Returns:
       chunk index -> what is wrong, for the damaged chunks.
     """
+    records = self._records()
+    mine = [i for i in range(self.grid.num_chunks) if i % processes == process]
     damaged = {}
-    committed = self.completed()
-    for index in [i for i in range(self.grid.num_chunks) if i % processes == process]:
-      if committed[index]:
-        problem = self.check_chunk(index)
-      else:
-        problem = self._check_uncommitted(index)
-      if problem is not None:
-        damaged[index] = problem
+    for index in mine:
+      if index in records:
+        problem = self._read_chunk(index, records[index])[0]
+        if problem is not None:
+          damaged[index] = problem
     if repair:
       for index in damaged:
         self._record_path(index).unlink(missing_ok=True)
-        try:
-          self.group[COMPLETED][self.grid.slices(index)] = False
-        except Exception:  # pylint: disable=broad-except
-          pass
+      for index in mine:
+        self._set_completed(index, index in records and index not in damaged)
     return damaged
+
+  def _set_completed(self, index: int, committed: bool) -> None:
+    """Makes chunk ``index``'s ``completed`` entries ``committed`` (a chunk another
+    live writer is committing is left to it)."""
+    slices = self.grid.slices(index)
+    try:
+      if np.all(self.group[COMPLETED][slices] == committed):
+        return
+    except Exception:  # pylint: disable=broad-except  (a damaged file is rewritten)
+      pass
+    if not committed and (self._record_path(index).exists()
+                          or self._claims.held_by_another(index)):
+      return
+    self.group[COMPLETED][slices] = committed
+
+  def snapshot(self, verify: bool = True) -> xr.Dataset:
+    """The committed chunks' values (checked against their records with ``verify``),
+    NaN and ``completed = False`` elsewhere; see ``load_results``."""
+    records = self._records()
+    arrays = {}
+    for name in self.rollout_variables:
+      array = self.group[name]
+      arrays[name] = np.full(array.shape, _fill(np.dtype(array.dtype)), array.dtype)
+    completed = np.zeros(self.grid.shape, bool)
+    damaged = {}
+    for index in sorted(records):
+      problem, values = self._read_chunk(index, records[index], check=verify)
+      if problem is None:
+        slices = self.grid.slices(index)
+        for name, value in values.items():
+          arrays[name][slices] = value
+        completed[slices] = True
+      elif not self._record_changed(index, records[index]):
+        damaged[index] = problem
+    if damaged:
+      index, problem = next(iter(sorted(damaged.items())))
+      start, stop = self.grid.range(index)
+      raise StoreDamagedError(
+          f"{self.path} is damaged: {len(damaged)} committed chunk(s) fail their check, "
+          f"first chunk {index} (rollouts {start}..{stop - 1}): {problem}. {_RESUME_ADVICE}")
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", RuntimeWarning)
+      lazy = xr.open_zarr(self.path, consolidated=True)
+      ds = lazy.drop_vars(self.rollout_variables + [COMPLETED]).load()
+    for name in self.rollout_variables + [COMPLETED]:
+      value = completed if name == COMPLETED else arrays[name]
+      ds[name] = xr.Variable(lazy[name].dims, value, attrs=lazy[name].attrs)
+    return ds
+
+  def progress(self) -> dict:
+    """Committed chunks and rollouts, and chunks claimed by running writers."""
+    committed = self.completed()
+    rollouts = sum(b - a for a, b in (self.grid.range(int(i)) for i in np.flatnonzero(committed)))
+    return {"chunks_committed": int(committed.sum()), "num_chunks": self.grid.num_chunks,
+            "rollouts_committed": int(rollouts), "num_rollouts": self.grid.num_rollouts,
+            "chunks_claimed": self._claims.count()}
 
   def remove_partial_files(self, min_age_s: float = 60.0) -> None:
     """Deletes temporary files left by a killed writer: all of them when no chunk is
@@ -681,41 +1002,47 @@ def _remove_stale_creations(path: pathlib.Path) -> None:
       shutil.rmtree(entry, ignore_errors=True)
 
 
+def _build_skeleton(folder: pathlib.Path, plan, batch_size: int) -> None:
+  """Writes a new store's metadata, coordinates and manifest into ``folder`` (absent)."""
+  attrs = metadata(plan, batch_size)
+  layout = result_layout(plan)
+  grid = ChunkGrid.of(plan.shape, batch_size)
+  dims = tuple(plan.dims)
+  group = zarr.open_group(str(folder), mode="w-", zarr_format=3)
+  for name, (coord_dims, value) in plan.coords.items():
+    value = np.asarray(value)
+    dtype = str if value.dtype.kind in "US" else value.dtype
+    array = group.create_array(name, shape=value.shape, dtype=dtype,
+                               dimension_names=coord_dims, chunks=value.shape,
+                               fill_value=_coord_fill(value.dtype),
+                               attributes=variable_attrs(name))
+    array[...] = value
+  for name, (trailing_dims, trailing, dtype) in layout.items():
+    group.create_array(name, shape=grid.shape + trailing, dtype=dtype,
+                       chunks=grid.chunks + trailing,
+                       dimension_names=dims + trailing_dims, fill_value=_fill(dtype),
+                       attributes=variable_attrs(name))
+  group.create_array(COMPLETED, shape=grid.shape, dtype=bool, chunks=grid.chunks,
+                     dimension_names=dims, fill_value=False,
+                     attributes=variable_attrs(COMPLETED))
+  non_dim = [k for k, (d, _) in plan.coords.items() if tuple(d) != (k,)]
+  group.attrs.update({**attrs, "coordinates": " ".join(non_dim)})
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec"
+    zarr.consolidate_metadata(str(folder))
+  (folder / INTEGRITY_DIR / "commits").mkdir(parents=True)
+  (folder / INTEGRITY_DIR / "claims").mkdir()
+  _write_manifest(folder)
+
+
 def _create(path: pathlib.Path, plan, batch_size: int) -> None:
   """Builds the store in a temporary folder and renames it to ``path``."""
   path.parent.mkdir(parents=True, exist_ok=True)
   _remove_stale_creations(path)
   tmp = path.parent / (f".{path.name}.creating-{socket.gethostname()}-{os.getpid()}-"
                        f"{uuid.uuid4().hex}")
-  attrs = metadata(plan, batch_size)
-  layout = result_layout(plan)
-  grid = ChunkGrid.of(plan.shape, batch_size)
-  dims = tuple(plan.dims)
   try:
-    group = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
-    for name, (coord_dims, value) in plan.coords.items():
-      value = np.asarray(value)
-      dtype = str if value.dtype.kind in "US" else value.dtype
-      array = group.create_array(name, shape=value.shape, dtype=dtype,
-                                 dimension_names=coord_dims, chunks=value.shape,
-                                 fill_value=_coord_fill(value.dtype),
-                                 attributes=variable_attrs(name))
-      array[...] = value
-    for name, (trailing_dims, trailing, dtype) in layout.items():
-      group.create_array(name, shape=grid.shape + trailing, dtype=dtype,
-                         chunks=grid.chunks + trailing,
-                         dimension_names=dims + trailing_dims, fill_value=_fill(dtype),
-                         attributes=variable_attrs(name))
-    group.create_array(COMPLETED, shape=grid.shape, dtype=bool, chunks=grid.chunks,
-                       dimension_names=dims, fill_value=False,
-                       attributes=variable_attrs(COMPLETED))
-    non_dim = [k for k, (d, _) in plan.coords.items() if tuple(d) != (k,)]
-    group.attrs.update({**attrs, "coordinates": " ".join(non_dim)})
-    with warnings.catch_warnings():
-      warnings.simplefilter("ignore")  # "consolidated metadata is not in the v3 spec"
-      zarr.consolidate_metadata(str(tmp))
-    (tmp / INTEGRITY_DIR / "commits").mkdir(parents=True)
-    (tmp / INTEGRITY_DIR / "claims").mkdir()
+    _build_skeleton(tmp, plan, batch_size)
     try:
       os.rename(tmp, path)
     except OSError:
@@ -731,8 +1058,14 @@ def _version(module: str) -> str:
   return importlib.import_module(module).__version__
 
 
-def _read_attrs(path: pathlib.Path) -> dict:
-  """The attributes of the sweep store at ``path``."""
+def _read_attrs(path: pathlib.Path, check: bool = True) -> dict:
+  """The attributes of the sweep store at ``path``, after checking its manifest.
+
+  Raises:
+    FileExistsError: not a sweep store of this format; StoreDamagedError: damaged.
+  """
+  if check and _has_manifest(path):
+    check_manifest(path)
   try:
     attrs = dict(zarr.open_group(str(path), mode="r").attrs)
   except Exception:  # pylint: disable=broad-except
@@ -746,6 +1079,16 @@ def _read_attrs(path: pathlib.Path) -> dict:
   return attrs
 
 
+def _has_manifest(path: pathlib.Path) -> bool:
+  """Whether the store at ``path`` has (or, of this format, should have) a manifest."""
+  if (path / MANIFEST).exists():
+    return True
+  try:
+    return json.loads((path / "zarr.json").read_bytes())["attributes"]["format"] == STORE_FORMAT
+  except (OSError, ValueError, KeyError, TypeError):
+    return False
+
+
 def _coord_fill(dtype: np.dtype):
   if dtype.kind in "US":
     return ""
@@ -757,35 +1100,29 @@ def _coord_fill(dtype: np.dtype):
 def load_results(path, verify: bool = True) -> xr.Dataset:
   """A sweep's results as a labelled ``xarray.Dataset``, read into memory.
 
-  The same as ``xr.open_zarr(path).load()`` (dims are the sweep's axes,
-  e.g. ``controller``, ``sample``, ``joint``; variables are the ``Metrics``
-  fields, ``series_*`` if stored, and ``completed``, False where a chunk has
-  not finished and its values are NaN), after checking every committed chunk
-  against its checksum.
+  For a finished store, the same as ``xr.open_zarr(path).load()`` (dims are
+  the sweep's axes, e.g. ``controller``, ``sample``, ``joint``; variables are
+  the ``Metrics`` fields, ``series_*`` if stored, and ``completed``), after
+  checking the store's manifest and every committed chunk against its record.
+  Read while a sweep writes, it is a snapshot of the chunks committed when it
+  starts: their values, and NaN with ``completed = False`` everywhere else.
 
   Args:
     path: the store.
-    verify: check the committed chunks' checksums (reads the store twice).
+    verify: check the committed chunks' checksums (the manifest and the
+      readability of every chunk are checked either way).
 
   Raises:
     FileNotFoundError: no such path; FileExistsError: not a sweep store;
-    StoreDamagedError (a ValueError): a committed chunk is damaged.
+    StoreDamagedError (a ValueError): a file or committed chunk is damaged.
   """
   path = pathlib.Path(path)
   if not path.exists():
     raise FileNotFoundError(f"sweep results {str(path)!r} do not exist")
-  _read_attrs(path)
-  if verify:
-    store = ZarrStore(str(path))
-    damaged = store.verify()
-    if damaged:
-      index, problem = next(iter(sorted(damaged.items())))
-      start, stop = store.grid.range(index)
-      raise StoreDamagedError(
-          f"{path} is damaged: {len(damaged)} committed chunk(s) fail their checksum, first "
-          f"chunk {index} (rollouts {start}..{stop - 1}): {problem}. Rerun the same "
-          "`asmc sweep` command (same spec and --out) to redo the damaged chunks")
-  with warnings.catch_warnings():
-    warnings.simplefilter("ignore", RuntimeWarning)
-    ds = xr.open_zarr(str(path), consolidated=True)
-    return ds.load()
+  return ZarrStore(str(path), writable=False).snapshot(verify=verify)
+
+
+def store_progress(path) -> dict:
+  """How far the sweep in the store at ``path`` is (``ZarrStore.progress``): cheap
+  enough to poll while it runs (the manifest and the values are not read)."""
+  return ZarrStore(str(pathlib.Path(path)), writable=False, check=False).progress()
