@@ -206,8 +206,13 @@ def test_range_reference_centres_each_joint_in_its_range():
   limits = np.array([[-1.0, 3.0], [-np.inf, np.inf], [0.0, 10.0]])
   ref = trajectory.range_reference(limits, fraction=0.5, max_amplitude=2.0)
   np.testing.assert_allclose(ref.offset, [1.0, 0.0, 5.0])
-  np.testing.assert_allclose(ref.amplitude, [1.0, 2.0, 2.0])
+  np.testing.assert_allclose(ref.amplitude, [1.0, np.pi / 2, 2.0])  # unlimited: [-pi, pi]
   np.testing.assert_allclose(trajectory.start(ref), [1.0, 0.0, 5.0])
+  wide = trajectory.range_reference(limits, unlimited_range=(-10.0, 14.0))
+  np.testing.assert_allclose(wide.offset[1], 2.0)
+  np.testing.assert_allclose(wide.amplitude[1], 3.0)  # 0.5 * 12, capped at eq. (24)'s 3 rad
+  with pytest.raises(ValueError, match="unlimited_range"):
+    trajectory.range_reference(limits, unlimited_range=(0.0, np.inf))
   with pytest.raises(ValueError, match="fraction=1.5"):
     trajectory.range_reference(limits, fraction=1.5)
   with pytest.raises(ValueError, match="lower < upper"):

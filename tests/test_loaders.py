@@ -235,7 +235,8 @@ def test_load_robot_of_a_file_gives_joint_names_and_ranges(tmp_path):
   assert loaded.notes == ("body 'spacer' (0.7 kg) is welded into link 'l1'",
                           "body 'tip' (0.2 kg) is welded into link 'l4'",
                           "tool frame: site 'tool'",
-                          "joint ranges are read for the reference only, never enforced")
+                          "joint ranges are read for the reference only, never enforced",
+                          "joints ['j3', 'j4'] have no range (unlimited)")
 
 
 @pytest.mark.parametrize("name, num_joints", [("ur5e", 6), ("panda", 7)])
@@ -333,8 +334,10 @@ def test_notes_list_what_the_chain_ignores(tmp_path):
   assert "joint damping [0.0, 0.5] is ignored" in notes
   assert "joint armature [0.0, 0.01] is ignored" in notes
   path.write_text(_arm())
-  assert aj.load_robot(path).notes == (
-      "tool frame: the last joint's frame (no tool site or body found)",)
+  assert aj.load_robot(path).notes[0] == (
+      "tool frame: the last joint's frame (no tool site or body found)")
+  assert aj.load_robot(path).notes[1:] == (
+      tuple(n for n in aj.load_robot(path).notes if n.startswith("joints [")))
 
 
 def test_gravity_from_the_file_or_the_argument():

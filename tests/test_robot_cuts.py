@@ -160,3 +160,40 @@ def test_cli_paper_cuts_and_locks_and_reports_it(arm_file, tmp_path, capsys):
   code = main(["paper", "--robot", "irb120", "--tip", "hand", "--out", str(out),
                "--no-figures"])
   assert code == 2 and "irb120 is the paper's DH robot" in capsys.readouterr().err
+
+
+SPEEDY_URDF = """<robot name="speedy">
+  <link name="base"/>
+  <link name="l1"><inertial><origin xyz="0 0 0.1"/><mass value="2"/>
+    <inertia ixx="0.02" iyy="0.02" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"><inertial><origin xyz="0.1 0 0"/><mass value="1"/>
+    <inertia ixx="0.01" iyy="0.02" izz="0.02" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="spin" type="continuous"><parent link="base"/><child link="l1"/>
+    <axis xyz="0 0 1"/><limit effort="10" velocity="1.0"/></joint>
+  <joint name="pinned" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.2"/><axis xyz="0 1 0"/>
+    <limit lower="0.5" upper="0.5" effort="10" velocity="9.0"/></joint>
+</robot>
+"""
+
+
+def test_unlimited_joints_speed_limits_and_mujoco_warnings_go_to_the_notes(tmp_path, capfd):
+  path = tmp_path / "speedy.urdf"
+  path.write_text(SPEEDY_URDF)
+  loaded = aj.load_robot(path)
+  # MuJoCo's own warning about the equal limits is a note, not a line on stderr.
+  assert "MuJoCo: joint 'pinned' has equal lower and upper limits, limit ignored" in loaded.notes
+  assert "WARNING" not in capfd.readouterr().err
+  assert "joints ['spin', 'pinned'] have no range (unlimited)" in loaded.notes
+  np.testing.assert_array_equal(loaded.velocity_limit, [1.0, 9.0])
+  assert loaded.name == "speedy"
+  # The reference gives an unlimited joint one turn, [-pi, pi]: amplitude pi/2 at pi rad/s.
+  from asmc_jax.studies import paper_case  # pylint: disable=import-outside-toplevel
+  arm = paper_case.resolve_robot(loaded)
+  assert any("take" in n and "[-3.142, 3.142]" in n for n in arm.notes), arm.notes
+  reference = paper_case.reference_for(arm.joint_range)
+  np.testing.assert_allclose(reference.amplitude, [np.pi / 2, np.pi / 2])
+  with pytest.warns(UserWarning, match=r"'spin' 4.93 > 1;"):
+    notes = paper_case.speed_notes(reference, arm.joint_names, arm.velocity_limit)
+  assert len(notes) == 1 and "'pinned'" not in notes[0]  # 4.93 rad/s is within its 9 rad/s
+  assert paper_case.speed_notes(reference, arm.joint_names, None) == ()

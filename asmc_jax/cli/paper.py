@@ -167,7 +167,8 @@ def robot_summary(study, source: str, tool, tip=None, lock=None) -> dict:
     reference = dict(kind="eq. (24)")
   else:
     reference = dict(kind="range_reference", fraction=paper.RANGE_FRACTION,
-                     max_amplitude=paper.MAX_AMPLITUDE)
+                     max_amplitude=paper.MAX_AMPLITUDE,
+                     unlimited_range=list(paper.UNLIMITED_RANGE))
   reference["formula"] = "q_d = offset + amplitude sin(omega t + phase)"
   reference.update({k: np.asarray(v).tolist() for k, v in study.reference._asdict().items()})
   return dict(

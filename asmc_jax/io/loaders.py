@@ -41,16 +41,21 @@ geoms (meshes are dropped: give the body an ``<inertial>``). Ignored, and
 listed in ``LoadedRobot.notes``: joint damping, armature, friction loss,
 springs, gravity compensation, actuators and joint limits (the ranges are
 returned for the reference, never enforced), geoms (the inertias come from
-the bodies' inertials as MuJoCo compiled them).
+the bodies' inertials as MuJoCo compiled them). MuJoCo's compiler warnings
+are gathered into the notes instead of printed; a URDF's joint speed limits
+are returned (``LoadedRobot.velocity_limit``) for the case study's check of
+its reference.
 
 MuJoCo is the optional dependency ``asmc-jax[mujoco]``.
 """
 
+import contextlib
 import math
 import os
 import pathlib
 import re
 from typing import NamedTuple, Optional, Union
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -69,7 +74,10 @@ class LoadedRobot(NamedTuple):
     name: the model's name.
     joint_names: n names.
     joint_range: (n, 2) [rad] lower and upper limits; +-inf where unlimited.
-    notes: what the file holds that the chain ignores.
+    notes: what the file holds that the chain ignores, the choices made (tool
+      frame, welded bodies, cuts, locks) and MuJoCo's compiler warnings.
+    velocity_limit: (n,) [rad/s] the file's joint speed limits (URDF
+      ``<limit velocity>``); inf where it has none; None: not read.
   """
 
   robot: object
@@ -77,6 +85,7 @@ class LoadedRobot(NamedTuple):
   joint_names: tuple[str, ...]
   joint_range: np.ndarray
   notes: tuple[str, ...]
+  velocity_limit: Optional[np.ndarray] = None
 
 
 def _mujoco():
@@ -520,9 +529,27 @@ def _lock_joints(mujoco, spec, lock) -> list[str]:
   return notes
 
 
+@contextlib.contextmanager
+def _mujoco_warnings(mujoco, into: list):
+  """Collects MuJoCo's warnings (printed to stderr by default) into ``into``."""
+  previous = mujoco.get_mju_user_warning()
+  mujoco.set_mju_user_warning(into.append)
+  try:
+    yield into
+  finally:
+    mujoco.set_mju_user_warning(previous)
+
+
 def _compile(source: Union[str, os.PathLike], is_path: bool, tip: Optional[str] = None,
              lock=None):
   mujoco = _mujoco()
+  warned = []
+  with _mujoco_warnings(mujoco, warned):
+    mujoco, model, name, cut = _compile_quietly(mujoco, source, is_path, tip, lock)
+  return mujoco, model, name, cut + tuple(f"MuJoCo: {w.strip()}" for w in warned)
+
+
+def _compile_quietly(mujoco, source, is_path: bool, tip, lock):
   where = source if is_path else "the model"
   text = (pathlib.Path(source).read_bytes().decode("utf-8", errors="replace") if is_path
           else source)
@@ -622,7 +649,8 @@ def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
         raise ValueError("tip= and lock= cut a model file; irb120 is the paper's DH robot")
       names = tuple(f"joint{i + 1}" for i in range(6))
       unlimited = np.full((6, 2), [-np.inf, np.inf])
-      return LoadedRobot(robot_lib.irb120(dtype), "irb120", names, unlimited, ())
+      return LoadedRobot(robot_lib.irb120(dtype), "irb120", names, unlimited, (),
+                         np.full(6, np.inf))
     source = model_path(source)
   elif isinstance(source, str) and not _is_path(source):
     raise ValueError("load_robot takes a shipped name or a file path; pass MJCF text to "
@@ -633,5 +661,33 @@ def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
   chain, names, ranges, notes, model_name = _load(source, tool, gravity, dtype, tip, lock)
   if model_name in ("", _DEFAULT_MODEL_NAME):
     model_name = pathlib.Path(source).stem
-  return LoadedRobot(chain, model_name, names, ranges, notes)
+  unlimited = [n for n, r in zip(names, ranges) if not np.all(np.isfinite(r))]
+  if unlimited:
+    notes += (f"joints {unlimited} have no range (unlimited)",)
+  return LoadedRobot(chain, model_name, names, ranges, notes,
+                     _urdf_velocity_limits(source, names))
+
+
+def _urdf_velocity_limits(source, names) -> np.ndarray:
+  """(n,) the ``<limit velocity>`` of each named joint of a URDF file; inf elsewhere
+  (MJCF has no joint speed limit)."""
+  limits = np.full(len(names), np.inf)
+  if pathlib.Path(source).suffix.lower() != ".urdf":
+    return limits
+  try:
+    root = ElementTree.parse(source).getroot()
+  except (ElementTree.ParseError, OSError):
+    return limits
+  by_name = {}
+  for joint in root.iter("joint"):
+    limit = joint.find("limit")
+    try:
+      velocity = float(limit.get("velocity")) if limit is not None else math.inf
+    except (TypeError, ValueError):
+      continue
+    if math.isfinite(velocity) and velocity > 0:
+      by_name[joint.get("name")] = velocity
+  for i, name in enumerate(names):
+    limits[i] = by_name.get(name, np.inf)
+  return limits
 

@@ -35,6 +35,10 @@ REFERENCE_OMEGA = math.pi
 # the half-range, at most the largest amplitude of eq. (24).
 RANGE_FRACTION = 0.5
 MAX_AMPLITUDE = max(REFERENCE_AMPLITUDE)
+# The range an unlimited joint is given for that reference [rad]: one turn, so its
+# amplitude is RANGE_FRACTION * pi = 1.57 rad (peak speed 4.93 rad/s at
+# REFERENCE_OMEGA), not MAX_AMPLITUDE.
+UNLIMITED_RANGE = (-math.pi, math.pi)
 
 # The fault cases of Sec. 4, phi of eq. (2), in the paper's order.
 CASE_PHI = {

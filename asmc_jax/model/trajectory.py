@@ -50,19 +50,23 @@ def paper_reference(dtype=None) -> Sinusoid:
 
 def range_reference(joint_range, fraction: float = paper.RANGE_FRACTION,
                     max_amplitude: float = paper.MAX_AMPLITUDE, omega: float = paper.REFERENCE_OMEGA,
-                    dtype=None) -> Sinusoid:
+                    dtype=None, unlimited_range=paper.UNLIMITED_RANGE) -> Sinusoid:
   """Eq. (24)'s sinusoid for another arm, scaled to its joint ranges.
 
   q_d,i = c_i + A_i sin(omega t), with c_i the middle of joint i's range and
-  A_i = min(fraction * half-range, max_amplitude); an unlimited joint gets
-  c_i = 0 and A_i = max_amplitude. Start such a rollout at q(0) = q_d(0) = c
-  (``start``), as the paper's starts at q_d(0) = 0.
+  A_i = min(fraction * half-range, max_amplitude); an unlimited joint (a range
+  of +-inf) is given ``unlimited_range`` (default one turn, [-pi, pi]: A_i =
+  pi/2 rad at the defaults). Start such a rollout at q(0) = q_d(0) = c
+  (``start``), as the paper's starts at q_d(0) = 0. The paper is silent on
+  other arms: these are this project's choices (``asmc_jax.model.paper``).
 
   Args:
     joint_range: (n, 2) lower and upper limits [rad]; +-inf where unlimited.
     fraction: share of each half-range the amplitude spans, in (0, 1].
     max_amplitude: cap on every amplitude [rad], > 0.
     omega: angular frequency [rad/s], > 0.
+    unlimited_range: (lower, upper) [rad], finite, lower < upper: the range
+      taken for an unlimited joint.
   """
   limits = np.asarray(joint_range, float)
   if limits.ndim != 2 or limits.shape[-1] != 2 or np.any(limits[:, 0] >= limits[:, 1]):
@@ -73,11 +77,14 @@ def range_reference(joint_range, fraction: float = paper.RANGE_FRACTION,
     if not (np.isfinite(value) and 0 < value <= top):
       raise ValueError(f"{name}={value!r} is not allowed; it must be a finite number in "
                        f"(0, {top}]")
+  default = np.asarray(unlimited_range, float)
+  if default.shape != (2,) or not np.all(np.isfinite(default)) or default[0] >= default[1]:
+    raise ValueError(f"unlimited_range={default.tolist()} is not allowed; it must be finite "
+                     "(lower, upper) with lower < upper")
   finite = np.all(np.isfinite(limits), axis=-1)
-  bounded = np.where(finite[:, None], limits, 0.0)
+  bounded = np.where(finite[:, None], limits, default)
   center = 0.5 * (bounded[:, 0] + bounded[:, 1])
-  half = np.where(finite, 0.5 * (bounded[:, 1] - bounded[:, 0]), np.inf)
-  amplitude = np.minimum(fraction * half, max_amplitude)
+  amplitude = np.minimum(fraction * 0.5 * (bounded[:, 1] - bounded[:, 0]), max_amplitude)
   amplitude = jnp.asarray(amplitude, dtype)
   return Sinusoid(amplitude=amplitude, omega=jnp.full_like(amplitude, omega),
                   phase=jnp.zeros_like(amplitude), offset=jnp.asarray(center, amplitude.dtype))

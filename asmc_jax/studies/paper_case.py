@@ -14,6 +14,7 @@ are about the IRB 120; ``check_claims`` reports the same quantities for
 another arm, marked with the arm it was checked on.
 """
 
+import warnings
 from typing import Mapping, NamedTuple, Optional, Union
 
 import jax
@@ -84,6 +85,7 @@ class Arm(NamedTuple):
     joint_range: (n, 2) [rad] limits, +-inf where unlimited.
     notes: the loader's notes.
     is_paper: the paper's IRB 120 (DH ``Robot``, no ranges).
+    velocity_limit: (n,) [rad/s] the file's joint speed limits (inf: none), or None.
   """
 
   model: object
@@ -92,6 +94,7 @@ class Arm(NamedTuple):
   joint_range: np.ndarray
   notes: tuple[str, ...]
   is_paper: bool
+  velocity_limit: Optional[np.ndarray] = None
 
 
 RobotLike = Union[None, Robot, SerialChain, LoadedRobot]
@@ -132,7 +135,30 @@ def resolve_robot(robot: RobotLike = None, joint_range=None, dtype=None) -> Arm:
                      f"not allowed for a robot of {n} joints; give (n, 2) limits")
   is_paper = (robot.name == PAPER_ROBOT and isinstance(model, Robot)
               and not np.isfinite(ranges).any())
-  return Arm(model, robot.name, names, ranges, tuple(robot.notes), is_paper)
+  notes = tuple(robot.notes)
+  unlimited = [name for name, r in zip(names, ranges) if not np.all(np.isfinite(r))]
+  if unlimited and not uses_paper_reference(ranges):
+    low, high = paper.UNLIMITED_RANGE
+    notes += (f"joints {unlimited} have no range: the reference takes [{low:.4g}, {high:.4g}] "
+              "rad for them (paper.UNLIMITED_RANGE)",)
+  return Arm(model, robot.name, names, ranges, notes, is_paper, robot.velocity_limit)
+
+
+def speed_notes(reference, joint_names, velocity_limit) -> tuple[str, ...]:
+  """A note (and a warning) naming the joints whose reference peak speed |A omega|
+  exceeds the file's joint speed limit; empty where none does or nothing is known."""
+  if velocity_limit is None or not isinstance(reference, trajectory.Sinusoid):
+    return ()
+  peak = np.abs(np.asarray(reference.amplitude, float) * np.asarray(reference.omega, float))
+  over = [f"{name!r} {p:.3g} > {limit:.3g}"
+          for name, p, limit in zip(joint_names, peak, np.asarray(velocity_limit, float))
+          if p > limit]
+  if not over:
+    return ()
+  note = ("the reference asks more speed than the file's joint velocity limits allow "
+          f"(peak |A omega| rad/s): {', '.join(over)}; the limits are not enforced")
+  warnings.warn(note)
+  return (note,)
 
 
 def reference_for(joint_range, dtype=None) -> trajectory.Sinusoid:
@@ -141,7 +167,7 @@ def reference_for(joint_range, dtype=None) -> trajectory.Sinusoid:
   Eq. (24) where no joint has a finite range and there are six joints (the
   paper's IRB 120, whose ranges the paper never uses); else
   ``trajectory.range_reference(joint_range)`` (an unlimited joint of another
-  arm: centre 0, amplitude ``paper.MAX_AMPLITUDE``).
+  arm is given ``paper.UNLIMITED_RANGE``, one turn: centre 0, amplitude pi/2).
 
   Args:
     joint_range: (n, 2) limits [rad], +-inf where unlimited.
@@ -243,13 +269,14 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   is_paper = arm.is_paper and reference is None
   if reference is None:
     reference = reference_for(arm.joint_range, dtype)
+  notes = arm.notes + speed_notes(reference, arm.joint_names, arm.velocity_limit)
   q0 = trajectory.start(reference)
   result = simulate(plant, model, stacked, fault, reference, config, q0=q0)
   result = jax.device_get(result)
   return CaseStudy(labels=labels, result=result, table=summary_table(labels, result),
                    config=config, plant_error=plant_error, robot_name=arm.name,
                    joint_names=arm.joint_names, joint_range=arm.joint_range,
-                   reference=jax.device_get(reference), q0=np.asarray(q0), notes=arm.notes,
+                   reference=jax.device_get(reference), q0=np.asarray(q0), notes=notes,
                    is_paper=is_paper)
 
 
