@@ -444,6 +444,36 @@ def memory_limit() -> int:
     return 8 * 2**30
 
 
+# Peak host memory of compiling and running one closed-loop rollout of an n-joint chain
+# on the CPU [GiB]: a + b n + c n^3, fitted above the measurements of `asmc paper
+# --robot` on synthetic chains (2-core x86-64, jax 0.11; 0.62, 0.94, 1.87, 4.52 GiB at
+# n = 6, 12, 24, 36; the n^3 is XLA compiling the unrolled recursions). 60 joints: 19 GiB.
+ARM_MEMORY_GIB = (0.45, 0.02, 8e-5)
+
+
+def arm_memory_bytes(num_joints: int) -> int:
+  """The estimated peak host memory [bytes] of compiling an n-joint rollout."""
+  a, b, c = ARM_MEMORY_GIB
+  return int((a + b * num_joints + c * num_joints ** 3) * 2**30)
+
+
+def check_arm_size(num_joints: int, where: str = "the robot") -> int:
+  """Refuses an arm whose rollout would not compile within ``memory_limit()``.
+
+  Returns:
+    the estimate [bytes].
+  """
+  need = arm_memory_bytes(num_joints)
+  if need > memory_limit():
+    largest = max(n for n in range(1, num_joints) if arm_memory_bytes(n) <= memory_limit())
+    raise ValueError(
+        f"{where} has {num_joints} joints; compiling its rollout needs about "
+        f"{need / 2**30:.3g} GiB of host memory (validation.ARM_MEMORY_GIB, measured on CPU), "
+        f"more than the limit of {memory_limit() / 2**30:.3g} GiB (half this host's memory); "
+        f"this host takes arms of up to {largest} joints")
+  return need
+
+
 def check_window(config, where: str = "") -> None:
   """The max|e| and RMS window (samples t_k = k dt >= transient, k < num_steps) holds
   at least one sample: transient <= (num_steps - 1) dt."""

@@ -161,3 +161,29 @@ def test_the_fused_engine_refuses_a_robot_of_the_wrong_type():
     fused.simulate_fused(robot._asdict(), robot, *batched, config=config)
   with pytest.raises(ValueError, match="model=dict is not allowed"):
     aj.simulate(robot, robot._asdict(), *args, config, engine="fused")
+
+
+def _chain_mjcf(n: int) -> str:
+  bodies = "".join(f'<body name="l{i}" pos="0 0 0.05"><joint name="j{i}" axis="0 1 0" '
+                   f'range="-2 2"/><inertial pos="0 0 0.02" mass="1" '
+                   f'diaginertia="0.002 0.002 0.001"/>' for i in range(n))
+  return f'<mujoco model="chain{n}"><worldbody>{bodies}{"</body>" * n}</worldbody></mujoco>'
+
+
+def test_an_arm_too_large_for_the_memory_is_refused_up_front(tmp_path, monkeypatch, capsys):
+  from asmc_jax import validation  # pylint: disable=import-outside-toplevel
+  assert validation.arm_memory_bytes(60) > 18 * 2**30  # 24.4 GB measured before this check
+  monkeypatch.setattr(validation, "memory_limit", lambda: 2 * 2**30)
+  validation.check_arm_size(12)
+  with pytest.raises(ValueError, match=r"24 joints; .* about 2.04 GiB .* up to 23 joints"):
+    validation.check_arm_size(24)
+  path = tmp_path / "chain24.xml"
+  path.write_text(_chain_mjcf(24))
+  assert main(["paper", "--robot", str(path), "--out", str(tmp_path / "out")]) == 2
+  assert "compiling its rollout needs about 2.04 GiB" in capsys.readouterr().err
+  assert not (tmp_path / "out").exists()
+  spec = copy.deepcopy(TINY)
+  spec["robot"] = str(path)
+  spec.pop("controllers", None)
+  with pytest.raises(ValueError, match="robot 'chain24' has 24 joints"):
+    sweep.execute(sweep.load_spec(spec), out=None)

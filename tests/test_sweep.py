@@ -470,3 +470,12 @@ def test_cli_refuses_another_spec_into_the_same_store(reference, workdir):
   errors = [l for l in proc.stderr.strip().splitlines() if "error" in l]
   assert len(errors) == 1 and proc.stderr.strip().splitlines()[-1] == errors[0]
   xr.testing.assert_identical(sweep.load_results(workdir / "reference.zarr"), reference)
+
+
+def test_a_robot_given_in_place_of_the_specs_is_named_in_the_description():
+  spec = sweep.load_spec(str(pathlib.Path(__file__).parents[1] / "sweeps" / "monte_carlo.toml"), robot="ur5e", quick=True)
+  assert spec.robot.name == "ur5e"
+  assert spec.spec["description"].endswith(
+      "[run on robot 'ur5e' (6 joints) (robot= replacing the spec's 'irb120')]")
+  own = sweep.load_spec(str(pathlib.Path(__file__).parents[1] / "sweeps" / "monte_carlo.toml"), robot="irb120", quick=True)
+  assert "run on" not in own.spec["description"]

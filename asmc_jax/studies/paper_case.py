@@ -202,11 +202,13 @@ def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers
   Raises:
     ValueError: an empty max|e| window (transient >= horizon), a plant error
       outside (-1, ``MAX_PLANT_ERROR``], gains of an unknown controller, out of
-      range or of another joint count, or the MJX plant for a ``SerialChain``.
+      range or of another joint count, the MJX plant for a ``SerialChain``, or an
+      arm too large to compile in this host's memory (``validation.check_arm_size``).
   """
   if isinstance(robot, LoadedRobot):
     robot = robot.robot
   num_joints = paper.NUM_JOINTS if robot is None else robot.num_joints
+  validation.check_arm_size(num_joints)
   if not isinstance(config, RolloutConfig):
     raise ValueError(f"config={config!r} is not allowed; give an asmc_jax.RolloutConfig")
   validation.check_window(config)

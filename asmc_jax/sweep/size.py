@@ -14,7 +14,7 @@ import os
 import shutil
 
 from asmc_jax.model.paper import NUM_JOINTS
-from asmc_jax.validation import memory_limit
+from asmc_jax.validation import check_arm_size, memory_limit
 
 MAX_ROLLOUTS = 10**9
 MAX_CHUNKS = 10**6
@@ -120,6 +120,8 @@ def check_size(spec: dict, in_memory: bool = False) -> dict:
     raise ValueError(f"run.batch_size={spec['run']['batch_size']} gives {sizes['chunks']} "
                      f"chunks; at most {MAX_CHUNKS} are allowed; raise run.batch_size, or "
                      f"{override}")
+  n = spec.get("robot", {}).get("num_joints", NUM_JOINTS)
+  check_arm_size(n, f"robot {spec.get('robot', {}).get('name', 'irb120')!r}")
   memory = sizes["input_bytes"] + sizes["chunk_bytes"]
   if in_memory:
     memory += sizes["result_bytes"]

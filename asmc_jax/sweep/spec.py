@@ -588,10 +588,17 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
   world = (None if "world" not in raw
            else spec_world.normalise("world", raw["world"], robot_ref, num_steps))
   _check_engine(run, simulation, output, world)
+  description = schema.string("description", raw.get("description", ""))
+  if robot is not None:  # the spec's words may name its own robot: say which one ran
+    own = raw.get("robot", spec_robot.DEFAULT)
+    own = own.get("name", own) if isinstance(own, dict) else own
+    if str(own) != robot_ref.name:
+      description = (f"{description} [run on {robot_ref.describe()} (robot= replacing "
+                     f"the spec's {str(own)!r})]").lstrip()
   spec = {
       "format": FORMAT,
       "name": spec_name,
-      "description": schema.string("description", raw.get("description", "")),
+      "description": description,
   }
   # The irb120 with the paper's reference keeps the form of specs before robots.
   robot_entry = spec_robot.canonical(robot_ref)
