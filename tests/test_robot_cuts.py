@@ -114,6 +114,57 @@ def test_a_locked_joint_is_frozen_at_its_angle(arm_file):
   _check_against_full_model(at_pose.robot, [0, 2], model.qpos0, arm_file)
 
 
+MOBILE_ARM = GRIPPER_ARM.replace(
+    '<body name="l1" pos="0 0 0.1">',
+    '<body name="cart" pos="0.3 0.1 0"><freejoint name="float"/>'
+    '<inertial pos="0 0 0" mass="20" diaginertia="1 1 1"/>'
+    '<body name="torso" pos="0 0 0.4"><joint name="waist" axis="0 0 1" range="-1 1"/>'
+    '<inertial pos="0 0 0.1" mass="5" diaginertia="0.1 0.1 0.05"/>'
+    '<body name="mount" pos="0.1 0 0.2" quat="0.96 0 0.28 0">'
+    '<body name="l1" pos="0 0 0.1">').replace("</worldbody>", "</body></body></body></worldbody>")
+
+
+def test_a_chain_based_at_a_body_welds_what_holds_it(tmp_path):
+  path = tmp_path / "mobile.xml"
+  path.write_text(MOBILE_ARM)
+  with pytest.raises(ValueError, match=r"joint 'float' of body 'cart' is a floating base; .* "
+                                       r"fix it with base= \(asmc paper --base\), e.g. "
+                                       r"base='cart'"):
+    aj.load_robot(path, tip="hand")
+  loaded = aj.load_robot(path, base="mount", tip="hand", dtype=jnp.float64)
+  assert loaded.joint_names == ("j1", "j2", "j3")
+  assert ("based at body 'mount': joints ['float', 'waist'] welded at the file's pose"
+          in loaded.notes)
+  model = mujoco.MjModel.from_xml_path(str(path))
+  # dofs: float 0-5, waist 6, j1-j3 7-9, fingers 10-11; qpos: float 0-6, waist 7, j 8-10.
+  kept = [7, 8, 9]
+  frozen = np.array(model.qpos0)
+  chain = loaded.robot
+  data = mujoco.MjData(model)
+  q, qd = _states(3, 3)
+  for qi, vi in zip(q, qd):
+    full_q, full_v = frozen.copy(), np.zeros(model.nv)
+    full_q[8:11], full_v[kept] = qi, vi
+    mass, bias = mujoco_mass_and_bias(mujoco, model, data, full_q, full_v)
+    np.testing.assert_allclose(np.asarray(aj.mass_matrix(chain, jnp.asarray(qi))),
+                               mass[np.ix_(kept, kept)], rtol=0, atol=ATOL)
+    # A welded free base is fixed: MuJoCo's bias rows of the arm, the base at rest, equal
+    # the chain's (the arm's rows of C q' + g depend on the base's velocity only).
+    np.testing.assert_allclose(np.asarray(aj.bias_forces(chain, jnp.asarray(qi),
+                                                         jnp.asarray(vi))),
+                               bias[kept], rtol=0, atol=ATOL)
+  with pytest.raises(ValueError, match=r"tip='torso' is not below base='mount'; bodies below "
+                                       r"the base: \['l1', "):
+    aj.load_robot(path, base="mount", tip="torso")
+  with pytest.raises(ValueError, match=r"base='deck' names no body of the model"):
+    aj.load_robot(path, base="deck", tip="hand")
+  from asmc_jax.cli import paper as cli_paper  # pylint: disable=import-outside-toplevel
+  from asmc_jax.cli.main import build_parser  # pylint: disable=import-outside-toplevel
+  args = build_parser().parse_args(["paper", "--robot", str(path), "--base", "mount", "--tip",
+                                    "hand", "--out", str(tmp_path / "out")])
+  assert cli_paper._load_robot(args).joint_names == ("j1", "j2", "j3")  # pylint: disable=protected-access
+
+
 @pytest.mark.parametrize("options, fragment", [
     (dict(tip="palm"), "tip='palm' names no body of the model; bodies: ['l1', 'l2', 'l3', "
                        "'hand', 'left_finger', 'right_finger']"),

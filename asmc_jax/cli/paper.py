@@ -42,6 +42,10 @@ def add_parser(subparsers) -> None:
   parser.add_argument("--tip", default=None, metavar="BODY",
                       help="cut the chain at this body of the model file: the joints below "
                            "it (a gripper's) and off its path are welded at the file's pose")
+  parser.add_argument("--base", default=None, metavar="BODY",
+                      help="start the chain at this body of the model file: the joints above "
+                           "it, its own and those off its subtree are welded at the file's "
+                           "pose")
   parser.add_argument("--lock", nargs="+", default=None, metavar="JOINT[=RAD]",
                       help="freeze these hinges of the model file, at the file's pose or at "
                            "the angle given")
@@ -144,12 +148,12 @@ def _load_robot(args):
   """``loaders.load_robot(--robot, --tool)``; its errors as ValueError (one line, status 2)."""
   from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
 
-  if args.robot == "irb120" and (args.tool, args.tip, args.lock) != (None, None, None):
-    raise ValueError("--tool, --tip and --lock name parts of a model file; irb120 is the "
-                     "paper's DH robot")
+  if args.robot == "irb120" and (args.tool, args.tip, args.lock, args.base) != (None,) * 4:
+    raise ValueError("--tool, --base, --tip and --lock name parts of a model file; irb120 is "
+                     "the paper's DH robot")
   try:
     return loaders.load_robot(args.robot, tool=args.tool, dtype=args.dtype, tip=args.tip,
-                              lock=_locks(args.lock))
+                              lock=_locks(args.lock), base=args.base)
   except (ImportError, ValueError) as err:  # MuJoCo's parse errors span lines
     raise ValueError(f"--robot {args.robot}: {' '.join(str(err).split())}") from None
 
@@ -158,7 +162,7 @@ def _finite_or_none(values) -> list:
   return [[float(v) if math.isfinite(v) else None for v in row] for row in values]
 
 
-def robot_summary(study, source: str, tool, tip=None, lock=None) -> dict:
+def robot_summary(study, source: str, tool, tip=None, lock=None, base=None) -> dict:
   """The ``robot`` entry of summary.json for an arm other than the paper's."""
   import numpy as np  # pylint: disable=import-outside-toplevel
   from asmc_jax.studies import paper_case as case_study  # pylint: disable=import-outside-toplevel
@@ -172,7 +176,7 @@ def robot_summary(study, source: str, tool, tip=None, lock=None) -> dict:
   reference["formula"] = "q_d = offset + amplitude sin(omega t + phase)"
   reference.update({k: np.asarray(v).tolist() for k, v in study.reference._asdict().items()})
   return dict(
-      name=study.robot_name, source=source, tool=tool, tip=tip, lock=lock,
+      name=study.robot_name, source=source, tool=tool, base=base, tip=tip, lock=lock,
       joint_names=list(study.joint_names),
       joint_range=_finite_or_none(np.asarray(study.joint_range, float)),
       reference=reference,
@@ -215,7 +219,8 @@ def run(args: argparse.Namespace) -> int:
                   plant_error=args.plant_error, gains=args.gains),
       rows=study.table, claims=claims)
   if other is not None:  # the paper's summary.json stays as it was
-    summary["robot"] = robot_summary(study, args.robot, args.tool, args.tip, _locks(args.lock))
+    summary["robot"] = robot_summary(study, args.robot, args.tool, args.tip, _locks(args.lock),
+                                     args.base)
   with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as f:
     json.dump(summary, f, indent=2)
   with open(os.path.join(out, "summary.md"), "w", encoding="utf-8") as f:

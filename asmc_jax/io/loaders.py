@@ -27,8 +27,10 @@ How a file maps onto the chain (``asmc_jax.model.chain``):
   ``panda_link8``), else the last joint frame; ``notes`` say which;
 * ``tip=`` cuts the chain at a body: every joint off the path from the world to
   it (a gripper's fingers, of any kind, another branch of a tree) is welded at
-  the file's pose, so what hangs below the tip is its payload; ``lock=`` freezes
-  hinges of the chain, at the file's pose or at a given angle;
+  the file's pose, so what hangs below the tip is its payload; ``base=`` starts it
+  at a body: every joint not strictly below it (a floating base, a torso, a rail)
+  is welded at the file's pose; ``lock=`` freezes hinges of the chain, at the
+  file's pose or at a given angle;
 * gravity is the file's (MJCF ``<option gravity>``; 9.81 for URDF, MuJoCo's
   default; 0 where the file disables gravity), and must point along -z of the
   world.
@@ -208,10 +210,12 @@ def _chain_bodies(mujoco, model) -> list[int]:
     if kind != "hinge":
       what = "a floating base" if kind == "free" else f"a {kind} joint"
       above = body_name(int(model.body_parentid[int(model.jnt_bodyid[j])]))
+      moved = body_name(int(model.jnt_bodyid[j]))
+      way = (f"fix it with base= (asmc paper --base), e.g. base={moved!r}" if kind == "free"
+             else f"cut the chain above it with tip= (asmc paper --tip), e.g. tip={above!r}")
       raise ValueError(f"joint {_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j)!r} of body "
-                       f"{body_name(int(model.jnt_bodyid[j]))!r} is {what}; only hinge "
-                       "(revolute) joints in a fixed-base serial chain are supported: cut the "
-                       f"chain above it with tip= (asmc paper --tip), e.g. tip={above!r}")
+                       f"{moved!r} is {what}; only hinge (revolute) joints in a fixed-base "
+                       f"serial chain are supported: {way}")
   for b in range(model.nbody):
     if model.body_jntnum[b] > 1:
       raise ValueError(f"body {body_name(b)!r} has {int(model.body_jntnum[b])} joints; a "
@@ -487,6 +491,24 @@ def _cut_at_tip(spec, tip: str) -> list[str]:
   return names
 
 
+def _cut_at_base(spec, base: str, tip: Optional[str]) -> list[str]:
+  """Welds every joint that is not strictly below body ``base`` at the file's pose (the
+  base and what holds it are fixed: a torso, a mount, another arm); returns their names."""
+  body = spec.body(base)
+  if body is None:
+    names = [b.name for b in spec.bodies if b.name and b.name != "world"]
+    raise ValueError(f"base={base!r} names no body of the model; bodies: {names}")
+  if tip is not None and spec.body(tip) is not None and not any(
+      b == body for b in _ancestors(spec.body(tip))[1:]):
+    below = [b.name for b in spec.bodies if b.name and any(a == body for a in _ancestors(b)[1:])]
+    raise ValueError(f"tip={tip!r} is not below base={base!r}; bodies below the base: {below}")
+  welded = [j for j in spec.joints if not any(b == body for b in _ancestors(j.parent)[1:])]
+  names = [j.name or f"#{i}" for i, j in enumerate(welded)]
+  for joint in welded:
+    spec.delete(joint)
+  return names
+
+
 def _lock_joints(mujoco, spec, lock) -> list[str]:
   """Freezes the hinges named in ``lock`` (names, or a mapping name -> angle [rad]; None:
   the file's reference pose, qpos0): each body is welded to its parent at that angle."""
@@ -541,15 +563,15 @@ def _mujoco_warnings(mujoco, into: list):
 
 
 def _compile(source: Union[str, os.PathLike], is_path: bool, tip: Optional[str] = None,
-             lock=None):
+             lock=None, base: Optional[str] = None):
   mujoco = _mujoco()
   warned = []
   with _mujoco_warnings(mujoco, warned):
-    mujoco, model, name, cut = _compile_quietly(mujoco, source, is_path, tip, lock)
+    mujoco, model, name, cut = _compile_quietly(mujoco, source, is_path, tip, lock, base)
   return mujoco, model, name, cut + tuple(f"MuJoCo: {w.strip()}" for w in warned)
 
 
-def _compile_quietly(mujoco, source, is_path: bool, tip, lock):
+def _compile_quietly(mujoco, source, is_path: bool, tip, lock, base):
   where = source if is_path else "the model"
   text = (pathlib.Path(source).read_bytes().decode("utf-8", errors="replace") if is_path
           else source)
@@ -568,6 +590,10 @@ def _compile_quietly(mujoco, source, is_path: bool, tip, lock):
   for mesh in list(spec.meshes):
     spec.delete(mesh)
   cut = []
+  if base is not None:
+    welded = _cut_at_base(spec, base, tip)
+    if welded:
+      cut.append(f"based at body {base!r}: joints {welded} welded at the file's pose")
   if tip is not None:
     welded = _cut_at_tip(spec, tip)
     if welded:
@@ -586,10 +612,10 @@ def _is_path(source) -> bool:
                                              and not source.lstrip().startswith("<"))
 
 
-def _load(source, tool, gravity, dtype, tip=None, lock=None):
+def _load(source, tool, gravity, dtype, tip=None, lock=None, base=None):
   if _is_path(source) and not pathlib.Path(source).is_file():
     raise ValueError(f"model file {str(source)!r} does not exist")
-  mujoco, model, model_name, cut = _compile(source, _is_path(source), tip, lock)
+  mujoco, model, model_name, cut = _compile(source, _is_path(source), tip, lock, base)
   chain, names, ranges, notes = _from_model(mujoco, model, tool, gravity, dtype)
   notes = cut + tuple(notes) + _notes(mujoco, model)
   return chain, names, ranges, notes, model_name
@@ -597,7 +623,7 @@ def _load(source, tool, gravity, dtype, tip=None, lock=None):
 
 def from_mjcf(source: Union[str, os.PathLike], tool: Optional[str] = None,
               gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
-              lock=None) -> chain_lib.SerialChain:
+              lock=None, base: Optional[str] = None) -> chain_lib.SerialChain:
   """The ``SerialChain`` of an MJCF model: a path or the XML text itself.
 
   Args:
@@ -611,16 +637,18 @@ def from_mjcf(source: Union[str, os.PathLike], tool: Optional[str] = None,
       kind there are allowed).
     lock: hinges of the chain to freeze, names (at the file's pose) or a mapping name
       -> angle [rad] (within the joint's range).
+    base: a body where the chain starts: every joint not strictly below it (its own,
+      those above it and on other branches) is welded at the file's pose.
   """
-  return _load(source, tool, gravity, dtype, tip, lock)[0]
+  return _load(source, tool, gravity, dtype, tip, lock, base)[0]
 
 
 def from_urdf(path: Union[str, os.PathLike], tool: Optional[str] = None,
               gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
-              lock=None) -> chain_lib.SerialChain:
+              lock=None, base: Optional[str] = None) -> chain_lib.SerialChain:
   """The ``SerialChain`` of a URDF file (MuJoCo's URDF import; meshes are dropped);
   arguments as for ``from_mjcf``."""
-  return _load(path, tool, gravity, dtype, tip, lock)[0]
+  return _load(path, tool, gravity, dtype, tip, lock, base)[0]
 
 
 def model_path(name: str) -> pathlib.Path:
@@ -633,20 +661,21 @@ def model_path(name: str) -> pathlib.Path:
 
 def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
                gravity: Optional[float] = None, dtype=None, tip: Optional[str] = None,
-               lock=None) -> LoadedRobot:
+               lock=None, base: Optional[str] = None) -> LoadedRobot:
   """A robot by shipped name (``SHIPPED``) or from an MJCF / URDF file.
 
   ``"irb120"`` is the paper's DH ``Robot`` (``asmc_jax.irb120``, no ranges:
   its reference is the paper's eq. (24)); other names and files give a
   ``SerialChain``, named by the model's own name (MJCF ``<mujoco model>``, URDF
-  ``<robot name>``; else the file's stem). ``tool``, ``tip``, ``lock``: as for
-  ``from_mjcf``; ``notes`` say which tool frame was taken, which bodies were welded
+  ``<robot name>``; else the file's stem). ``tool``, ``tip``, ``lock``, ``base``: as
+  for ``from_mjcf``; ``notes`` say which tool frame was taken, which bodies were welded
   into a link, what was cut or locked and what the file holds that is ignored.
   """
   if isinstance(source, str) and source in SHIPPED:
     if SHIPPED[source] is None:
-      if tip is not None or lock:
-        raise ValueError("tip= and lock= cut a model file; irb120 is the paper's DH robot")
+      if tip is not None or lock or base is not None:
+        raise ValueError("base=, tip= and lock= cut a model file; irb120 is the paper's DH "
+                         "robot")
       names = tuple(f"joint{i + 1}" for i in range(6))
       unlimited = np.full((6, 2), [-np.inf, np.inf])
       return LoadedRobot(robot_lib.irb120(dtype), "irb120", names, unlimited, (),
@@ -658,7 +687,8 @@ def load_robot(source: Union[str, os.PathLike], tool: Optional[str] = None,
   elif not pathlib.Path(source).is_file():
     raise ValueError(f"robot={str(source)!r} is neither a file nor a shipped model; "
                      f"choose a path or one of {list(SHIPPED)}")
-  chain, names, ranges, notes, model_name = _load(source, tool, gravity, dtype, tip, lock)
+  chain, names, ranges, notes, model_name = _load(source, tool, gravity, dtype, tip, lock,
+                                                  base)
   if model_name in ("", _DEFAULT_MODEL_NAME):
     model_name = pathlib.Path(source).stem
   unlimited = [n for n, r in zip(names, ranges) if not np.all(np.isfinite(r))]
