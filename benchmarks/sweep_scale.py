@@ -102,7 +102,11 @@ def child(spec: str, store: str, summary: str, stats: str) -> int:
 def _start(work: pathlib.Path, name: str) -> tuple[subprocess.Popen, float]:
   cmd = [sys.executable, __file__, "--child", str(work / "spec.toml"), str(work / name),
          str(work / f"{name}.summary.json"), str(work / f"{name}.stats.json")]
-  return subprocess.Popen(cmd, cwd=work), time.perf_counter()
+  repo = str(pathlib.Path(__file__).resolve().parents[1])
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+      p for p in (repo, *os.environ.get("PYTHONPATH", "").split(os.pathsep)) if p))
+  env["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) for p in env["PYTHONPATH"].split(os.pathsep))
+  return subprocess.Popen(cmd, cwd=work, env=env), time.perf_counter()
 
 
 def _finished(work: pathlib.Path, name: str, proc, started: float) -> dict:
