@@ -43,10 +43,6 @@ def _dtype(x) -> np.dtype:
   return np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x)
 
 
-def _concrete_leaves(tree):
-  return [np.asarray(x) for x in jax.tree.leaves(tree) if not _is_traced(x)]
-
-
 def check_positive_scalar(name: str, value) -> None:
   if (not isinstance(value, numbers.Real) or isinstance(value, bool)
       or not np.isfinite(value) or value <= 0):

@@ -265,7 +265,7 @@ def test_the_cli_reports_a_full_disk_and_a_rerun_finishes(tmp_path, monkeypatch,
 
   monkeypatch.chdir(tmp_path)
   monkeypatch.setattr(ZarrStore, "_write_chunk", full_at_chunk_2)
-  args = ["sweep", "tiny.toml", "--out", str(out), "--no-progress"]
+  args = ["sweep", "tiny.toml", "--out", str(out), "--no-progress", "--cpu-devices", "1"]
   assert main(args) == 1
   err = capsys.readouterr().err
   assert "no space left on the disk" in err and "chunk 2" in err and "Traceback" not in err

@@ -114,6 +114,28 @@ def asmc_gains(alpha=PAPER_ALPHA, delta=PAPER_DELTA, boundary=PAPER_BOUNDARY,
                psi_max=None if psi_max is None else _full(psi_max, num_joints, dtype))
 
 
+# The paper's gains (Sec. 4) per controller kind, the same on every joint: the one
+# source of the sweep specs', the tuner's and the case study's defaults.
+PAPER_GAINS = {
+    "smc": {"alpha": PAPER_ALPHA, "boundary": PAPER_BOUNDARY, "psi0": PAPER_K, "delta": 0.0},
+    "asmc": {"alpha": PAPER_ALPHA, "boundary": PAPER_BOUNDARY, "psi0": 0.0,
+             "delta": PAPER_DELTA},
+}
+
+
+def paper_gains(kind: str, num_joints: int = 6, dtype=None) -> Gains:
+  """The paper's gains (Sec. 4) of ``"smc"`` (eq. 25: alpha = 15, a = 0.2, k = 30) or
+  ``"asmc"`` (eqs. 8, 11: delta = 300, psi_hat(0) = 0, unbounded) on ``num_joints`` joints.
+
+  The leaves are strongly typed ``dtype`` arrays (JAX's default float if None), as jitted
+  losses should get them: a weakly typed gain would compile them a second time.
+  """
+  if kind not in PAPER_GAINS:
+    raise ValueError(f"kind={kind!r} is not allowed; choose one of {list(PAPER_GAINS)}")
+  dtype = dtype or jnp.zeros(()).dtype
+  return Gains(**{k: _full(v, num_joints, dtype) for k, v in PAPER_GAINS[kind].items()})
+
+
 def with_psi_max(gains: Gains) -> Gains:
   """``gains`` with ``psi_max`` given: +inf (the same unbounded law) where it is None.
 

@@ -183,15 +183,6 @@ def uses_paper_reference(joint_range) -> bool:
   return ranges.shape[0] == paper.NUM_JOINTS and not np.isfinite(ranges).any()
 
 
-def paper_gains(dtype=None, num_joints: int = paper.NUM_JOINTS) -> dict[str, controllers.Gains]:
-  """The paper's gains on every one of n joints.
-
-  alpha = 15, a = 0.2; SMC k = 30; ASMC delta = 300, psi_hat(0) = 0.
-  """
-  return {"SMC": controllers.smc_gains(num_joints=num_joints, dtype=dtype),
-          "ASMC": controllers.asmc_gains(num_joints=num_joints, dtype=dtype)}
-
-
 def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers.Gains]],
                  plant_error, robot: RobotLike = None) -> None:
   """The checks of ``run_case_study``, without running anything.
@@ -261,7 +252,8 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   dtype = model.mass.dtype
   n = model.num_joints
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)
-  gains = dict(paper_gains(dtype, n), **(gains or {}))
+  gains = dict({"SMC": controllers.paper_gains("smc", n, dtype),
+                "ASMC": controllers.paper_gains("asmc", n, dtype)}, **(gains or {}))
   gains = dict(zip(gains, controllers.same_structure(*gains.values())))
   labels = tuple((case, name) for name in CONTROLLERS for case in CASES)
   phi = jnp.asarray([paper.case_phi(case, n) for case, _ in labels], dtype)

@@ -258,17 +258,6 @@ def _simulation(table: dict) -> dict:
   return out
 
 
-def paper_gains(kind: str, num_joints: int = paper.NUM_JOINTS) -> dict[str, list[float]]:
-  """The paper's gains (Sec. 4) as lists of ``num_joints``: alpha = 15, a = 0.2, k = 30
-  (SMC), delta = 300 (ASMC)."""
-  if kind == "smc":
-    values = {"alpha": paper.ALPHA, "boundary": paper.BOUNDARY, "psi0": paper.K, "delta": 0.0}
-  else:
-    values = {"alpha": paper.ALPHA, "boundary": paper.BOUNDARY, "psi0": 0.0,
-              "delta": paper.DELTA}
-  return {k: [v] * num_joints for k, v in values.items()}
-
-
 def _gains_file(path: str, robot: RobotRef) -> dict[str, dict[str, list[float]]]:
   """The gains of a gains file (``asmc_jax.io.gains``) as lists, by controller; its
   number of joints must be the robot's."""
@@ -293,7 +282,7 @@ def _controller(label: str, table: dict, from_file: dict, robot: RobotRef) -> di
     raise ValueError(f"controller {label!r} needs {key}.kind, one of {CONTROLLER_KINDS} "
                      "(only the labels 'smc' and 'asmc' imply their kind)")
   schema.check_keys(key, table, GAIN_KEYS[kind])
-  gains = paper_gains(kind, robot.num_joints)
+  gains = {k: [v] * robot.num_joints for k, v in controllers.PAPER_GAINS[kind].items()}
   gains.update(from_file.get(label, {}))
   if kind == "smc" and "k" in table and "psi0" in table:
     raise ValueError(f"{key}: give k or psi0 (the same gain of eq. (25)), not both")

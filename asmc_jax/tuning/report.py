@@ -159,7 +159,7 @@ class Comparison(NamedTuple):
 
 def candidate_gains(spec: TuneSpec, result: TuneResult, dtype) -> dict[str, controllers.Gains]:
   """The paper's gains, the initial ones unless they are the paper's, the tuned ones."""
-  published = paper_gains(spec.controller, dtype, num_joints=spec.robot.num_joints)
+  published = paper_gains(spec.controller, num_joints=spec.robot.num_joints, dtype=dtype)
   initial, tuned = result.initial_gains, result.gains
   published, initial, tuned = controllers.same_structure(published, initial, tuned)
   candidates = {"paper": published}

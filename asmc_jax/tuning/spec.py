@@ -16,12 +16,12 @@ import math
 import os
 from typing import Any, Mapping, Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax import validation
 from asmc_jax.control import controllers
+from asmc_jax.control.controllers import paper_gains
 from asmc_jax.model import paper
 from asmc_jax.spec import schema, robot as spec_robot
 from asmc_jax.model.robot import INERTIAL_FIELDS
@@ -295,21 +295,6 @@ def resolve_engine(spec: TuneSpec) -> str:
                               record_every=spec.rollout.record_every,
                               reference=any_sinusoid, batch=spec.train_size,
                               world=None if spec.world is None else World())
-
-
-def paper_gains(controller: str, dtype=None,
-                num_joints: int = paper.NUM_JOINTS) -> controllers.Gains:
-  """The paper's gains (Sec. 4) of ``"asmc"`` or ``"smc"`` on ``num_joints`` joints.
-
-  The leaves are strongly typed ``dtype`` arrays (JAX's default float if None),
-  as ``evaluate`` and ``loss_and_grad`` should get them: a weakly typed gain
-  would compile them a second time.
-  """
-  validation.check_choice("controller", controller, CONTROLLERS)
-  make = controllers.asmc_gains if controller == "asmc" else controllers.smc_gains
-  gains = make(num_joints=num_joints)
-  dtype = dtype or jnp.zeros(()).dtype
-  return jax.tree.map(lambda x: jnp.asarray(x, dtype), gains)
 
 
 def check_positive_start(gains: controllers.Gains, params: ParamSpec) -> None:
