@@ -248,3 +248,28 @@ def test_unlimited_joints_speed_limits_and_mujoco_warnings_go_to_the_notes(tmp_p
     notes = paper_case.speed_notes(reference, arm.joint_names, arm.velocity_limit)
   assert len(notes) == 1 and "'pinned'" not in notes[0]  # 4.93 rad/s is within its 9 rad/s
   assert paper_case.speed_notes(reference, arm.joint_names, None) == ()
+
+
+def test_a_spec_robot_table_cuts_and_locks_and_is_part_of_the_sweeps_identity(arm_file,
+                                                                              tmp_path):
+  import copy  # pylint: disable=import-outside-toplevel
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from test_sweep import TINY  # pylint: disable=import-outside-toplevel
+  spec = copy.deepcopy(TINY)
+  spec["robot"] = {"path": str(arm_file), "tip": "hand", "lock": ["j2=0.5"]}
+  locked = sweep.load_spec(spec)
+  assert locked.robot.num_joints == 2
+  assert locked.robot.describe() == "robot 'gripper_arm' (2 joints, tip 'hand', lock ['j2=0.5'])"
+  assert locked.spec["robot"]["tip"] == "hand" and locked.spec["robot"]["lock"] == ["j2=0.5"]
+  (tmp_path / "normalised.toml").write_text(locked.toml())  # the normalised spec reads back
+  again = sweep.load_spec(str(tmp_path / "normalised.toml"))
+  assert again.hash == locked.hash and again.robot == locked.robot
+  spec["robot"] = {"path": str(arm_file), "tip": "hand"}
+  assert sweep.load_spec(spec).hash != locked.hash and sweep.load_spec(spec).robot.num_joints == 3
+  for bad, fragment in [({"path": str(arm_file), "lock": "j2"}, "robot.lock='j2'"),
+                        ({"name": "irb120", "tip": "hand"}, "cut a model file"),
+                        ({"tip": "hand"}, "needs one of 'name'"),
+                        ({"path": str(arm_file), "tip": "palm"}, "tip='palm' names no body")]:
+    spec["robot"] = bad
+    with pytest.raises(ValueError, match=fragment):
+      sweep.load_spec(spec)

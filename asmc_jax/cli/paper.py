@@ -132,16 +132,8 @@ def write_figures(study, out: str) -> list[str]:
 
 def _locks(items) -> Optional[dict]:
   """``--lock NAME[=RAD] ...`` as {name: angle or None}."""
-  if not items:
-    return None
-  locks = {}
-  for item in items:
-    name, _, angle = item.partition("=")
-    try:
-      locks[name] = float(angle) if angle else None
-    except ValueError:
-      raise ValueError(f"--lock {item}: the angle {angle!r} is not a number (JOINT=RAD)") from None
-  return locks
+  from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
+  return loaders.parse_locks(items)
 
 
 def _load_robot(args):

@@ -509,6 +509,22 @@ def _cut_at_base(spec, base: str, tip: Optional[str]) -> list[str]:
   return names
 
 
+def parse_locks(items, key: str = "--lock") -> Optional[dict]:
+  """``NAME[=RAD]`` strings (``--lock``, a spec's ``robot.lock``) as {name: angle or
+  None (the file's pose)}; None for none."""
+  if not items:
+    return None
+  locks = {}
+  for item in items:
+    name, _, angle = str(item).partition("=")
+    try:
+      locks[name] = float(angle) if angle else None
+    except ValueError:
+      raise ValueError(f"{key} {item}: the angle {angle!r} is not a number (JOINT=RAD)") \
+          from None
+  return locks
+
+
 def _lock_joints(mujoco, spec, lock) -> list[str]:
   """Freezes the hinges named in ``lock`` (names, or a mapping name -> angle [rad]; None:
   the file's reference pose, qpos0): each body is welded to its parent at that angle."""

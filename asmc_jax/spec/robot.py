@@ -5,7 +5,13 @@ A sweep or tuning spec may name its robot at the top level:
 ```toml
 robot = "panda"              # a shipped model (asmc_jax.io.loaders.SHIPPED), or
 robot = "models/arm.urdf"    # an MJCF / URDF file, relative to the spec's folder
+robot = { path = "models/arm_with_hand.xml", tip = "hand", lock = ["wrist=0.3"] }
 ```
+
+A table names a shipped model (``name``) or a file (``path``) and how to cut it, as
+``asmc paper --base/--tip/--lock/--tool`` do (``loaders.load_robot``): ``base`` and
+``tip`` bodies, ``lock`` (a list of ``"JOINT"`` or ``"JOINT=RAD"``), ``tool`` (a site
+or body). The cut is part of the sweep's identity (its hash).
 
 The default is ``"irb120"``, the paper's DH ``Robot``. ``resolve`` turns the
 value into a ``RobotRef``: the robot's name, its number of joints n, and for a
@@ -44,7 +50,8 @@ from asmc_jax.spec import schema
 
 DEFAULT = "irb120"
 REFERENCE_KEYS = ("amplitude", "omega", "phase", "offset")
-_CANONICAL_KEYS = ("name", "num_joints", "sha256", "path")
+CUT_KEYS = ("base", "tip", "lock", "tool")
+_CANONICAL_KEYS = ("name", "num_joints", "sha256", "path") + CUT_KEYS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +64,8 @@ class RobotRef:
     sha256: hex digest of the file's bytes ("" for the IRB 120).
     num_joints: n.
     shipped: a model shipped with asmc-jax (``loaders.SHIPPED``).
+    cut: ``(key, value)`` pairs of ``CUT_KEYS`` given (``lock``: a tuple of
+      ``"JOINT[=RAD]"``), the ``load_robot`` options that cut the file.
   """
 
   name: str = DEFAULT
@@ -64,6 +73,7 @@ class RobotRef:
   sha256: str = ""
   num_joints: int = paper.NUM_JOINTS
   shipped: bool = True
+  cut: tuple = ()
 
   @property
   def is_default(self) -> bool:
@@ -77,7 +87,16 @@ class RobotRef:
 
   def describe(self) -> str:
     """``robot 'panda' (7 joints)``, for error messages."""
-    return f"robot {self.name!r} ({self.num_joints} joints)"
+    cut = "".join(f", {k} {list(v) if k == 'lock' else v!r}" for k, v in self.cut)
+    return f"robot {self.name!r} ({self.num_joints} joints{cut})"
+
+  def load_options(self) -> dict:
+    """The ``loaders.load_robot`` keywords of ``cut``."""
+    from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
+    options = dict(self.cut)
+    if "lock" in options:
+      options["lock"] = loaders.parse_locks(options["lock"], "robot.lock")
+    return options
 
 
 def _sha256(path: str) -> str:
@@ -86,7 +105,7 @@ def _sha256(path: str) -> str:
 
 
 @functools.lru_cache(maxsize=32)
-def _read(path: str, sha256: str):
+def _read(path: str, sha256: str, cut: tuple = ()):
   """The ``LoadedRobot`` of a model file, leaves as float64 numpy arrays (cached by content)."""
   # pylint: disable=import-outside-toplevel
   import jax
@@ -94,30 +113,52 @@ def _read(path: str, sha256: str):
   from asmc_jax.io import loaders
   del sha256  # part of the cache key only
   with jax.enable_x64(True):  # the file's numbers in float64, whatever the session's dtype
-    loaded = loaders.load_robot(path, dtype=jnp.float64)
+    loaded = loaders.load_robot(path, dtype=jnp.float64, **RobotRef(cut=cut).load_options())
     robot = jax.tree.map(np.asarray, loaded.robot)
   return loaded._replace(robot=robot)
 
 
-def _from_file(key: str, path: str, name: Optional[str] = None) -> RobotRef:
+def _from_file(key: str, path: str, name: Optional[str] = None, cut: tuple = ()) -> RobotRef:
   if not os.path.isfile(path):
     raise ValueError(f"{key}={path!r} is not allowed; no such model file")
   sha = _sha256(path)
   try:
-    loaded = _read(path, sha)
+    loaded = _read(path, sha, cut)
   except ImportError as err:
     raise ValueError(f"{key}={path!r}: {err}") from None
   except ValueError as err:
     raise ValueError(f"{key}={path!r} cannot be loaded: {err}") from None
   return RobotRef(name=name or loaded.name, path=path, sha256=sha,
-                  num_joints=len(loaded.joint_names), shipped=name is not None)
+                  num_joints=len(loaded.joint_names), shipped=name is not None, cut=cut)
 
 
-def _shipped(key: str, name: str) -> RobotRef:
+def _shipped(key: str, name: str, cut: tuple = ()) -> RobotRef:
   from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
   if name == DEFAULT:
+    if cut:
+      schema.fail(key, name, f"{', '.join(k for k, _ in cut)} cut a model file; irb120 is the "
+                  "paper's DH robot")
     return RobotRef()
-  return _from_file(key, str(loaders.model_path(name)), name=name)
+  return _from_file(key, str(loaders.model_path(name)), name=name, cut=cut)
+
+
+def _cut(key: str, table: Mapping) -> tuple:
+  """The ``RobotRef.cut`` of a robot table's ``CUT_KEYS``."""
+  out = []
+  for name in CUT_KEYS:
+    if name not in table:
+      continue
+    value = table[name]
+    if name == "lock":
+      if (not isinstance(value, list) or not value
+          or not all(isinstance(v, str) and v for v in value)):
+        schema.fail(f"{key}.lock", value, 'it must be a list of "JOINT" or "JOINT=RAD" strings')
+      from asmc_jax.io import loaders  # pylint: disable=import-outside-toplevel
+      loaders.parse_locks(value, f"{key}.lock")
+      out.append((name, tuple(value)))
+    else:
+      out.append((name, schema.string(f"{key}.{name}", value)))
+  return tuple(out)
 
 
 def _shipped_names() -> tuple[str, ...]:
@@ -140,7 +181,7 @@ def resolve(key: str, value, base_dir: Optional[str] = None) -> RobotRef:
       entry whose file has changed.
   """
   if isinstance(value, Mapping):
-    return _from_canonical(key, value)
+    return _from_canonical(key, value, base_dir)
   if not isinstance(value, str) or not value:
     schema.fail(key, value, f"it must be a shipped model {_shipped_names()} or the path of "
                 "an MJCF / URDF file")
@@ -163,21 +204,41 @@ def canonical(ref: RobotRef) -> Optional[dict]:
   out = {"name": ref.name, "num_joints": ref.num_joints, "sha256": ref.sha256}
   if not ref.shipped:
     out["path"] = ref.path
+  for name, value in ref.cut:
+    out[name] = list(value) if name == "lock" else value
   return out
 
 
-def _from_canonical(key: str, table: Mapping) -> RobotRef:
+def _from_table(key: str, table: Mapping, base_dir: Optional[str]) -> RobotRef:
+  """A robot table as a user writes it: ``name`` (shipped) or ``path``, and the cut."""
+  if ("name" in table) == ("path" in table):
+    raise ValueError(f"{key} needs one of 'name' (a shipped model {_shipped_names()}) or "
+                     f"'path' (an MJCF / URDF file), with {list(CUT_KEYS)} optional; got "
+                     f"{sorted(table)}")
+  cut = _cut(key, table)
+  if "name" in table:
+    return _shipped(key, schema.choice(f"{key}.name", table["name"], _shipped_names()), cut)
+  value = schema.string(f"{key}.path", table["path"])
+  path = os.path.normpath(value if os.path.isabs(value)
+                          else os.path.join(base_dir or os.getcwd(), value))
+  return _from_file(key, path, cut=cut)
+
+
+def _from_canonical(key: str, table: Mapping, base_dir: Optional[str] = None) -> RobotRef:
   schema.check_keys(key, table, _CANONICAL_KEYS)
+  if "sha256" not in table and "num_joints" not in table:
+    return _from_table(key, table, base_dir)
   for name in ("name", "num_joints", "sha256"):
     if name not in table:
       raise ValueError(f"{key} needs {name!r}: a robot table is {{name, num_joints, sha256"
                        "[, path]}, as a normalised spec writes it; or give a name or path")
+  cut = _cut(key, table)
   if "path" in table:
-    ref = _from_file(key, schema.string(f"{key}.path", table["path"]))
+    ref = _from_file(key, schema.string(f"{key}.path", table["path"]), cut=cut)
     ref = dataclasses.replace(ref, name=schema.string(f"{key}.name", table["name"]))
   else:
     name = schema.choice(f"{key}.name", table["name"], _shipped_names())
-    ref = _shipped(key, name)
+    ref = _shipped(key, name, cut)
   if ref.sha256 != table["sha256"]:
     raise ValueError(f"{key}: the model file {ref.path} has changed since the spec was "
                      f"written (sha256 {ref.sha256[:12]}, the spec's {str(table['sha256'])[:12]})")
@@ -200,7 +261,7 @@ def load(ref: RobotRef, dtype=None):
   from asmc_jax.io import loaders
   if ref.is_default:
     return loaders.load_robot(DEFAULT, dtype=dtype)
-  loaded = _read(ref.path, ref.sha256)
+  loaded = _read(ref.path, ref.sha256, ref.cut)
   dtype = dtype or jnp.zeros(()).dtype
   return loaded._replace(robot=jax.tree.map(lambda x: jnp.asarray(x, dtype), loaded.robot))
 
@@ -248,8 +309,8 @@ def default_reference(ref: RobotRef):
     if ref.is_default:
       reference = trajectory.paper_reference(np.float64)
     else:
-      reference = trajectory.range_reference(_read(ref.path, ref.sha256).joint_range,
-                                              dtype=np.float64)
+      reference = trajectory.range_reference(
+          _read(ref.path, ref.sha256, ref.cut).joint_range, dtype=np.float64)
     return jax.tree.map(np.asarray, reference)
 
 
