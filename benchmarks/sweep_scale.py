@@ -106,6 +106,7 @@ def _start(work: pathlib.Path, name: str) -> tuple[subprocess.Popen, float]:
   env = dict(os.environ, PYTHONPATH=os.pathsep.join(
       p for p in (repo, *os.environ.get("PYTHONPATH", "").split(os.pathsep)) if p))
   env["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) for p in env["PYTHONPATH"].split(os.pathsep))
+  env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # this process holds the GPU too
   return subprocess.Popen(cmd, cwd=work, env=env), time.perf_counter()
 
 
@@ -200,6 +201,7 @@ def main(argv=None) -> None:
 
   work = pathlib.Path(args.work)
   work.mkdir(parents=True, exist_ok=True)
+  os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # leave the GPU to the runs
   os.environ.setdefault("ASMC_CACHE_DIR", str(work / "cache"))
   (work / "spec.toml").write_text(SPEC.format(n=2 * args.samples * args.draws,
                                               samples=args.samples, draws=args.draws,

@@ -9,6 +9,7 @@ are sharded over this process's devices when the batch sizes allow.
 import time
 from typing import Callable, Optional
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,6 +43,13 @@ def tune(spec: TuneSpec, on_step: Optional[Callable[[StepRecord], None]] = None,
   return _descend(run, on_step, resample=train is None)
 
 
+@jax.jit
+def _step_summary(ok, loss, grad_norm, aux):
+  """The numbers a ``StepRecord`` keeps, reduced on the device in one call."""
+  return (ok, loss, grad_norm, jnp.mean(aux.stability_penalty), jnp.max(aux.stability_ratio),
+          jnp.sum(aux.dropped), aux.violation)
+
+
 def _descend(run: Run, on_step, resample: bool) -> TuneResult:
   spec, opt_spec, init = run.spec, run.spec.optimizer, run.init
   params = init_params(init, spec.params)
@@ -60,6 +68,9 @@ def _descend(run: Run, on_step, resample: bool) -> TuneResult:
     gains = gains_from_params(params, init, spec.params)
     (loss, aux), grad = run.train_grad(gains, train, multipliers)
     params, opt_state, ok, grad_norm = update(params, opt_state, loss, grad)
+    # One copy to the host per step (the record's numbers), not one per number.
+    ok, loss, grad_norm, penalty, ratio, dropped, violation = jax.device_get(
+        _step_summary(ok, loss, grad_norm, aux))
     ok = bool(ok)
     if ok:
       multipliers = run.place_shared(updated_multipliers(multipliers, aux.violation, spec.loss))
@@ -70,12 +81,10 @@ def _descend(run: Run, on_step, resample: bool) -> TuneResult:
     record = StepRecord(step=i + 1, loss=float(loss), val_loss=val_loss, accepted=ok,
                         grad_norm=float(grad_norm), step_time=step_time,
                         val_time=time.perf_counter() - start - step_time,
-                        stability_penalty=float(jnp.mean(aux.stability_penalty)),
-                        max_stability_ratio=float(jnp.max(aux.stability_ratio)),
-                        dropped=int(jnp.sum(aux.dropped)),
-                        rollouts=(i + 1) * spec.train_size,
+                        stability_penalty=float(penalty), max_stability_ratio=float(ratio),
+                        dropped=int(dropped), rollouts=(i + 1) * spec.train_size,
                         elapsed=time.perf_counter() - started,
-                        violation=tuple(np.asarray(aux.violation).tolist()),
+                        violation=tuple(np.asarray(violation).tolist()),
                         multipliers=tuple(np.asarray(multipliers).tolist()))
     history.append(record)
     if on_step is not None:
