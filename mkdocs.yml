@@ -80,6 +80,7 @@ nav:
       - Benchmarks: results/benchmarks.md
       - Tuning experiments: results/tuning.md
       - The real loop: results/real-loop.md
+      - A sweep of 10^7 rollouts: results/sweep-scale.md
       - Optimisation log: results/optimisation-log.md
   - API reference:
       - asmc_jax: api/index.md
