@@ -73,6 +73,14 @@ def test_chunk_grid_blocks_are_contiguous_and_cover_the_grid():
       np.testing.assert_array_equal(np.flatnonzero(block.ravel()), np.arange(start, stop))
       seen += block
     np.testing.assert_array_equal(seen, 1)
+    # Every chunk runs at the largest one's size; the suggested batch size pads nothing.
+    sizes = [grid.range(i)[1] - grid.range(i)[0] for i in range(grid.num_chunks)]
+    assert np.isclose(grid.padding_share(), 1 - sum(sizes) / (len(sizes) * max(sizes)))
+    better = ChunkGrid.of(shape, grid.batch_without_padding())
+    assert better.padding_share() == 0 and better.max_rollouts <= batch
+  grid = ChunkGrid.of((2, 1000, 5000), 262_144)  # the 10^7 benchmark: 52 of 1000 draws a chunk
+  assert grid.num_chunks == 40 and np.isclose(grid.padding_share(), 0.4e6 / 10.4e6)
+  assert grid.batch_without_padding() == 250_000
 
 
 @pytest.mark.parametrize("damage", ["delete", "flip", "truncate", "record"])

@@ -273,3 +273,8 @@ def test_the_cli_reports_a_full_disk_and_a_rerun_finishes(tmp_path, monkeypatch,
   monkeypatch.setattr(ZarrStore, "_write_chunk", write)
   assert main(args + ["--summary-json", str(tmp_path / "s.json")]) == 0
   assert sweep.store_progress(out)["chunks_committed"] == 4
+  capsys.readouterr()
+  assert main(args + ["--dry-run"]) == 0
+  said = capsys.readouterr().out
+  assert f"store {out}: 4 of 4 chunks committed (16 of 16 rollouts), 0 being run" in said
+  assert "padding: 33.3% of the computed rollouts (every chunk runs at 6); --batch-size 4" in said

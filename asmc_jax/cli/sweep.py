@@ -91,11 +91,17 @@ def run(args) -> int:
           f"steps each, batch size {spec.batch_size}, spec hash {spec.hash[:12]}, "
           f"{spec.robot.describe()}")
     from asmc_jax.sweep.size import estimate
+    from asmc_jax.sweep.store import ChunkGrid
     est = estimate(spec.spec)
-    print(f"estimate: {est['chunks']} chunks, {est['steps']:.3g} robot-steps, inputs "
+    grid = ChunkGrid.of(plan.shape, spec.batch_size)
+    print(f"estimate: {grid.num_chunks} chunks, {est['steps']:.3g} robot-steps, inputs "
           f"{est['input_bytes'] / 2**20:.3g} MiB, one chunk's results "
           f"{est['chunk_bytes'] / 2**20:.3g} MiB, results {est['result_bytes'] / 2**20:.3g} "
           "MiB (uncompressed)")
+    share = grid.padding_share(jax.local_device_count())
+    if share > 0.005:
+      print(f"padding: {share:.1%} of the computed rollouts (every chunk runs at "
+            f"{grid.max_rollouts}); --batch-size {grid.batch_without_padding()} leaves none")
     if pathlib.Path(args.out).exists():
       from asmc_jax.sweep.store import store_progress
       done = store_progress(args.out)

@@ -203,6 +203,23 @@ class ChunkGrid(NamedTuple):
     """Rollouts of the largest chunk."""
     return min(math.prod(self.chunks), self.num_rollouts)
 
+  def padding_share(self, num_devices: int = 1) -> float:
+    """The share of the rollouts a sweep computes that are padding: every chunk runs
+    at the largest chunk's size (rounded up to a multiple of ``num_devices``)."""
+    padded = -(-self.max_rollouts // num_devices) * num_devices
+    return 1.0 - self.num_rollouts / (self.num_chunks * padded)
+
+  def batch_without_padding(self) -> int:
+    """The largest batch size up to this grid's whose chunks are all of one size."""
+    rest, k = 1, len(self.shape) - 1
+    while k >= 0 and self.chunks[k] == self.shape[k]:
+      rest *= self.shape[k]
+      k -= 1
+    if k < 0:
+      return rest
+    run = max(c for c in range(1, self.chunks[k] + 1) if self.shape[k] % c == 0)
+    return run * rest
+
   def slices(self, index: int) -> tuple[slice, ...]:
     """The N-D block of chunk ``index``."""
     block = np.unravel_index(index, self.blocks) if self.shape else ()
