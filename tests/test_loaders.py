@@ -297,7 +297,8 @@ ERRORS = {
     "tendon": (_arm(extra='<tendon><fixed name="t"><joint joint="j1" coef="1"/></fixed></tendon>'),
                r"1 tendon\(s\); tendons are not supported"),
     "tilted gravity": (_arm(option='<option gravity="1 0 -9.81"/>'),
-                       r"gravity \[1.0, 0.0, -9.81\] is not allowed"),
+                       r"gravity \[1.0, 0.0, -9.81\] is not allowed; .* turn the model .* pass "
+                       r"gravity= \(its magnitude\) to load_robot"),
     "tool off the last link": (
         _arm().replace('<body name="b2"', '<site name="tool"/><body name="b2"'),
         r"site 'tool' is on body 'b1', which does not move with the last link 'b2'"),

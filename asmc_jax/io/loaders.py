@@ -363,7 +363,8 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
   if gravity is None:
     if g[0] != 0.0 or g[1] != 0.0 or g[2] > 0.0:
       raise ValueError(f"gravity {g.tolist()} is not allowed; it must point along -z of the "
-                       "world (or pass gravity=)")
+                       "world; turn the model so that it does, or, from Python, pass "
+                       "gravity= (its magnitude) to load_robot / from_mjcf / from_urdf")
     gravity = -g[2]
   links = _chain_bodies(mujoco, model)
   anchors = [_joint_anchor(model, b) for b in links]
