@@ -65,15 +65,16 @@ def _states(num, n, seed=0):
   return q, qd
 
 
-def _check_against_full_model(chain, kept, frozen, path):
-  """M and C q' + g of ``chain`` equal the full file's at the dofs ``kept``, the others at
-  ``frozen`` (qpos by dof index) and at rest."""
+def _check_against_full_model(chain, kept, frozen, path, kept_qpos=None):
+  """M and C q' + g of ``chain`` equal the full file's at the dofs ``kept`` (at the
+  positions ``kept_qpos`` of qpos, default the same indices), the others at ``frozen``
+  (qpos) and at rest."""
   model = mujoco.MjModel.from_xml_path(str(path))
   data = mujoco.MjData(model)
   q, qd = _states(4, len(kept))
   for qi, vi in zip(q, qd):
     full_q, full_v = np.array(frozen, float), np.zeros(model.nv)
-    full_q[kept], full_v[kept] = qi, vi
+    full_q[kept if kept_qpos is None else kept_qpos], full_v[kept] = qi, vi
     mass, bias = mujoco_mass_and_bias(mujoco, model, data, full_q, full_v)
     np.testing.assert_allclose(np.asarray(aj.mass_matrix(chain, jnp.asarray(qi))),
                                mass[np.ix_(kept, kept)], rtol=0, atol=ATOL)
@@ -137,22 +138,8 @@ def test_a_chain_based_at_a_body_welds_what_holds_it(tmp_path):
           in loaded.notes)
   model = mujoco.MjModel.from_xml_path(str(path))
   # dofs: float 0-5, waist 6, j1-j3 7-9, fingers 10-11; qpos: float 0-6, waist 7, j 8-10.
-  kept = [7, 8, 9]
-  frozen = np.array(model.qpos0)
-  chain = loaded.robot
-  data = mujoco.MjData(model)
-  q, qd = _states(3, 3)
-  for qi, vi in zip(q, qd):
-    full_q, full_v = frozen.copy(), np.zeros(model.nv)
-    full_q[8:11], full_v[kept] = qi, vi
-    mass, bias = mujoco_mass_and_bias(mujoco, model, data, full_q, full_v)
-    np.testing.assert_allclose(np.asarray(aj.mass_matrix(chain, jnp.asarray(qi))),
-                               mass[np.ix_(kept, kept)], rtol=0, atol=ATOL)
-    # A welded free base is fixed: MuJoCo's bias rows of the arm, the base at rest, equal
-    # the chain's (the arm's rows of C q' + g depend on the base's velocity only).
-    np.testing.assert_allclose(np.asarray(aj.bias_forces(chain, jnp.asarray(qi),
-                                                         jnp.asarray(vi))),
-                               bias[kept], rtol=0, atol=ATOL)
+  # The welded base at rest: the arm's rows of M and C q' + g are the chain's.
+  _check_against_full_model(loaded.robot, [7, 8, 9], model.qpos0, path, kept_qpos=[8, 9, 10])
   with pytest.raises(ValueError, match=r"tip='torso' is not below base='mount'; bodies below "
                                        r"the base: \['l1', "):
     aj.load_robot(path, base="mount", tip="torso")

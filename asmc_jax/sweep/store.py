@@ -568,16 +568,7 @@ def manifest_problems(root) -> dict[str, str]:
   files = _read_manifest(root)
   if files is None:
     return {MANIFEST: "is unreadable" if (root / MANIFEST).exists() else "is missing"}
-  problems = {}
-  for rel, digest in files.items():
-    try:
-      if _file_digest(root / rel) != digest:
-        problems[rel] = "does not match the store's manifest"
-    except FileNotFoundError:
-      problems[rel] = "is missing"
-    except OSError as err:
-      problems[rel] = f"cannot be read ({err.strerror})"
-  return problems
+  return _differences(root, files, "does not match the store's manifest")
 
 
 def describe_file(rel: str) -> str:
@@ -671,15 +662,18 @@ def _copy_atomic(source: pathlib.Path, target: pathlib.Path) -> None:
   os.replace(scratch, target)
 
 
-def _differences(root: pathlib.Path, files: dict[str, str]) -> dict[str, str]:
+def _differences(root: pathlib.Path, files: dict[str, str],
+                 mismatch: str = "differs from what this spec writes") -> dict[str, str]:
   """file -> what is wrong, for the files of ``files`` (file -> sha256) in ``root``."""
   problems = {}
   for rel, digest in files.items():
     try:
       if _file_digest(root / rel) != digest:
-        problems[rel] = "differs from what this spec writes"
-    except OSError:
+        problems[rel] = mismatch
+    except FileNotFoundError:
       problems[rel] = "is missing"
+    except OSError as err:
+      problems[rel] = f"cannot be read ({err.strerror})"
   return problems
 
 
