@@ -802,9 +802,17 @@ class ZarrStore:
     return records
 
   def completed(self) -> np.ndarray:
-    """(num_chunks,) bool: the chunks with a commit record."""
+    """(num_chunks,) bool: the chunks with a commit record (listed, not read: a run asks
+    this before every chunk it claims; ``verify`` and ``snapshot`` read the records)."""
     done = np.zeros(self.grid.num_chunks, bool)
-    done[list(self._records())] = True
+    try:
+      names = os.listdir(self._commits)
+    except FileNotFoundError:
+      return done
+    for name in names:
+      stem, ext = os.path.splitext(name)
+      if ext == ".json" and stem.isdigit() and int(stem) < len(done):
+        done[int(stem)] = True
     return done
 
   def claim(self, index: int) -> bool:
