@@ -779,40 +779,36 @@ class ZarrStore:
   def _record_path(self, index: int) -> pathlib.Path:
     return self._commits / f"{index}.json"
 
-  def _records(self) -> dict[int, Optional[dict]]:
-    """chunk index -> its commit record (None: unreadable), read once: a snapshot."""
-    records = {}
+  def _recorded(self) -> list[int]:
+    """The chunks with a commit record file (listed, not read)."""
     try:
       names = os.listdir(self._commits)
     except FileNotFoundError:
-      return records
-    for name in names:
-      stem, ext = os.path.splitext(name)
-      if ext != ".json" or not stem.isdigit() or int(stem) >= self.grid.num_chunks:
-        continue
+      return []
+    stems = (os.path.splitext(name) for name in names)
+    return [int(stem) for stem, ext in stems
+            if ext == ".json" and stem.isdigit() and int(stem) < self.grid.num_chunks]
+
+  def _records(self) -> dict[int, Optional[dict]]:
+    """chunk index -> its commit record (None: unreadable), read once: a snapshot."""
+    records = {}
+    for index in self._recorded():
       try:
-        record = json.loads(self._record_path(int(stem)).read_bytes())
+        record = json.loads(self._record_path(index).read_bytes())
         if not isinstance(record.get("checksums"), dict):
           record = None
       except FileNotFoundError:
         continue  # removed since the listing (a repair)
       except (OSError, ValueError, AttributeError):
         record = None
-      records[int(stem)] = record
+      records[index] = record
     return records
 
   def completed(self) -> np.ndarray:
     """(num_chunks,) bool: the chunks with a commit record (listed, not read: a run asks
     this before every chunk it claims; ``verify`` and ``snapshot`` read the records)."""
     done = np.zeros(self.grid.num_chunks, bool)
-    try:
-      names = os.listdir(self._commits)
-    except FileNotFoundError:
-      return done
-    for name in names:
-      stem, ext = os.path.splitext(name)
-      if ext == ".json" and stem.isdigit() and int(stem) < len(done):
-        done[int(stem)] = True
+    done[self._recorded()] = True
     return done
 
   def claim(self, index: int) -> bool:
