@@ -1,4 +1,5 @@
-"""Helpers shared by the tests: independent references computed with MuJoCo C."""
+"""Helpers shared by the tests: independent references computed with MuJoCo C and
+Pinocchio."""
 
 import numpy as np
 
@@ -34,3 +35,31 @@ def mujoco_mass_and_bias(mujoco, model, data, q, qd) -> tuple[np.ndarray, np.nda
   data.qpos[:], data.qvel[:] = np.asarray(q), np.asarray(qd)
   mujoco.mj_forward(model, data)
   return mujoco_dense_mass_matrix(mujoco, model, data), data.qfrc_bias.copy()
+
+
+def pinocchio_loop_parts(plant, model, gains, reference):
+  """What the independent Pinocchio closed loops start from, in float64.
+
+  Returns:
+    ``(alpha, boundary, delta, psi)``: the gains (``psi`` = psi_hat(0), a copy);
+    ``(amplitude, omega, phase, offset)``: the reference; ``model_terms(q, qd) ->
+    (M, C q' + g)`` of the controller's model (``pin.crba``, made symmetric, and
+    ``pin.nonLinearEffects``); ``accel(q, qd, tau) -> q''`` of the plant (``pin.aba``).
+  """
+  import pinocchio as pin  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=import-outside-toplevel
+  arr = lambda x: np.asarray(x, np.float64)
+  plant_pin, model_pin = to_pinocchio(plant), to_pinocchio(model)
+  plant_data, model_data = plant_pin.createData(), model_pin.createData()
+
+  def model_terms(q, qd):
+    mass = pin.crba(model_pin, model_data, q)
+    return (np.triu(mass) + np.triu(mass, 1).T,
+            pin.nonLinearEffects(model_pin, model_data, q, qd).copy())
+
+  def accel(q, qd, tau):
+    return pin.aba(plant_pin, plant_data, q, qd, tau).copy()
+
+  gain_arrays = (arr(gains.alpha), arr(gains.boundary), arr(gains.delta),
+                 arr(gains.psi0).copy())
+  return gain_arrays, tuple(arr(x) for x in reference), model_terms, accel

@@ -14,9 +14,8 @@ import pytest
 import asmc_jax as aj
 
 pin = pytest.importorskip("pinocchio")
-from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
 from asmc_jax.control import metrics as metrics_lib
-from helpers import rk4_step  # pylint: disable=wrong-import-position
+from helpers import pinocchio_loop_parts, rk4_step  # pylint: disable=wrong-import-position
 
 STEPS = 60  # 60 ms at 1 ms: far past the first switching, seconds to compile
 DT = 1e-3
@@ -38,14 +37,10 @@ def _inputs():
 def pinocchio_loop(plant, model, gains, fault, reference, switching, substeps, steps, dt=DT):
   """(q (steps, n), tau_c (steps, n), error (steps, n), psi_hat (steps, n)) per sample."""
   arr = lambda x: np.asarray(x, np.float64)
-  plant_pin, model_pin = to_pinocchio(plant), to_pinocchio(model)
-  plant_data, model_data = plant_pin.createData(), model_pin.createData()
-  alpha, boundary, delta = arr(gains.alpha), arr(gains.boundary), arr(gains.delta)
-  psi = arr(gains.psi0).copy()
-  amp, omega, phase, offset = (arr(x) for x in reference)
+  (alpha, boundary, delta, psi), (amp, omega, phase, offset), model_terms, accel_fn = (
+      pinocchio_loop_parts(plant, model, gains, reference))
   n = alpha.shape[0]
   q, qd = np.zeros(n), np.zeros(n)
-  accel_fn = lambda q_, v_, tau_: pin.aba(plant_pin, plant_data, q_, v_, tau_).copy()
   h = dt / substeps
   out = {k: [] for k in ("q", "tau", "error", "psi")}
   for k in range(steps):
@@ -55,10 +50,8 @@ def pinocchio_loop(plant, model, gains, fault, reference, switching, substeps, s
         -amp * omega**2 * np.sin(arg)
     e, e_rate = q_d - q, qd_d - qd
     s = alpha * e + e_rate
-    mass = pin.crba(model_pin, model_data, q)
-    mass = np.triu(mass) + np.triu(mass, 1).T
-    tau = mass @ (qdd_d + alpha * e_rate + psi * SWITCH[switching](s, boundary)) \
-        + pin.nonLinearEffects(model_pin, model_data, q, qd)
+    mass, bias = model_terms(q, qd)
+    tau = mass @ (qdd_d + alpha * e_rate + psi * SWITCH[switching](s, boundary)) + bias
     phi = arr(fault.phi) if t >= float(fault.onset) else np.ones(n)
     for name, value in zip(out, (q, tau, e, psi)):
       out[name].append(value.copy())

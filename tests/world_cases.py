@@ -19,10 +19,9 @@ import asmc_jax as aj
 from asmc_jax.control import sensing
 from asmc_jax.model import faults
 from asmc_jax.model.world import World
-from helpers import rk4_step
+from helpers import pinocchio_loop_parts, rk4_step
 
 pin = pytest.importorskip("pinocchio")
-from asmc_jax.io.pinocchio import to_pinocchio  # pylint: disable=wrong-import-position
 
 STEPS = 60
 DT = 1e-3
@@ -54,11 +53,8 @@ def _fault_in_force(fault, t):
 def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt=DT, row=0):
   """(q, tau_a) per sample (steps, n) of the loop in ``world``, in NumPy and Pinocchio."""
   arr = lambda x: np.asarray(x, np.float64)
-  plant_pin, model_pin = to_pinocchio(plant), to_pinocchio(model)
-  plant_data, model_data = plant_pin.createData(), model_pin.createData()
-  alpha, boundary, delta = arr(gains.alpha), arr(gains.boundary), arr(gains.delta)
-  psi = arr(gains.psi0).copy()
-  amp, omega, phase, offset = (arr(x) for x in reference)
+  (alpha, boundary, delta, psi), (amp, omega, phase, offset), model_terms, accel = (
+      pinocchio_loop_parts(plant, model, gains, reference))
   n = alpha.shape[0]
   full = lambda x: np.broadcast_to(arr(x), (n,)).copy()
   limit, rate, lag = full(world.torque_limit), full(world.rate_limit), full(world.drive_lag)
@@ -76,7 +72,6 @@ def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt
   commands = [np.zeros(n)] * world.command_delay
   drive_torque, held = np.zeros(n), np.zeros(n)
   out = {"q": [], "tau_a": []}
-  accel = lambda q_, v_, tau_: pin.aba(plant_pin, plant_data, q_, v_, tau_).copy()
   for k in range(steps):
     t = k * dt
     arg = omega * t + phase
@@ -97,10 +92,8 @@ def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt
     previous, velocity = seen, v
     e, e_rate = q_d - seen, qd_d - v
     s = alpha * e + e_rate
-    mass = pin.crba(model_pin, model_data, seen)
-    mass = np.triu(mass) + np.triu(mass, 1).T
-    tau_c = mass @ (qdd_d + alpha * e_rate + psi * np.clip(s / boundary, -1.0, 1.0)) \
-        + pin.nonLinearEffects(model_pin, model_data, seen, v)
+    mass, bias = model_terms(seen, v)
+    tau_c = mass @ (qdd_d + alpha * e_rate + psi * np.clip(s / boundary, -1.0, 1.0)) + bias
     psi = psi + dt * delta * np.abs(s)
     commands.append(tau_c)
     command = commands.pop(0)

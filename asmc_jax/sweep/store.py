@@ -887,13 +887,6 @@ class ZarrStore:
     except (OSError, ValueError):
       return record is not None
 
-  def check_chunk(self, index: int) -> Optional[str]:
-    """None if chunk ``index`` matches its commit record, else what is wrong."""
-    record = self._records().get(index, False)
-    if record is False:
-      return "it has no commit record"
-    return self._read_chunk(index, record)[0]
-
   def verify(self, repair: bool = False, process: int = 0, processes: int = 1
              ) -> dict[int, str]:
     """Checks the committed chunks (those i with i % processes == process) against
