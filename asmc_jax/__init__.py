@@ -4,7 +4,7 @@
 # ``asmc --help`` stay fast because JAX loads only when a name that needs it is
 # used. Each entry is the module a name comes from, ``module:attribute`` where
 # it is renamed. Add a public name here and to ``__all__``.
-import importlib
+import importlib as _importlib
 
 _EXPORTS = {
     "configure": "asmc_jax.runtime",
@@ -147,10 +147,11 @@ def __getattr__(name: str):
   if name not in _EXPORTS:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
   module, _, attribute = _EXPORTS[name].partition(":")
-  value = getattr(importlib.import_module(module), attribute or name)
+  value = getattr(_importlib.import_module(module), attribute or name)
   globals()[name] = value
   return value
 
 
 def __dir__():
-  return sorted(set(globals()) | set(_EXPORTS))
+  own = {name for name in globals() if name.startswith("__") or not name.startswith("_")}
+  return sorted(own | set(_EXPORTS))

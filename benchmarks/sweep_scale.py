@@ -146,16 +146,17 @@ def engine_row(work: pathlib.Path, chunks: int) -> dict:
   padded = padded_batch(grid.max_rollouts, mesh.size)
   engine = engine_table.resolve(plan.spec.engine, plant=plan.config.plant,
                                 record_every=plan.config.record_every,
-                                reference=plan.reference, batch=padded, world=plan.world)
+                                reference=plan.reference, batch=padded, world=plan.world,
+                                fault=plan.example_fault)
   fn = RUNNERS[engine](plan.config, mesh)
   batch, rep = NamedSharding(mesh, P(BATCH_AXIS)), NamedSharding(mesh, P())
-  shared = [jax.device_put(x, rep) for x in (plan.model, plan.reference, plan.q0, plan.world)]
+  shared = [jax.device_put(x, rep) for x in (plan.model, plan.reference, plan.q0)]
   inputs = [jax.device_put(chunk_inputs(plan, i, spec.batch_size, padded)[2], batch)
             for i in range(min(chunks, grid.num_chunks))]
 
   def call(x):
-    plant, gains, fault, rows = x
-    model, reference, q0, world = shared
+    plant, gains, fault, world, rows = x
+    model, reference, q0 = shared
     return fn(plant, model, gains, fault, reference, q0, world, rows)
 
   t0 = time.perf_counter()

@@ -14,7 +14,9 @@ U[0.9, 1.1], 4 s, RK4 at 1 ms, the XLA engine) in each world:
 
 Per (world, gains): the share of rollouts within +-5 mrad on every joint after the 1 s
 transient, the median, p95 and worst of the worst joint's max |e|, the peak |tau| of the
-drive, the median chattering sum_j TV(tau_j) (whole horizon and t >= 1 s), diverged.
+drive, the median chattering sum_j TV(tau_j) (whole horizon and t >= 1 s), the time
+saturated (the share of rollouts whose drive ever clips, and the median over rollouts of
+the most saturated joint's time at its limit), diverged.
 Each row is appended to ``<out>/world_robustness.jsonl`` as it finishes (a rerun skips
 rows already there) and the table is printed and written to ``world_robustness.md``.
 
@@ -81,18 +83,26 @@ def run(gains, world, plants, faults, batch: int, dtype) -> dict:
       median_tv=float(np.median(m.tau_variation[ok].sum(axis=1))) if ok.any() else float("nan"),
       median_steady_tv=float(np.median(m.steady_tau_variation[ok].sum(axis=1)))
       if ok.any() else float("nan"),
+      share_saturating=float(np.mean(m.time_saturated[ok].max(axis=1) > 0))
+      if ok.any() else float("nan"),
+      median_time_saturated=float(np.median(m.time_saturated[ok].max(axis=1)))
+      if ok.any() else float("nan"),
       diverged=int((~ok).sum()))
 
 
 def table(rows: list) -> str:
   head = ("| world | gains | within ±5 mrad | max\\|e\\| median / p95 / worst [mrad] | "
-          "peak \\|τ\\| [N m] | TV(τ) median, all / t ≥ 1 s [N m] | diverged |")
-  lines = [head, "|---|---|---|---|---|---|---|"]
+          "peak \\|τ\\| [N m] | TV(τ) median, all / t ≥ 1 s [N m] | saturating, "
+          "time saturated median [s] | diverged |")
+  lines = [head, "|---|---|---|---|---|---|---|---|"]
   for r in rows:
+    saturation = (f"{100 * r['share_saturating']:.1f}%, {r['median_time_saturated']:.3g}"
+                  if "share_saturating" in r else "-")
     lines.append(f"| {r['world']} | {r['gains']} | {100 * r['share_within']:.1f}% | "
                  f"{1e3 * r['median_max_error']:.2f} / {1e3 * r['p95_max_error']:.2f} / "
                  f"{1e3 * r['worst_max_error']:.2f} | {r['peak_tau']:.0f} | "
-                 f"{r['median_tv']:.3g} / {r['median_steady_tv']:.3g} | {r['diverged']} |")
+                 f"{r['median_tv']:.3g} / {r['median_steady_tv']:.3g} | {saturation} | "
+                 f"{r['diverged']} |")
   return "\n".join(lines)
 
 

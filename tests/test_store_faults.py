@@ -206,13 +206,16 @@ def _one_of_each_kind(files: list[str], store: ZarrStore) -> list[str]:
 @pytest.mark.parametrize("how", ["flip", "truncate", "delete"])
 def test_each_file_damaged_is_refused_or_harmless_and_a_resume_repairs_it(
     plan, batch_size, finished, tmp_path, how):
-  """Every file with a flipped byte; one file of each kind torn or deleted."""
+  """Every file with a flipped byte; one file of each kind torn or deleted. A resume
+  repairs one damaged file of each kind (a resume runs chunks: every file would take
+  minutes of CPU, and the files of one kind are repaired by one code path)."""
   out, want = finished
   files = _files(out)
   assert f"{INTEGRITY_DIR}/manifest.json" in files and len(files) > 50
+  resumed = _one_of_each_kind(files, ZarrStore(str(out)))
+  assert len(resumed) == 9, resumed
   if how != "flip":
-    files = _one_of_each_kind(files, ZarrStore(str(out)))
-    assert len(files) == 9, files
+    files = resumed
   outcomes = {"refused": 0, "unaffected": 0, "unverified chunk left out": 0}
   for k, rel in enumerate(files):
     copy = tmp_path / f"{k}.zarr"
@@ -228,8 +231,9 @@ def test_each_file_damaged_is_refused_or_harmless_and_a_resume_repairs_it(
     else:  # any other exception fails the test
       done = _check_consistent(ds, want)
       outcomes["unaffected" if done == 16 else "unverified chunk left out"] += 1
-    _resume(plan, batch_size, copy)
-    xr.testing.assert_identical(sweep.load_results(copy), want)
+    if rel in resumed:
+      _resume(plan, batch_size, copy)
+      xr.testing.assert_identical(sweep.load_results(copy), want)
   print(how, outcomes)
   # A damaged data, metadata, coordinate or record file is always noticed; only the
   # files no reader trusts (``completed``, derived from the records) may go unnoticed,

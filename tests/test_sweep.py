@@ -479,3 +479,13 @@ def test_a_robot_given_in_place_of_the_specs_is_named_in_the_description():
       "[run on robot 'ur5e' (6 joints) (robot= replacing the spec's 'irb120')]")
   own = sweep.load_spec(str(pathlib.Path(__file__).parents[1] / "sweeps" / "monte_carlo.toml"), robot="irb120", quick=True)
   assert "run on" not in own.spec["description"]
+
+
+SHIPPED_SPECS = sorted((pathlib.Path(__file__).parents[1] / "sweeps").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_SPECS, ids=lambda p: p.name)
+def test_every_shipped_sweep_spec_loads_as_written_and_quick(path):
+  full = sweep.load_spec(str(path))
+  quick = sweep.load_spec(str(path), quick=True)
+  assert full.hash != quick.hash and expand(quick).num_rollouts < expand(full).num_rollouts

@@ -10,6 +10,8 @@ export and the noise's draws, which are the generator the world is defined by
 (``sensing.noise``, keyed by seed, rollout and step).
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,7 +53,8 @@ def _fault_in_force(fault, t):
 
 
 def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt=DT, row=0):
-  """(q, tau_a) per sample (steps, n) of the loop in ``world``, in NumPy and Pinocchio."""
+  """(q, tau_a, saturated) per sample (steps, n) of the loop in ``world``, in NumPy and
+  Pinocchio; saturated: the command the drive received was beyond its limit."""
   arr = lambda x: np.asarray(x, np.float64)
   (alpha, boundary, delta, psi), (amp, omega, phase, offset), model_terms, accel = (
       pinocchio_loop_parts(plant, model, gains, reference))
@@ -71,7 +74,7 @@ def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt
   previous, velocity = encoder(q), qd.copy()
   commands = [np.zeros(n)] * world.command_delay
   drive_torque, held = np.zeros(n), np.zeros(n)
-  out = {"q": [], "tau_a": []}
+  out = {"q": [], "tau_a": [], "saturated": []}
   for k in range(steps):
     t = k * dt
     arg = omega * t + phase
@@ -97,6 +100,7 @@ def reference_loop(plant, model, gains, fault, reference, world, steps=STEPS, dt
     psi = psi + dt * delta * np.abs(s)
     commands.append(tau_c)
     command = commands.pop(0)
+    out["saturated"].append(np.abs(command) > limit)
     tau = np.clip(command, -limit, limit)
     tau = np.where(np.isfinite(rate),
                    drive_torque + np.clip(tau - drive_torque, -rate * dt, rate * dt), tau)
@@ -149,10 +153,13 @@ def _every_field(fault, n=6):
 
 def _check_rows(got, expected_rows):
   for b, expected in enumerate(expected_rows):
-    np.testing.assert_allclose(np.asarray(got.q[b]), expected["q"], rtol=0, atol=STATE_ATOL,
-                               err_msg=f"row {b}")
-    np.testing.assert_allclose(np.asarray(got.tau_a[b]), expected["tau_a"], rtol=0,
+    np.testing.assert_allclose(np.asarray(got.series.q[b]), expected["q"], rtol=0,
+                               atol=STATE_ATOL, err_msg=f"row {b}")
+    np.testing.assert_allclose(np.asarray(got.series.tau_a[b]), expected["tau_a"], rtol=0,
                                atol=TORQUE_ATOL, err_msg=f"row {b}")
+    np.testing.assert_allclose(np.asarray(got.metrics.time_saturated[b]),
+                               DT * expected["saturated"].sum(axis=0), rtol=1e-12,
+                               err_msg=f"row {b}")
 
 
 @pytest.mark.parametrize("world_name", sorted(WORLDS))
@@ -165,7 +172,8 @@ def test_the_loop_in_a_world_matches_an_independent_pinocchio_loop(world_name):
   names = sorted(FAULTS) if world_name == "everything" else ["pdt"]
   rows = [_every_field(FAULTS[name]) for name in names]
   fault = jax.tree.map(lambda *leaves: jnp.stack(leaves), *rows)
-  got = aj.simulate(plant, model, gains, fault, reference, config, world=world).series
+  got = aj.simulate(plant, model, gains, fault, reference, config, world=world)
+  assert np.any(got.metrics.time_saturated > 0) == (world_name != "exact_velocity_delayed")
   _check_rows(got, [reference_loop(plant, model, gains, FAULTS[name], reference, world,
                                    row=b) for b, name in enumerate(names)])
 
@@ -321,6 +329,87 @@ def test_bad_world_tables_are_refused(table, fragment):
     sweep.load_spec({**TINY, "world": WORLD_TABLE, "run": {"engine": "fused"}})
 
 
+AXES_WORLD = {"velocity": "difference", "noise_std": 1e-5, "measurement_delay": 1,
+              "axes": {"torque_limit": [float("inf"), 30.0], "noise_std": [0.0, 1e-4]}}
+TYPED_FAULT = {"types": ["pdt", "lock", "loss", "bias", "intermittent", "ramp"],
+               "bias": [2.0, 2.0, 1.0, 0.2, 0.2, 0.05], "period": 0.05, "duty": 0.6,
+               "ramp": 0.04}
+
+
+def test_a_sweep_over_world_axes_and_fault_types_equals_simulate_per_rollout():
+  """Dims world_torque_limit x world_noise_std x fault_type; each rollout's world and
+  fault are its rows, and simulate with those rows gives the sweep's metrics."""
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from asmc_jax.sweep.plan import expand  # pylint: disable=import-outside-toplevel
+  from test_sweep import BATCH_SHAPE_RTOL, TINY  # pylint: disable=import-outside-toplevel
+  raw = {**TINY, "world": AXES_WORLD, "fault": TYPED_FAULT, "onset": {"values": [0.05]},
+         "phi": {**TINY["phi"], "samples": 3}, "run": {"batch_size": 40}}
+  spec = sweep.load_spec(raw)
+  ds = sweep.run_sweep(spec)  # 2 x 2 x 2 x 6 x 3 = 144 rollouts in chunks of 36
+  assert ds["max_abs_error"].dims[:5] == ("controller", "world_torque_limit",
+                                          "world_noise_std", "fault_type", "sample")
+  assert list(ds["fault_type"].values) == TYPED_FAULT["types"]
+  plan = expand(spec)
+  rows = np.arange(plan.num_rollouts)
+  plant, gains, fault = plan.inputs(rows)
+  world = plan.world_rows(rows).replace(rollout=rows.astype(np.uint32))
+  expected = aj.simulate(plant, plan.model, gains, fault, plan.reference, plan.config,
+                         world=world).metrics
+  for field in ("max_abs_error", "iae", "max_abs_tau", "time_saturated"):
+    want = np.asarray(getattr(expected, field)).reshape(ds[field].shape)
+    np.testing.assert_allclose(ds[field].values, want, rtol=BATCH_SHAPE_RTOL, atol=0,
+                               err_msg=field)
+  saturated = ds["time_saturated"].sum("joint")
+  assert float(saturated.sel(world_torque_limit=float("inf")).max()) == 0.0
+  assert float(saturated.sel(world_torque_limit=30.0).min()) > 0.0
+  assert float(ds["max_abs_tau"].sel(world_torque_limit=30.0).max()) <= 30.0
+  noisy = ds["iae"].sel(world_noise_std=1e-4, world_torque_limit=float("inf"))
+  quiet = ds["iae"].sel(world_noise_std=0.0, world_torque_limit=float("inf"))
+  assert not np.array_equal(noisy.values, quiet.values)
+
+
+def test_typed_faults_act_on_the_joints_phi_degrades():
+  from asmc_jax.model.faults import Fault, NEUTRAL, TYPES  # pylint: disable=import-outside-toplevel
+  from asmc_jax.sweep.plan import typed_faults  # pylint: disable=import-outside-toplevel
+  phi = np.array([[1.0, 0.4, 0.0]] * len(TYPES))
+  table = {"ramp": 0.3, "period": 0.2, "duty": 0.25, "bias": [1.0, 2.0, 3.0]}
+  got = typed_faults(np.arange(len(TYPES)), Fault(phi, np.full(len(TYPES), 0.1)), table)
+  row = {name: i for i, name in enumerate(TYPES)}
+  np.testing.assert_array_equal(got.phi[row["pdt"]], [1.0, 0.4, 0.0])
+  np.testing.assert_array_equal(got.phi[row["loss"]], [1.0, 0.0, 0.0])
+  np.testing.assert_array_equal(got.phi[row["lock"]], [1.0, 1.0, 1.0])
+  np.testing.assert_array_equal(got.lock[row["lock"]], [0.0, 1.0, 1.0])
+  np.testing.assert_array_equal(got.phi[row["bias"]], [1.0, 1.0, 1.0])
+  np.testing.assert_allclose(got.bias[row["bias"]], [0.0, 1.2, 3.0])
+  assert got.ramp[row["ramp"]] == 0.3 and got.ramp[row["pdt"]] == NEUTRAL["ramp"]
+  assert (got.period[row["intermittent"]], got.duty[row["intermittent"]]) == (0.2, 0.25)
+  assert (got.period[row["pdt"]], got.duty[row["pdt"]]) == (NEUTRAL["period"], 1.0)
+  assert not got.lock[row["pdt"]].any() and not got.bias[row["pdt"]].any()
+
+
+@pytest.mark.parametrize("tables, fragment", [
+    ({"world": {"axes": {"measurement_delay": [0, 1]}}},
+     "world.axes.measurement_delay=[0, 1] is not allowed; only a numeric key varies"),
+    ({"world": {"axes": {"velocity": ["exact"]}}}, "world.axes.velocity=['exact'] is not"),
+    ({"world": {"axes": {"noise_std": [0.0, -1e-5]}}},
+     "world.axes.noise_std[1]=-1e-05 is not allowed"),
+    ({"world": {"axes": {"torque_limit": [150.0, 150.0]}}}, "the levels must be distinct"),
+    ({"world": {"axes": {"noise": [0.0]}}}, "noise"),
+    ({"fault": {"types": ["pdt", "stuck"]}}, "fault.types[1]='stuck' is not allowed; choose "
+     "one of ('pdt', 'ramp', 'intermittent', 'lock', 'bias', 'loss')"),
+    ({"fault": {"types": ["bias"]}}, "it needs fault.bias"),
+    ({"fault": {"types": ["intermittent"], "duty": 0.0}}, "fault.duty=0.0 is not allowed"),
+    ({"fault": {"types": ["lock"]}, "run": {"engine": "fused"}},
+     "run.engine='fused' is not allowed; it needs fault.types = [\"pdt\"]"),
+])
+def test_bad_world_axes_and_fault_tables_are_refused(tables, fragment):
+  from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
+  from test_sweep import TINY  # pylint: disable=import-outside-toplevel
+  with pytest.raises(ValueError) as info:
+    sweep.load_spec({**TINY, **tables})
+  assert fragment in str(info.value), str(info.value)
+
+
 def test_a_tuning_spec_trains_in_its_world_with_each_scenario_keyed_by_its_index():
   from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
   from asmc_jax.tuning import loss as tuning_loss  # pylint: disable=import-outside-toplevel
@@ -342,6 +431,53 @@ def test_a_tuning_spec_trains_in_its_world_with_each_scenario_keyed_by_its_index
                              rtol=1e-12)
   with pytest.raises(ValueError, match=r"engine='fused' is not allowed: it needs \[world\]"):
     tuning.spec_from_dict({**document, "engine": "fused"})
+
+
+def test_a_tuning_spec_draws_each_scenarios_world_from_its_ranges():
+  from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
+  ranges = {"noise_std": [1e-6, 3e-5], "torque_limit": [80.0, 120.0]}
+  document = {"controller": "asmc", "dtype": "float64",
+              "world": {**WORLD_TABLE, "ranges": ranges},
+              "rollout": {"horizon": 0.05, "transient": 0.02},
+              "batch": {"train": 2, "validation": 64}}
+  spec = tuning.spec_from_dict(document)
+  val = tuning.setup(spec).val
+  for name, (low, high) in ranges.items():
+    values = np.asarray(getattr(val.world, name))
+    assert values.shape == (64, 6) and np.all(values == values[:, :1]), name
+    assert low <= values.min() < values.max() <= high, name
+    assert len(np.unique(values[:, 0])) == 64, name
+  fixed = tuning.setup(tuning.spec_from_dict({**document, "world": WORLD_TABLE})).val
+  np.testing.assert_array_equal(np.asarray(val.fault.phi), np.asarray(fixed.fault.phi))
+  np.testing.assert_array_equal(np.asarray(val.world.drive_lag), np.asarray(fixed.world.drive_lag))
+  for ranges_, fragment in [({"noise_std": [2e-5, 1e-5]}, "low <= high"),
+                            ({"measurement_delay": [0, 2]}, "sets the loop's structure"),
+                            ({"noise_std": [0.0]}, "it must be [low, high]")]:
+    with pytest.raises(ValueError, match=re.escape(fragment)):
+      tuning.spec_from_dict({**document, "world": {**WORLD_TABLE, "ranges": ranges_}})
+
+
+def test_the_saturation_term_is_the_time_at_the_limit_and_needs_cma_es():
+  from asmc_jax import tuning  # pylint: disable=import-outside-toplevel
+  from asmc_jax.tuning import loss as tuning_loss  # pylint: disable=import-outside-toplevel
+  document = {"controller": "asmc", "dtype": "float64",
+              "world": {**WORLD_TABLE, "torque_limit": 20.0},
+              "rollout": {"horizon": 0.05, "transient": 0.02},
+              "loss": {"ise_weight": 1.0, "saturation_weight": 2.0},
+              "optimizer": {"name": "cmaes"}, "batch": {"train": 2, "validation": 3}}
+  spec = tuning.spec_from_dict(document)
+  setup = tuning.setup(spec)
+  ones = jnp.ones(len(tuning_loss.Terms._fields))
+  _, aux = tuning_loss.batch_loss(setup.init, setup.val, setup.model, setup.reference, ones,
+                                  spec.rollout, spec.loss)
+  saturated = np.asarray(aux.metrics.time_saturated)
+  assert saturated.max() > 0
+  np.testing.assert_allclose(np.asarray(aux.terms.saturation), saturated.mean(axis=-1))
+  scales = np.asarray(tuning_loss.normalizers_for(aux))
+  assert scales[tuning_loss.Terms._fields.index("saturation")] == 1.0
+  with pytest.raises(ValueError, match="loss.saturation_weight=2.0 is not allowed with "
+                     "optimizer.name='adam'"):
+    tuning.spec_from_dict({**document, "optimizer": {"name": "adam"}})
 
 
 def test_the_shipped_realistic_gains_load_by_name_and_name_no_machine_path():

@@ -36,14 +36,25 @@ def init(world: World, num_joints: int, dtype) -> DriveState:
                     jnp.zeros((num_joints,), dtype))
 
 
+def _received(world: World, state: DriveState,
+              tau_c: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(u_k, the commands to keep): the command the drive acts on at this sample."""
+  if world.command_delay:
+    return state.commands[0], jnp.concatenate([state.commands[1:], tau_c[None]])
+  return tau_c, state.commands
+
+
+def saturated(world: World, state: DriveState, tau_c: jax.Array) -> jax.Array:
+  """(n,) bool: the command the drive acts on at this sample, |u_k|, is beyond the
+  torque limit (``drive`` clips it)."""
+  command, _ = _received(world, state, tau_c)
+  return jnp.abs(command) > world.torque_limit
+
+
 def drive(world: World, state: DriveState, tau_c: jax.Array,
           dt) -> tuple[jax.Array, DriveState]:
   """(the drive's torque tau_k (n,), next state) for the command ``tau_c``."""
-  if world.command_delay:
-    command = state.commands[0]
-    commands = jnp.concatenate([state.commands[1:], tau_c[None]])
-  else:
-    command, commands = tau_c, state.commands
+  command, commands = _received(world, state, tau_c)
   limit = world.torque_limit
   tau = jnp.clip(command, -limit, limit)
   rate = world.rate_limit

@@ -6,7 +6,12 @@ of stored time series. Windows:
 * ``max_abs_error``, ``rms_error`` and ``steady_tau_variation`` use the samples
   with t >= ``transient`` (the paper judges tracking "after about 0.5 s"; the
   default window starts at 1 s);
-* ``iae``, ``max_abs_tau`` and ``tau_variation`` use the whole horizon.
+* ``iae``, ``max_abs_tau``, ``tau_variation`` and ``time_saturated`` use the
+  whole horizon.
+
+``time_saturated`` is the time the drive clipped the command at its torque limit
+(``model.world.World.torque_limit``); only a loop in a world can saturate
+(``WORLD_METRICS``), so an engine that runs the ideal loop alone reports 0.
 
 ``tau_variation`` over the whole horizon counts the start-up transient: with
 q'(0) = 0 != q_d'(0), the first sample's alpha e'(0) term commands a torque
@@ -62,6 +67,8 @@ class Metrics(NamedTuple):
     tau_sq_integral: integral of tau_c^2 dt over the horizon [N^2 m^2 s].
     soft_max_error: smooth surrogate of ``max_abs_error`` (power mean with
       p = ``SOFT_MAX_POWER``) over t >= transient [rad].
+    time_saturated: time over the horizon the command the drive received was
+      beyond its torque limit (clipped) [s].
   """
 
   max_abs_error: jax.Array
@@ -76,6 +83,11 @@ class Metrics(NamedTuple):
   tau_sq_integral: jax.Array
   soft_max_error: jax.Array
   steady_tau_variation: jax.Array
+  time_saturated: jax.Array
+
+
+# Metrics only a loop in a world changes (0 in the ideal loop).
+WORLD_METRICS = ("time_saturated",)
 
 
 class Accumulator(NamedTuple):
@@ -94,6 +106,7 @@ class Accumulator(NamedTuple):
   tau_sq_integral: jax.Array
   log_sum_pow_error: jax.Array
   steady_tau_variation: jax.Array
+  time_saturated: jax.Array
 
 
 def init(num_joints: int, dtype) -> Accumulator:
@@ -106,7 +119,7 @@ def init(num_joints: int, dtype) -> Accumulator:
       ise=zeros, tau_sq_integral=zeros,
       # log(0) stand-in: finite, so logaddexp and its gradient stay finite.
       log_sum_pow_error=jnp.full(num_joints, jnp.finfo(dtype).min / 4, dtype),
-      steady_tau_variation=zeros)
+      steady_tau_variation=zeros, time_saturated=zeros)
 
 
 def _saturate(x):
@@ -116,8 +129,9 @@ def _saturate(x):
 
 
 def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
-           diverged_now) -> Accumulator:
-  """Adds the sample at time ``t`` unless the rollout diverges at or before it."""
+           diverged_now, saturated=None) -> Accumulator:
+  """Adds the sample at time ``t`` unless the rollout diverges at or before it;
+  ``saturated``: (n,) bool, the drive clipped this sample's command (None: it did not)."""
   live = ~acc.diverged
   take = live & ~diverged_now
   in_window = take & (t >= transient)
@@ -148,6 +162,9 @@ def update(acc: Accumulator, t, error, tau, dt, transient, is_first,
       steady_tau_variation=jnp.where(
           in_window, _saturate(acc.steady_tau_variation + step_variation),
           acc.steady_tau_variation),
+      time_saturated=(acc.time_saturated if saturated is None else
+                      jnp.where(take & saturated, acc.time_saturated + dt,
+                                acc.time_saturated)),
   )
   return new
 
@@ -168,6 +185,7 @@ def finalize(acc: Accumulator, psi_hat) -> Metrics:
       soft_max_error=_saturate(
           jnp.exp((acc.log_sum_pow_error - jnp.log(count)) / SOFT_MAX_POWER)),
       steady_tau_variation=acc.steady_tau_variation,
+      time_saturated=acc.time_saturated,
   )
 
 

@@ -124,7 +124,8 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
   def control_step(carry: _Carry, _):
     t = carry.step.astype(dtype) * dt
     desired = reference.at(t)
-    sensor = drive = None  # no world: the controller sees (q, q'), the drive gives tau_c
+    # No world: the controller sees (q, q'), the drive gives tau_c and never clips it.
+    sensor = drive = clipped = None
     if world is None:
       q_seen, qd_seen = carry.q, carry.qd
     else:
@@ -136,6 +137,7 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     if world is None:
       tau, error = out.tau, out.error
     else:
+      clipped = actuation.saturated(world, carry.loop.drive, out.tau)
       tau, drive = actuation.drive(world, carry.loop.drive, out.tau, dt)
       error = desired[0] - carry.q
     tau_a = faults_lib.actuator_torque(fault, t, tau)
@@ -145,7 +147,7 @@ def rollout(plant, model: Robot, gains: controllers.Gains,
     ok = _in_bounds(config, q_next, qd_next, tau)
     diverged = carry.metrics.diverged | ~ok
     acc = metrics_lib.update(carry.metrics, t, error, tau, dt,
-                             config.transient, carry.step == 0, ~ok)
+                             config.transient, carry.step == 0, ~ok, clipped)
     record = Series(t=t, q=carry.q, qd=carry.qd, q_desired=desired[0],
                     error=error, surface=out.surface, tau_c=out.tau,
                     tau_a=tau_a, psi_hat=carry.controller.psi_hat)

@@ -50,6 +50,23 @@ class Fault(NamedTuple):
   bias: Optional[jax.Array] = None
 
 
+# The value of each optional field that leaves the fault as the paper's PDT (an
+# intermittent "period" longer than any horizon, in force all of it).
+NEUTRAL = {"ramp": 0.0, "period": 1e9, "duty": 1.0, "lock": 0.0, "bias": 0.0}
+
+
+def every_field(fault: Fault) -> Fault:
+  """``fault`` with every optional field given, ``NEUTRAL`` where it was None: faults of
+  every type then batch into one call, and each rollout gets what it had."""
+  like = jnp.asarray(fault.phi)
+  changes = {}
+  for name, value in NEUTRAL.items():
+    if getattr(fault, name) is None:
+      shape = like.shape if name in ("lock", "bias") else like.shape[:-1]
+      changes[name] = jnp.full(shape, value, like.dtype)
+  return fault._replace(**changes)
+
+
 # Dimensions of each field of one (unbatched) fault; a batch adds a leading axis.
 UNBATCHED_NDIM = Fault(phi=1, onset=0, ramp=0, period=0, duty=0, lock=1, bias=1)
 

@@ -17,6 +17,14 @@ seed = 0                        #   [0] the noise's key (with the rollout and th
 ``normalise`` fills in every key (per-joint values as n numbers), so that the table
 is part of a spec's identity; a spec without the table is the ideal loop and keeps
 the form it had before worlds existed. ``to_world`` makes the ``World``.
+
+A tuning spec may also randomise the world per scenario (``ranges``):
+
+```toml
+[world.ranges]                  # optional: each scenario draws U[low, high], one value
+noise_std = [0.0, 2e-5]         #   for every joint, replacing the table's value
+torque_limit = [120.0, 200.0]   #   (the numeric keys of ``CHECKS``)
+```
 """
 
 import math
@@ -71,6 +79,26 @@ def normalise(key: str, table, robot: spec_robot.RobotRef, num_steps: int) -> di
       schema.fail(f"{key}.{name}", out[name], f"a delay must be shorter than the horizon's "
                   f"{num_steps} control periods")
   out["seed"] = schema.integer(f"{key}.seed", t["seed"], 0)
+  return out
+
+
+def ranges(key: str, table) -> dict:
+  """``[world.ranges]``: numeric key -> [low, high], low <= high, each a value the key
+  allows (a ``ranges`` key that sets the loop's structure is refused)."""
+  table = schema.table(key, table)
+  for name, value in table.items():
+    if name in DEFAULTS and name not in CHECKS:
+      schema.fail(f"{key}.{name}", value, f"only a numeric key ({', '.join(CHECKS)}) is "
+                  f"drawn per scenario; {name} sets the loop's structure (its program)")
+  schema.check_keys(key, table, CHECKS)
+  out = {}
+  for name, value in table.items():
+    if not isinstance(value, list) or len(value) != 2:
+      schema.fail(f"{key}.{name}", value, "it must be [low, high]")
+    low, high = (CHECKS[name](f"{key}.{name}[{i}]", v) for i, v in enumerate(value))
+    if not (math.isfinite(low) and math.isfinite(high)) or low > high:
+      schema.fail(f"{key}.{name}", value, "it must be [low, high], finite, low <= high")
+    out[name] = [low, high]
   return out
 
 

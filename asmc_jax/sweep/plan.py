@@ -3,23 +3,30 @@
 The rollouts of a sweep are the points of an N-D grid whose dims are, in this
 order (a dim of one point is left out, its value kept as a scalar coordinate):
 
-  controller, onset, param_error, draw, then the phi dims of ``phi.mode``
+  controller, the world dims (``world_<key>``, one per key of ``[world.axes]``),
+  fault_type, onset, param_error, draw, then the phi dims of ``phi.mode``
   (sample | pair, phi_i, phi_j | phi_level | phi_1 ... phi_n | case).
 
 n is the robot's number of joints (``spec.robot``; the irb120's 6 by default),
 the length of the ``joint`` dim.
 
 Rollout ``r`` is grid point ``np.unravel_index(r, shape)`` (C order). Each
-input (gains, onset, phi, plant) is a table indexed by the few dims it depends
-on, built once from the spec; ``Plan.inputs(r)`` gathers rows of those tables,
-so any chunk of rollouts gets exactly the inputs it would get in one batch.
+input (gains, onset, phi, plant, fault type, world) is a table indexed by the few
+dims it depends on, built once from the spec; ``Plan.inputs(r)`` and
+``Plan.world_rows(r)`` gather rows of those tables, so any chunk of rollouts gets
+exactly the inputs it would get in one batch.
+
+A fault type other than the paper's PDT acts on the joints the phi dims degrade
+(phi_i < 1; ``sweep.spec``'s ``[fault]``); a sweep of PDT alone gives the paper's
+``Fault(phi, onset)``, one that mixes types gives every rollout every field,
+neutral (``faults.NEUTRAL``) where its type does not use it.
 """
 
 import dataclasses
 import functools
 import itertools
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +36,9 @@ from asmc_jax.spec import robot as spec_robot
 from asmc_jax.spec import world as spec_world
 from asmc_jax import validation
 from asmc_jax.control.controllers import Gains
+from asmc_jax.model import faults as faults_lib
 from asmc_jax.model.faults import Fault
+from asmc_jax.model.world import World
 from asmc_jax.model.parameters import random_parameter_error, scale_parameters
 from asmc_jax.plants import plant_params
 from asmc_jax.engines.config import RolloutConfig, RolloutResult
@@ -73,6 +82,10 @@ class Plan:
       paper's reference starts at 0).
     world: the ``[world]`` table as a ``World`` ((n,) leaves, no ``rollout``: each
       rollout's noise is keyed by its flat index in the sweep), or None: the ideal loop.
+    worlds: the world of each point of the world dims (``World``, (k, n) leaves), or
+      None: the ideal loop.
+    fault_type: (k,) index in ``faults.TYPES`` of each point of the fault_type dim.
+    fault: the ``[fault]`` table (None: the paper's PDT alone).
   """
 
   spec: SweepSpec
@@ -88,6 +101,9 @@ class Plan:
   plant: Table
   q0: Any = None
   world: Any = None
+  worlds: Optional[Table] = None
+  fault_type: Optional[Table] = None
+  fault: Optional[dict] = None
 
   @property
   def num_joints(self) -> int:
@@ -129,7 +145,49 @@ class Plan:
         i = np.zeros(len(rollouts), np.int64)
       return jax.tree.map(lambda x: x[i], table.values)
 
-    return rows(self.plant), rows(self.gains), Fault(rows(self.phi), rows(self.onset))
+    fault = Fault(rows(self.phi), rows(self.onset))
+    if self.fault is not None and self.fault["types"] != ["pdt"]:
+      fault = typed_faults(rows(self.fault_type), fault, self.fault)
+    return rows(self.plant), rows(self.gains), fault
+
+  @property
+  def example_fault(self) -> Fault:
+    """The first rollout's fault: the structure every rollout's fault has."""
+    return jax.tree.map(lambda x: x[0], self.inputs(np.zeros(1, np.int64))[2])
+
+  def world_rows(self, rollouts: np.ndarray) -> Optional[World]:
+    """The ``World`` of the given flat rollout indices (leaves (B, ...), no ``rollout``);
+    None for the ideal loop."""
+    if self.worlds is None:
+      return None
+    index = dict(zip(self.dims, np.unravel_index(np.asarray(rollouts), self.shape)))
+    size = dict(zip(self.dims, self.shape))
+    table = self.worlds
+    i = (np.ravel_multi_index([index[d] for d in table.dims], [size[d] for d in table.dims])
+         if table.dims else np.zeros(len(rollouts), np.int64))
+    return jax.tree.map(lambda x: x[i], table.values)
+
+
+def typed_faults(types: np.ndarray, fault: Fault, table: dict) -> Fault:
+  """The faults of ``types`` ((B,) indices in ``faults.TYPES``) on the joints ``fault.phi``
+  degrades (phi_i < 1), with the parameters of the ``[fault]`` table (``sweep.spec``);
+  every field given, neutral where a rollout's type does not use it."""
+  phi = np.asarray(fault.phi)
+  onset = np.asarray(fault.onset)
+  dtype = phi.dtype
+  kind = lambda name: (types == faults_lib.TYPES.index(name))
+  degraded = phi < 1
+  joint = lambda name: kind(name)[:, None]
+  neutral = faults_lib.NEUTRAL
+  new_phi = np.where(joint("loss") & degraded, 0.0, phi)
+  new_phi = np.where(joint("lock") | joint("bias"), 1.0, new_phi)
+  return Fault(
+      phi=new_phi.astype(dtype), onset=onset,
+      ramp=np.where(kind("ramp"), table["ramp"], neutral["ramp"]).astype(dtype),
+      period=np.where(kind("intermittent"), table["period"], neutral["period"]).astype(dtype),
+      duty=np.where(kind("intermittent"), table["duty"], neutral["duty"]).astype(dtype),
+      lock=(joint("lock") & degraded).astype(dtype),
+      bias=np.where(joint("bias"), np.asarray(table["bias"]) * (1.0 - phi), 0.0).astype(dtype))
 
 
 def _config(spec: dict) -> RolloutConfig:
@@ -258,6 +316,25 @@ def _gains(controllers: dict, dtype) -> tuple[Table, dict]:
   return Table(("controller",), gains), coords
 
 
+def _worlds(table: Optional[dict], n: int, dtype) -> tuple[tuple[str, ...], dict,
+                                                          Optional[Table], dict]:
+  """(dims, sizes, table, coords) of the world dims (``[world.axes]``)."""
+  base = spec_world.to_world(table, dtype)
+  if base is None:
+    return (), {}, None, {}
+  axes = table.get("axes", {})
+  dims = tuple(f"world_{name}" for name in axes)
+  grids = np.meshgrid(*[np.asarray(v, dtype) for v in axes.values()], indexing="ij")
+  points = math.prod(len(v) for v in axes.values())
+  leaves = {name: np.broadcast_to(np.asarray(getattr(base, name)), (points, n)).copy()
+            for name in spec_world.CHECKS}
+  for name, grid in zip(axes, grids):
+    leaves[name] = np.repeat(grid.reshape(-1, 1), n, axis=1)
+  worlds = base.replace(**leaves, seed=np.full(points, base.seed, np.uint32))
+  coords = {d: ((d,), np.asarray(v, dtype)) for d, v in zip(dims, axes.values())}
+  return dims, {d: len(v) for d, v in zip(dims, axes.values())}, Table(dims, worlds), coords
+
+
 def expand(spec: SweepSpec) -> Plan:
   """The ``Plan`` of a sweep: grid, coordinates and input tables.
 
@@ -291,10 +368,19 @@ def expand(spec: SweepSpec) -> Plan:
   coords.update(phi_coords)
   coords.update(plant_coords)
 
+  world_dims, world_sizes, worlds, world_coords = _worlds(s.get("world"), n, dtype)
+  coords.update(world_coords)
+  fault = s.get("fault")
+  types = fault["types"] if fault is not None else ["pdt"]
+  type_dims = ("fault_type",) if len(types) > 1 else ()
+  coords["fault_type"] = (type_dims, np.array(types) if type_dims else np.asarray(types[0]))
+  fault_type = Table(type_dims, np.array([faults_lib.TYPES.index(t) for t in types]))
+
   sizes = {"controller": len(s["controllers"]["names"]), "onset": len(onsets),
-           **plant_sizes, **dict(zip(phi_dims, phi_shape))}
-  dims = ("controller",) + onset_dims + tuple(d for d in plant_dims if d not in phi_dims)
-  dims += phi_dims
+           "fault_type": len(types), **world_sizes, **plant_sizes,
+           **dict(zip(phi_dims, phi_shape))}
+  dims = ("controller",) + world_dims + type_dims + onset_dims
+  dims += tuple(d for d in plant_dims if d not in phi_dims) + phi_dims
   config = _config(s)
   if config.record_every:
     coords["time"] = (("time",), np.arange(config.num_records) * config.record_every
@@ -305,4 +391,5 @@ def expand(spec: SweepSpec) -> Plan:
       reference=jax.tree.map(np.asarray, reference),
       gains=gains, onset=Table(onset_dims, onsets), phi=Table(phi_dims, phi_table),
       plant=Table(plant_dims, plant_table),
-      q0=None if q0 is None else np.asarray(q0), world=spec_world.to_world(s.get("world"), dtype))
+      q0=None if q0 is None else np.asarray(q0), world=spec_world.to_world(s.get("world"), dtype),
+      worlds=worlds, fault_type=fault_type, fault=fault)

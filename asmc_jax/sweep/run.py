@@ -111,10 +111,10 @@ def batched_rollout(config: RolloutConfig, mesh: Mesh):
   """``jit(vmap(rollout))`` over (plant, gains, fault), sharded on ``mesh``.
 
   Signature of the result: ``(plant, model, gains, fault, reference, q0, world, index)
-  -> RolloutResult``; plant, gains, fault and ``index`` (each rollout's flat index in
-  the sweep, the key of its noise) carry the batch axis (sharded), model, reference,
-  q0 ((n,) initial angles, or None: zeros) and world (a ``World``, or None: the ideal
-  loop) are shared (replicated). The plant and model are a ``Robot`` or a
+  -> RolloutResult``; plant, gains, fault, world (a ``World``, or None: the ideal loop)
+  and ``index`` (each rollout's flat index in the sweep, the key of its noise) carry
+  the batch axis (sharded), model, reference and q0 ((n,) initial angles, or None:
+  zeros) are shared (replicated). The plant and model are a ``Robot`` or a
   ``SerialChain``.
   """
   batch = NamedSharding(mesh, P(BATCH_AXIS))
@@ -126,9 +126,9 @@ def batched_rollout(config: RolloutConfig, mesh: Mesh):
     return rollout(plant_params(config.plant, robot), model, gains, fault, reference, config,
                    q0=q0, world=world)
 
-  return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, None, None, None, 0)),
+  return jax.jit(jax.vmap(one, in_axes=(0, None, 0, 0, None, None, 0, 0)),
                  in_shardings=(batch, replicated, batch, batch, replicated, replicated,
-                               replicated, batch),
+                               batch, batch),
                  out_shardings=batch)
 
 
@@ -151,7 +151,7 @@ def fused_rollout(config: RolloutConfig, mesh: Mesh, backend: Optional[str] = No
                                 q0=None if q0 is None else tile(q0), backend=backend,
                                 validate=False, batch_bucket=0)  # chunks are padded already
 
-  specs = (batch, P(), batch, batch, P(), P(), P(), batch)
+  specs = (batch, P(), batch, batch, P(), P(), batch, batch)
   sharded = jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=batch, check_vma=False)
   return jax.jit(sharded, in_shardings=tuple(NamedSharding(mesh, s) for s in specs),
                  out_shardings=NamedSharding(mesh, batch))
@@ -165,12 +165,13 @@ def padded_batch(batch_size: int, num_devices: int) -> int:
 
 
 def chunk_inputs(plan, index: int, batch_size: int, padded: int):
-  """(start, stop, (plant, gains, fault, rows)) of chunk ``index``, padded to ``padded``
-  rows; ``rows`` (padded,) uint32 are the rollouts' flat indices (the noise's key)."""
+  """(start, stop, (plant, gains, fault, world, rows)) of chunk ``index``, padded to
+  ``padded`` rows; ``rows`` (padded,) uint32 are the rollouts' flat indices (the noise's
+  key); world is None for the ideal loop."""
   start, stop = chunk_range(index, plan.shape, batch_size)
   rows = np.arange(start, stop)
   rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
-  return start, stop, (*plan.inputs(rows), rows.astype(np.uint32))
+  return start, stop, (*plan.inputs(rows), plan.world_rows(rows), rows.astype(np.uint32))
 
 
 def my_chunks(num_chunks: int, completed: np.ndarray, process: int, processes: int):
@@ -220,16 +221,15 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   model = jax.device_put(plan.model, replicated)
   reference = jax.device_put(plan.reference, replicated)
   q0 = jax.device_put(plan.q0, replicated)
-  world = jax.device_put(plan.world, replicated)
   layout = result_layout(plan)
   engine = engine_table.resolve(plan.spec.engine, plant=plan.config.plant,
                                record_every=plan.config.record_every, reference=plan.reference,
-                               batch=padded, world=plan.world)
+                               batch=padded, world=plan.world, fault=plan.example_fault)
   fn = RUNNERS[engine](plan.config, mesh)
 
   def launch(index):
     start, stop, inputs = chunk_inputs(plan, index, batch_size, padded)
-    plant, gains, fault, rows = jax.device_put(inputs, batch)
+    plant, gains, fault, world, rows = jax.device_put(inputs, batch)
     return index, stop - start, fn(plant, model, gains, fault, reference, q0, world, rows)
 
   # The first call compiles (or finds the executable in a cache) and returns

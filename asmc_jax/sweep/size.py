@@ -13,6 +13,7 @@ import math
 import os
 import shutil
 
+from asmc_jax.control.metrics import Metrics
 from asmc_jax.model.paper import NUM_JOINTS
 from asmc_jax.validation import check_arm_size, memory_limit
 
@@ -27,9 +28,14 @@ def plant_values(num_joints: int, chain: bool) -> int:
   return 16 * num_joints + 3 if chain else 15 * num_joints
 
 
+SCALAR_METRICS = ("diverged", "divergence_time")
+
+
 def metric_values(num_joints: int) -> int:
-  """Values per rollout of the metrics: 9 per-joint fields, 2 scalars."""
-  return 9 * num_joints + 2
+  """Values per rollout of the metrics: every field of ``Metrics`` per joint but the
+  ``SCALAR_METRICS``."""
+  per_joint = len(Metrics._fields) - len(SCALAR_METRICS)
+  return per_joint * num_joints + len(SCALAR_METRICS)
 
 
 def series_values(num_joints: int) -> int:
@@ -78,8 +84,10 @@ def estimate(spec: dict) -> dict:
       plants *= phi if error["draws"] == "sample" else error["draws"]
   draws = error["draws"] if error["mode"] == "random" and error["draws"] != "sample" else 1
   levels = len(error["levels"]) if error["mode"] != "none" else 1
-  rollouts = (len(spec["controllers"]["names"]) * len(spec["onset"]["values"]) * levels
-              * draws * phi)
+  world_points = math.prod(len(v) for v in spec.get("world", {}).get("axes", {}).values())
+  fault_types = len(spec.get("fault", {}).get("types", [None]))
+  rollouts = (len(spec["controllers"]["names"]) * world_points * fault_types
+              * len(spec["onset"]["values"]) * levels * draws * phi)
   sim = spec["simulation"]
   num_steps = int(round(sim["horizon"] / sim["dt"]))
   per_rollout = metric_values(n)

@@ -34,6 +34,26 @@ torque_limit = 150.0            # asmc_jax.spec.world (limits, encoder, noise, q
 noise_std = 1e-5                # estimate, delays); [the paper's ideal loop]
 velocity = "difference"
 measurement_delay = 1
+[world.axes]                    # optional: a dim "world_<key>" per key, its LEVELS one
+noise_std = [0.0, 1e-5, 1e-4]   # value for every joint (replacing the table's): the
+torque_limit = [inf, 150.0]     # numeric keys (torque_limit, rate_limit, drive_lag,
+                                # encoder_counts, noise_std, velocity_cutoff); not the
+                                # delays or velocity (they set the compiled program)
+
+[fault]                         # optional: the fault's type (asmc_jax.model.faults) on
+types = ["pdt", "lock"]         # the joints the phi dims degrade (phi_i < 1); [["pdt"]],
+                                # dim "fault_type" when more than one, of:
+#   pdt:          Phi = diag(phi) from onset (the paper's)
+#   ramp:         Phi from I to diag(phi) over ``ramp`` s after onset
+#   intermittent: Phi in force for the first ``duty`` of every ``period`` s
+#   lock:         joints with phi_i < 1 stuck at their last torque before onset
+#   loss:         joints with phi_i < 1 give no torque (phi_i = 0)
+#   bias:         Phi = I, a torque (1 - phi_i) bias added after onset
+ramp = 0.5                      # [0.5] s
+period = 0.5                    # [0.5] s
+duty = 0.5                      # [0.5] in (0, 1]
+bias = [5.0, 5.0, 2.0, 0.5, 0.5, 0.1]  # N m, a number or n numbers; needed by "bias"
+                                # (no default: what a wrist takes, a shoulder shrugs off)
 
 [controllers]                   # dim "controller"
 names = ["smc", "asmc", "smc_hard"]  # [["smc", "asmc"]]; a label other than
@@ -126,6 +146,7 @@ from typing import Optional
 import numpy as np
 
 from asmc_jax.control import controllers
+from asmc_jax.model import faults as faults_lib
 from asmc_jax.model import paper
 from asmc_jax.spec import schema
 from asmc_jax.spec import robot as spec_robot
@@ -151,8 +172,8 @@ ERROR_FIELDS = PERTURBABLE_FIELDS  # the irb120's; a model file's: spec_robot.pe
 DEFAULT_ERROR_FIELDS = INERTIAL_FIELDS
 
 TOP_KEYS = ("format", "name", "description", "robot", "reference", "simulation", "world",
-            "controllers", "phi", "onset", "parameter_error", "output", "run", "summary",
-            "quick")
+            "controllers", "phi", "fault", "onset", "parameter_error", "output", "run",
+            "summary", "quick")
 
 SIMULATION_DEFAULTS = {
     "horizon": paper.HORIZON, "dt": paper.DT, "transient": paper.TRANSIENT,
@@ -168,6 +189,9 @@ PHI_KEYS = {"random": ("samples", "low", "high", "seed"),
             "cases": ("labels", "values")}
 ERROR_KEYS = {"none": (), "scale": ("levels", "fields"),
               "random": ("levels", "fields", "seed", "draws")}
+FAULT_DEFAULTS = {"types": ["pdt"], "ramp": 0.5, "period": 0.5, "duty": 0.5, "bias": None}
+# World keys a sweep axis may vary (the others set the loop's structure, a program each).
+WORLD_AXES = spec_world.CHECKS
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
 RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla", "allow_large": False}
 ENGINES = engine_table.CHOICES
@@ -420,6 +444,63 @@ def _apply_size(mode: str, table: dict, size: int) -> dict:
   return {**table, "levels": resize("phi.levels", table.get("levels"))}
 
 
+def _world_axes(table) -> dict:
+  """``[world.axes]``: key -> distinct levels, each checked as the ``[world]`` key."""
+  table = schema.table("world.axes", table)
+  for name, value in table.items():
+    if name in spec_world.DEFAULTS and name not in WORLD_AXES:
+      schema.fail(f"world.axes.{name}", value, "only a numeric key varies along an axis "
+                  f"({', '.join(WORLD_AXES)}); {name} sets the loop's structure (a compiled "
+                  "program of its own): run one sweep per value")
+  schema.check_keys("world.axes", table, WORLD_AXES)
+  axes = {}
+  for name, value in table.items():
+    key = f"world.axes.{name}"
+    if isinstance(value, dict):
+      levels = _levels(key, value, 0.0)
+    elif isinstance(value, list) and value:
+      levels = [float(v) for v in value]
+    else:
+      schema.fail(key, value, "it must be a non-empty list of numbers or {start, stop, num}")
+    levels = [WORLD_AXES[name](f"{key}[{i}]", v) for i, v in enumerate(levels)]
+    if len(set(levels)) != len(levels):
+      schema.fail(key, value, "the levels must be distinct")
+    axes[name] = levels
+  return axes
+
+
+def _world(raw, robot: RobotRef, num_steps: int) -> Optional[dict]:
+  """The normalised ``[world]`` (``spec.world.normalise``) with its ``axes`` if given;
+  None without the table."""
+  if raw is None:
+    return None
+  table = dict(schema.table("world", raw))
+  axes = table.pop("axes", None)
+  world = spec_world.normalise("world", table, robot, num_steps)
+  if axes is not None:  # a world without axes keeps its form (and its stores)
+    world["axes"] = _world_axes(axes)
+  return world
+
+
+def _fault(table: dict, robot: RobotRef) -> dict:
+  """``[fault]``: the types and their parameters; ``bias`` per joint (0 unless "bias")."""
+  schema.check_keys("fault", table, FAULT_DEFAULTS)
+  t = {**FAULT_DEFAULTS, **table}
+  types = list(schema.names("fault.types", t["types"], faults_lib.TYPES))
+  if not types or len(set(types)) != len(types):
+    schema.fail("fault.types", t["types"], f"it must be a non-empty list of distinct types "
+                f"from {faults_lib.TYPES}")
+  if "bias" in types and t["bias"] is None:
+    raise ValueError('fault.types has "bias": it needs fault.bias, the bias torque in N m '
+                     "(a number or one per joint; it is added in full where phi_i = 0)")
+  bias = 0.0 if t["bias"] is None else t["bias"]
+  return {"types": types,
+          "ramp": schema.positive("fault.ramp", t["ramp"]),
+          "period": schema.positive("fault.period", t["period"]),
+          "duty": schema.number("fault.duty", t["duty"], 0.0, 1.0, low_open=True),
+          "bias": spec_robot.per_joint("fault.bias", bias, robot)}
+
+
 def _onset(table: dict, horizon: float) -> dict:
   schema.check_keys("onset", table, ("values",))
   values = _levels("onset.values", table.get("values", [0.0]), 0.0)
@@ -485,15 +566,19 @@ def _run(table: dict) -> dict:
 # An engine's requirements (``engines.table.Unmet``) in this spec's terms.
 _SPEC_TERMS = {"plant": lambda m: f"simulation.plant={m.needs}, got {m.got}",
                "record_every": lambda m: "output.series = false (it computes metrics only)",
-               "world": lambda m: "no [world] table (it runs the ideal loop)"}
+               "world": lambda m: "no [world] table (it runs the ideal loop)",
+               "fault": lambda m: 'fault.types = ["pdt"] (the paper\'s fault alone)'}
 
 
-def _check_engine(run: dict, simulation: dict, output: dict, world) -> None:
+def _check_engine(run: dict, simulation: dict, output: dict, world, fault) -> None:
   if run["engine"] == "auto":  # falls back to the XLA engine wherever the fused one does not run
     return
+  beyond_pdt = fault is not None and fault["types"] != ["pdt"]
   missing = engine_table.unmet(run["engine"], plant=simulation["plant"],
                                record_every=int(output["series"]),
-                               world=None if world is None else World())
+                               world=None if world is None else World(),
+                               fault=faults_lib.Fault(np.ones(1), 0.0, ramp=0.0)
+                               if beyond_pdt else None)
   if missing:
     schema.fail("run.engine", run["engine"],
                 "it needs " + "; ".join(_SPEC_TERMS[m.option](m) for m in missing))
@@ -574,9 +659,10 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
     run["allow_large"] = allow_large
   output = _output(raw.get("output", {}))
   num_steps = int(round(simulation["horizon"] / simulation["dt"]))
-  world = (None if "world" not in raw
-           else spec_world.normalise("world", raw["world"], robot_ref, num_steps))
-  _check_engine(run, simulation, output, world)
+  world = _world(raw.get("world"), robot_ref, num_steps)
+  fault = (None if "fault" not in raw
+           else _fault(schema.table("fault", raw["fault"]), robot_ref))
+  _check_engine(run, simulation, output, world, fault)
   description = schema.string("description", raw.get("description", ""))
   if robot is not None:  # the spec's words may name its own robot: say which one ran
     own = raw.get("robot", spec_robot.DEFAULT)
@@ -598,6 +684,8 @@ def normalise(raw: dict, *, name: Optional[str] = None, base_dir: Optional[str] 
     spec["reference"] = reference
   if world is not None:  # specs without a [world] keep their form (and their stores)
     spec["world"] = world
+  if fault is not None:  # and so do those without a [fault]
+    spec["fault"] = fault
   spec |= {
       "simulation": simulation,
       "controllers": _controllers(raw.get("controllers", {}), base_dir, gains_file, robot_ref),

@@ -82,7 +82,7 @@ from asmc_jax.control.metrics import Metrics
 from asmc_jax.engines.config import Series
 from asmc_jax.sweep.spec import differences, identity
 
-STORE_FORMAT = "asmc-jax-sweep-store/3"
+STORE_FORMAT = "asmc-jax-sweep-store/4"
 COMPLETED = "completed"
 SERIES_FIELDS = tuple(f for f in Series._fields if f != "t")
 INTEGRITY_DIR = ".asmc"
@@ -105,6 +105,7 @@ ATTRS = {
     "tau_sq_integral": ("N2 m2 s", "integral of tau_c^2 dt over the horizon"),
     "soft_max_error": ("rad", "smooth max |e| for t >= transient (power mean)"),
     "steady_tau_variation": ("N m", "total variation of tau_c for t >= transient"),
+    "time_saturated": ("s", "time the drive clipped the command at its torque limit"),
     "series_q": ("rad", "joint angle q"),
     "series_qd": ("rad s-1", "joint rate q'"),
     "series_q_desired": ("rad", "desired joint angle q_d"),

@@ -28,7 +28,7 @@ from asmc_jax.engines.config import RolloutConfig
 from asmc_jax.engines.xla import rollout
 from asmc_jax.engines.simulate import simulate
 from asmc_jax.tuning.scenarios import Scenarios
-from asmc_jax.tuning.spec import BUDGETED, WEIGHTS, LossSpec
+from asmc_jax.tuning.spec import BUDGETED, UNSCALED, WEIGHTS, LossSpec
 
 
 class Terms(NamedTuple):
@@ -42,6 +42,7 @@ class Terms(NamedTuple):
     max_error: max_j max |e_j| for t >= transient [rad].
     band: 1 - prod_j sigmoid((band - max |e_j|) / (temperature band)): a
       smooth "outside the band" in [0, 1].
+    saturation: mean_j of the time the drive clipped tau_c at its limit [s].
   """
 
   ise: jax.Array
@@ -50,6 +51,7 @@ class Terms(NamedTuple):
   chattering: jax.Array
   max_error: jax.Array
   band: jax.Array
+  saturation: jax.Array
 
 
 class LossAux(NamedTuple):
@@ -98,7 +100,8 @@ def cost_terms(metrics: Metrics, loss: LossSpec = LossSpec()) -> Terms:
                                   if loss.chattering_window == "transient"
                                   else metrics.tau_variation, axis=-1),
                max_error=jnp.max(metrics.max_abs_error, axis=-1),
-               band=1.0 - in_band_indicator(metrics.max_abs_error, loss))
+               band=1.0 - in_band_indicator(metrics.max_abs_error, loss),
+               saturation=jnp.mean(metrics.time_saturated, axis=-1))
 
 
 def stability_ratio(gains: controllers.Gains, metrics: Metrics, dt: float) -> jax.Array:
@@ -266,7 +269,7 @@ def batch_loss(gains: controllers.Gains, scenarios: Scenarios, model,
     scenarios: the batch.
     model: the controller's (nominal) model (a ``Robot`` or a ``SerialChain``).
     reference: desired trajectory.
-    normalizers: (6,) the terms' scales (``normalizers_for``; ones for raw terms).
+    normalizers: (7,) the terms' scales (``normalizers_for``; ones for raw terms).
     config: static rollout options.
     loss: static loss options.
     engine: ``"xla"`` or ``"fused"`` (static; see ``rollout.simulate``).
@@ -476,8 +479,10 @@ population_loss.__doc__ = _population_loss.__doc__
 
 
 def normalizers_for(aux: LossAux) -> jax.Array:
-  """(6,) the terms' scales: batch means of the raw terms, floored away from zero, and
-  1 for ``band`` (a share already)."""
+  """(7,) the terms' scales: batch means of the raw terms, floored away from zero, and
+  1 for ``spec.UNSCALED`` (``band``, a share already; ``saturation``, in seconds)."""
   means = jnp.stack([jnp.mean(t) for t in aux.terms])
   means = jnp.maximum(means, jnp.finfo(means.dtype).tiny ** 0.5)
-  return means.at[Terms._fields.index("band")].set(1.0)
+  for name in UNSCALED:
+    means = means.at[Terms._fields.index(name)].set(1.0)
+  return means

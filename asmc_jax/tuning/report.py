@@ -19,7 +19,8 @@ from asmc_jax.tuning.run import StepRecord, TuneResult, placements, setup
 from asmc_jax.tuning.loss import LossAux, Terms, bounded_ratio, evaluate
 from asmc_jax.spec import world as spec_world
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
-from asmc_jax.tuning.spec import TuneSpec, paper_gains, resolve_engine, spec_to_dict
+from asmc_jax.tuning.spec import (TuneSpec, paper_gains, resolve_engine, spec_to_dict,
+                                  world_ranges)
 
 
 def half_dt_config(config: RolloutConfig) -> RolloutConfig:
@@ -225,7 +226,8 @@ def stress_scenarios(spec: TuneSpec, model, key) -> Optional[Scenarios]:
     return None
   scenarios = dataclasses.replace(spec.scenarios, parameter_error=spec.stress_parameter_error)
   return sample_scenarios(jax.random.fold_in(key, 1), model, scenarios, spec.validation_size,
-                          spec_world.to_world(spec.world, model.mass.dtype))
+                          spec_world.to_world(spec.world, model.mass.dtype),
+                          world_ranges(spec))
 
 
 def _sha256(path: str) -> Optional[str]:

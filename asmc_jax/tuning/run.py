@@ -19,7 +19,7 @@ from asmc_jax.tuning.loss import Terms, evaluate, loss_and_grad, normalizers_for
 from asmc_jax.tuning.params import Params
 from asmc_jax.spec import world as spec_world
 from asmc_jax.tuning.scenarios import Scenarios, sample_scenarios
-from asmc_jax.tuning.spec import (BUDGETED, TuneSpec, check_spec, paper_gains,
+from asmc_jax.tuning.spec import (BUDGETED, TuneSpec, check_spec, paper_gains, world_ranges,
                                   resolve_engine)
 
 
@@ -67,7 +67,7 @@ class TuneResult:
     history: one ``StepRecord`` per step.
     best_val_loss, initial_val_loss: validation losses.
     best_step: step of ``gains`` (0: the initial gains were never beaten).
-    normalizers: (6,) the loss terms' scales (``normalizers_for``).
+    normalizers: (7,) the loss terms' scales (``normalizers_for``).
     stop_reason: why the loop ended.
     train, val: the scenario batches (the last training batch if resampled).
     engine: the engine that ran (``"auto"`` resolved).
@@ -127,7 +127,7 @@ def setup(spec: TuneSpec) -> Setup:
   init = jax.tree.map(lambda x: jnp.asarray(x, dtype), init)
   key_train, key_val = jax.random.split(jax.random.key(spec.seed))
   val = sample_scenarios(key_val, model, spec.scenarios, spec.validation_size,
-                         spec_world.to_world(spec.world, dtype))
+                         spec_world.to_world(spec.world, dtype), world_ranges(spec))
   return Setup(model, reference, init, key_train, val, q0)
 
 
@@ -197,7 +197,8 @@ def prepare_run(spec: TuneSpec, train: Optional[Scenarios] = None,
   def draw():
     keys["key"], sub = jax.random.split(keys["key"])
     return sample_scenarios(sub, model, spec.scenarios, spec.train_size,
-                            spec_world.to_world(spec.world, model.mass.dtype))
+                            spec_world.to_world(spec.world, model.mass.dtype),
+                            world_ranges(spec))
 
   if train is None:
     train = draw()

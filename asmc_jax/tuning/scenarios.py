@@ -1,5 +1,6 @@
 """Batches of closed-loop scenarios: a PDT fault (eq. (2)) and a perturbed plant each, in
-one world (the ideal loop, or a ``World`` whose noise is keyed by the scenario's index)."""
+one world (the ideal loop, or a ``World`` whose noise is keyed by the scenario's index),
+or in worlds drawn per scenario from ranges (domain randomisation)."""
 
 from typing import Any, NamedTuple, Optional
 
@@ -28,10 +29,30 @@ class Scenarios(NamedTuple):
   world: Optional[World] = None
 
 
+# Folded into a batch's key for the world's draws (the phi, onset and plant draws split
+# the key itself, so they stay what they were without ranges).
+WORLD_STREAM = 3
+
+
+def randomized_worlds(key: jax.Array, worlds: World, ranges: dict) -> World:
+  """``worlds`` (leaves (B, ...)) with each key of ``ranges`` drawn per scenario from
+  U[low, high], one value for every joint."""
+  if not ranges:
+    return worlds
+  changes = {}
+  for i, (name, (low, high)) in enumerate(sorted(ranges.items())):
+    leaf = getattr(worlds, name)
+    u = jax.random.uniform(jax.random.fold_in(key, i), leaf.shape[:1], leaf.dtype)
+    changes[name] = jnp.broadcast_to((low + (high - low) * u)[:, None], leaf.shape)
+  return worlds.replace(**changes)
+
+
 def sample_scenarios(key: jax.Array, nominal, spec: ScenarioSpec,
-                     num: int, world: Optional[World] = None) -> Scenarios:
-  """``num`` scenarios drawn from ``spec``, in ``world`` (None: the ideal loop); dtype that
-  of ``nominal``."""
+                     num: int, world: Optional[World] = None,
+                     world_ranges: Optional[dict] = None) -> Scenarios:
+  """``num`` scenarios drawn from ``spec``, in ``world`` (None: the ideal loop), its keys
+  of ``world_ranges`` (name -> [low, high]) drawn per scenario; dtype that of
+  ``nominal``."""
   dtype = nominal.mass.dtype
   n = nominal.num_joints
   key_phi, key_onset, key_plant = jax.random.split(key, 3)
@@ -43,7 +64,10 @@ def sample_scenarios(key: jax.Array, nominal, spec: ScenarioSpec,
   onset = jax.random.uniform(key_onset, (num,), dtype, spec.onset_low, spec.onset_high)
   base = scale_parameters(nominal, spec.plant_scale, spec.fields)
   plant = random_parameter_errors(key_plant, base, spec.parameter_error, num, spec.fields)
-  return Scenarios(plant=plant, fault=Fault(phi, onset), world=with_rollouts(world, num))
+  worlds = with_rollouts(world, num)
+  if worlds is not None and world_ranges:
+    worlds = randomized_worlds(jax.random.fold_in(key, WORLD_STREAM), worlds, world_ranges)
+  return Scenarios(plant=plant, fault=Fault(phi, onset), world=worlds)
 
 
 def paper_scenarios(nominal, world: Optional[World] = None) -> Scenarios:

@@ -52,7 +52,9 @@ PAPER_PLANT_SCALE = paper.PLANT_SCALE
 MAX_SCENARIOS = 10**6
 # The loss's weighted per-rollout terms (``LossSpec`` fields), in the order of ``Terms``.
 WEIGHTS = ("ise_weight", "soft_max_weight", "effort_weight", "chattering_weight",
-           "max_error_weight", "band_weight")
+           "max_error_weight", "band_weight", "saturation_weight")
+# Terms whose scale is 1 whatever the start (a share, or seconds that may be 0 there).
+UNSCALED = ("band", "saturation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,8 +160,13 @@ class LossSpec:
       limit a few rollouts' rows can be 1e5-1e6 times the median (the bounded
       law at dt psi_max / a = 1.8 on 32 scenarios of 4 s: 2 of 32), and after
       clipping the step follows them alone.
-    normalizers: the six terms' scales, in the order of ``WEIGHTS`` (ise,
-      soft_max, effort, chattering, max_error, band; each weighted term is
+    saturation_weight: weight of the mean over joints of the time the drive spends
+      at its torque limit (``Metrics.time_saturated``) [s]; not normalised. Only a
+      ``[world]`` with a torque limit saturates. The time is piecewise constant in
+      the gains (its derivative is 0), so this term steers ``optimizer.name =
+      "cmaes"`` only, and a gradient method refuses it.
+    normalizers: the seven terms' scales, in the order of ``WEIGHTS`` (ise,
+      soft_max, effort, chattering, max_error, band, saturation; each weighted term is
       divided by its scale); empty (the default): the batch means of the raw
       terms at the initial gains on the first training batch
       (``normalizers_for``). The objective then depends on the start: a run
@@ -174,6 +181,7 @@ class LossSpec:
   chattering_window: str = "horizon"
   max_error_weight: float = 0.0
   band_weight: float = 0.0
+  saturation_weight: float = 0.0
   band: float = paper.TRACKING_BAND
   band_temperature: float = 0.1
   risk: str = "mean"
@@ -263,7 +271,9 @@ class TuneSpec:
       ``engines.table.AUTO_FUSED_MIN_BATCH``, else XLA: ``resolve_engine``).
     world: the training world, a normalised ``[world]`` table (``spec.world``: torque
       limits, sensing, delays), the same for training, validation and the paper's
-      cases; None: the paper's ideal loop. The fused engine runs the ideal loop only.
+      cases but for its ``ranges``: numeric keys each training and validation scenario
+      draws from U[low, high] (the paper's cases take the table's values); None: the
+      paper's ideal loop. The fused engine runs the ideal loop only.
   """
 
   controller: str = "asmc"
@@ -285,6 +295,11 @@ class TuneSpec:
   allow_large: bool = False
   engine: str = "xla"
   world: Optional[dict] = None
+
+
+def world_ranges(spec: TuneSpec) -> dict:
+  """The world's keys each scenario draws (name -> [low, high]); {} if none."""
+  return {} if spec.world is None else spec.world.get("ranges", {})
 
 
 def resolve_engine(spec: TuneSpec) -> str:
@@ -398,6 +413,11 @@ def check_spec(spec: TuneSpec) -> None:
                 "normalizers)")
   o = spec.optimizer
   validation.check_choice("optimizer.name", o.name, OPTIMIZERS)
+  if l.saturation_weight > 0 and o.name != "cmaes":
+    raise ValueError(f"loss.saturation_weight={l.saturation_weight} is not allowed with "
+                     f"optimizer.name={o.name!r}: the time saturated is piecewise constant in "
+                     "the gains (its gradient is 0); use optimizer.name = 'cmaes', or "
+                     "loss.effort_budget for a gradient method")
   validation.check_positive_scalar("optimizer.learning_rate", o.learning_rate)
   validation.check_int("optimizer.steps", o.steps, minimum=0)
   validation.check_positive_scalar("optimizer.clip_norm", o.clip_norm)
@@ -608,8 +628,13 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   batch_kw = _section(config, "batch", ("train", "validation", "allow_large"))
   eval_kw = _section(config, "evaluation", ("paper_horizon", "half_dt_tolerance",
                                             "stress_parameter_error"))
-  world = (None if "world" not in config
-           else spec_world.normalise("world", config["world"], robot_ref, rollout_cfg.num_steps))
+  world = None
+  if "world" in config:
+    table = dict(schema.table("world", config["world"]))
+    drawn = table.pop("ranges", None)
+    world = spec_world.normalise("world", table, robot_ref, rollout_cfg.num_steps)
+    if drawn is not None:  # a world without ranges keeps its form (and its runs' hashes)
+      world["ranges"] = spec_world.ranges("world.ranges", drawn)
   try:
     spec = TuneSpec(
         controller=controller, robot=robot_ref, init=init, reference=reference,

@@ -860,6 +860,8 @@ def _unpack_metrics(out, n: int, dtype) -> metrics_lib.Metrics:
     fields[name] = out[r:r + n].T if joint_field else out[r]
     r += n if joint_field else 1
   fields["diverged"] = fields["diverged"] > 0.5
+  for name in metrics_lib.WORLD_METRICS:  # the ideal loop: never saturated
+    fields[name] = jnp.zeros_like(fields["iae"])
   return metrics_lib.Metrics(**fields)
 
 

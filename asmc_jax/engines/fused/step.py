@@ -170,11 +170,19 @@ STAGE_FORMS = {"loop": integrators.looped_rk4, "unrolled": integrators.unrolled_
 
 
 def _metric_layout(n: int, dtype):
-  """(name, per_joint, initial value) of every ``Accumulator`` field."""
+  """(name, per_joint, initial value) of every ``Accumulator`` field the fused loop
+  carries: all but ``metrics.WORLD_METRICS`` (it runs the ideal loop, where they stay 0)."""
   with jax.ensure_compile_time_eval():
     acc = metrics_lib.init(n, dtype)
   return [(name, np.ndim(value) == 1, np.asarray(value).reshape(-1)[0])
-          for name, value in acc._asdict().items()]
+          for name, value in acc._asdict().items() if name not in metrics_lib.WORLD_METRICS]
+
+
+def _accumulator(fields: dict) -> metrics_lib.Accumulator:
+  """An ``Accumulator`` of one joint from the carried ``fields``, the world's at 0."""
+  zero = jnp.zeros_like(fields["iae"])
+  return metrics_lib.Accumulator(**fields,
+                                 **{name: zero for name in metrics_lib.WORLD_METRICS})
 
 
 def gain_fields(gains: controllers.Gains) -> tuple[str, ...]:
@@ -303,7 +311,7 @@ def step_parts(config: RolloutConfig, n: int, dtype, stage_form: str = "loop",
     diverged = shared["diverged"] | ~ok
     new_acc = {}
     for i in range(n):
-      joint_acc = metrics_lib.Accumulator(**{
+      joint_acc = _accumulator({
           name: acc[name][i] if per_joint else acc[name] for name, per_joint, _ in layout})
       updated = metrics_lib.update(joint_acc, t, error[i], tau[i], dt, config.transient,
                                    k == 0, ~ok)
@@ -362,18 +370,20 @@ def num_state_rows(n: int, dtype) -> int:
 
 
 def metric_fields(n: int, dtype) -> list:
-  """(name, per_joint) of every ``Metrics`` field."""
+  """(name, per_joint) of every ``Metrics`` field the kernel writes (all but
+  ``metrics.WORLD_METRICS``)."""
   metrics = jax.eval_shape(
       lambda: metrics_lib.finalize(metrics_lib.init(n, dtype), jnp.zeros(n, dtype)))
-  return [(name, np.ndim(value) == 1) for name, value in metrics._asdict().items()]
+  return [(name, np.ndim(value) == 1) for name, value in metrics._asdict().items()
+          if name not in metrics_lib.WORLD_METRICS]
 
 
 def outputs(carry, n: int, dtype) -> list:
   """Rows written by the kernel: every ``Metrics`` field, per joint or shared."""
   _, _, psi_hat, acc = carry
   per_joint = [metrics_lib.finalize(
-      metrics_lib.Accumulator(**{k: (v[i] if isinstance(v, tuple) else v)
-                                 for k, v in acc.items()}), psi_hat[i]) for i in range(n)]
+      _accumulator({k: (v[i] if isinstance(v, tuple) else v) for k, v in acc.items()}),
+      psi_hat[i]) for i in range(n)]
   rows = []
   for name, joint_field in metric_fields(n, dtype):
     values = [getattr(m, name) for m in per_joint]
