@@ -370,7 +370,7 @@ def test_shipped_configs_load(name, quick):
      "tune psi0 or psi_max, not both"),
     ({"init": {"psi0": 10.0, "psi_max": 5.0}}, "gains.psi_max"),
     ({"loss": {"normalizers": [1.0] * 5}}, r"loss.normalizers=\[1.0, 1.0, 1.0, 1.0, 1.0\]"),
-    ({"loss": {"normalizers": [1.0] * 5 + [0.0]}}, "6 finite numbers > 0"),
+    ({"loss": {"normalizers": [1.0] * 6 + [0.0]}}, "7 finite numbers > 0"),
     ({"loss": {"normalizers": [1.0] * 5 + ["x"]}}, "loss.normalizers"),
 ])
 def test_bad_configs_raise(document, message):
