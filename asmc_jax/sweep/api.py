@@ -88,13 +88,14 @@ class SweepRun:
 
 
 def execute(spec: SweepSpec, out=None, *, progress: bool = False,
-            on_compiled=None) -> SweepRun:
+            on_compiled=None, variables=None) -> SweepRun:
   """Runs ``spec`` (resuming the store at ``out`` if it holds this sweep).
 
   With ``out=None`` the results stay in memory. Under ``jax.distributed``
   every process calls this with the same spec and ``out`` (a shared folder).
   ``on_compiled()`` is called once the first chunk has compiled, before the
-  progress bar opens.
+  progress bar opens. ``variables``: the rollout variables of the returned
+  dataset (``load_results``; None: all), e.g. ``summary.SUMMARY_VARIABLES``.
 
   Raises:
     FileExistsError: ``out`` holds another sweep (another robot, spec or batch size).
@@ -130,7 +131,7 @@ def execute(spec: SweepSpec, out=None, *, progress: bool = False,
   all_stats = gather_stats(stats)  # also waits for every process's commits
   if out is not None and jax.process_index() == 0:
     store.remove_partial_files()
-  return SweepRun(dataset=store.dataset(), stats=all_stats,
+  return SweepRun(dataset=store.dataset(variables), stats=all_stats,
                   out=None if out is None else str(out))
 
 

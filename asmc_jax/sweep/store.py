@@ -389,13 +389,14 @@ class MemoryStore:
       self.arrays[name][slices] = _grid_value(value, self.grid, index)
     self._completed[index] = True
 
-  def dataset(self) -> xr.Dataset:
+  def dataset(self, variables=None) -> xr.Dataset:
     completed = np.zeros(self.grid.shape, bool)
     for i in np.flatnonzero(self._completed):
       completed[self.grid.slices(int(i))] = True
-    variables = {k: (self.dims + self.layout[k][0], v) for k, v in self.arrays.items()}
-    variables[COMPLETED] = (self.dims, completed)
-    return _dataset(self.attrs, self.coords, variables)
+    arrays = {k: (self.dims + self.layout[k][0], v) for k, v in self.arrays.items()
+              if variables is None or k in variables}
+    arrays[COMPLETED] = (self.dims, completed)
+    return _dataset(self.attrs, self.coords, arrays)
 
 
 # ---------------------------------------------------------------- claims
@@ -863,14 +864,15 @@ class ZarrStore:
     index = self._chunk_at[start]
     self.group[name][self.grid.slices(index)] = _grid_value(value, self.grid, index)
 
-  def _read_chunk(self, index: int, record: Optional[dict], check: bool = True
-                  ) -> tuple[Optional[str], dict[str, np.ndarray]]:
-    """(None or what is wrong, the chunk's values) of a committed chunk."""
+  def _read_chunk(self, index: int, record: Optional[dict], check: bool = True,
+                  names: Optional[list] = None) -> tuple[Optional[str], dict[str, np.ndarray]]:
+    """(None or what is wrong, the chunk's values of ``names``, None: every rollout
+    variable) of a committed chunk."""
     if record is None:
       return "its commit record is unreadable", {}
     slices = self.grid.slices(index)
     values = {}
-    for name in self.rollout_variables:
+    for name in self.rollout_variables if names is None else names:
       try:
         values[name] = self.group[name][slices]
       except Exception as err:  # pylint: disable=broad-except
@@ -930,18 +932,20 @@ class ZarrStore:
       return
     self.group[COMPLETED][slices] = committed
 
-  def snapshot(self, verify: bool = True) -> xr.Dataset:
+  def snapshot(self, verify: bool = True, variables=None) -> xr.Dataset:
     """The committed chunks' values (checked against their records with ``verify``),
-    NaN and ``completed = False`` elsewhere; see ``load_results``."""
+    NaN and ``completed = False`` elsewhere, of the rollout ``variables`` (None: all);
+    see ``load_results``."""
     records = self._records()
+    names = [v for v in self.rollout_variables if variables is None or v in variables]
     arrays = {}
-    for name in self.rollout_variables:
+    for name in names:
       array = self.group[name]
       arrays[name] = np.full(array.shape, _fill(np.dtype(array.dtype)), array.dtype)
     completed = np.zeros(self.grid.shape, bool)
     damaged = {}
     for index in sorted(records):
-      problem, values = self._read_chunk(index, records[index], check=verify)
+      problem, values = self._read_chunk(index, records[index], check=verify, names=names)
       if problem is None:
         slices = self.grid.slices(index)
         for name, value in values.items():
@@ -959,7 +963,7 @@ class ZarrStore:
       warnings.simplefilter("ignore", RuntimeWarning)
       lazy = xr.open_zarr(self.path, consolidated=True)
       ds = lazy.drop_vars(self.rollout_variables + [COMPLETED]).load()
-    for name in self.rollout_variables + [COMPLETED]:
+    for name in names + [COMPLETED]:
       value = completed if name == COMPLETED else arrays[name]
       ds[name] = xr.Variable(lazy[name].dims, value, attrs=lazy[name].attrs)
     return ds
@@ -989,8 +993,8 @@ class ZarrStore:
           except FileNotFoundError:
             pass
 
-  def dataset(self) -> xr.Dataset:
-    return load_results(self.path)
+  def dataset(self, variables=None) -> xr.Dataset:
+    return load_results(self.path, variables=variables)
 
 
 def _remove_stale_creations(path: pathlib.Path) -> None:
@@ -1106,7 +1110,7 @@ def _coord_fill(dtype: np.dtype):
   return 0
 
 
-def load_results(path, verify: bool = True) -> xr.Dataset:
+def load_results(path, verify: bool = True, variables=None) -> xr.Dataset:
   """A sweep's results as a labelled ``xarray.Dataset``, read into memory.
 
   For a finished store, the same as ``xr.open_zarr(path).load()`` (dims are
@@ -1120,6 +1124,9 @@ def load_results(path, verify: bool = True) -> xr.Dataset:
     path: the store.
     verify: check the committed chunks' checksums (the manifest and the
       readability of every chunk are checked either way).
+    variables: the rollout variables to read (and check), e.g. ``["max_abs_error",
+      "diverged"]``; None: all of them (``completed`` and the coordinates always).
+      A sweep of 10^7 rollouts of 6 joints holds 2.7 GB of them in float32.
 
   Raises:
     FileNotFoundError: no such path; FileExistsError: not a sweep store;
@@ -1128,7 +1135,7 @@ def load_results(path, verify: bool = True) -> xr.Dataset:
   path = pathlib.Path(path)
   if not path.exists():
     raise FileNotFoundError(f"sweep results {str(path)!r} do not exist")
-  return ZarrStore(str(path), writable=False).snapshot(verify=verify)
+  return ZarrStore(str(path), writable=False).snapshot(verify=verify, variables=variables)
 
 
 def store_progress(path) -> dict:

@@ -15,6 +15,11 @@ from asmc_jax.model import paper
 from asmc_jax.sweep.api import SweepRun
 
 
+# The rollout variables ``summarize`` reads (``load_results(path, variables=...)``).
+SUMMARY_VARIABLES = ("max_abs_error", "tau_variation", "steady_tau_variation", "max_abs_tau",
+                     "final_psi_hat", "diverged")
+
+
 def _quantile(values: np.ndarray, q: float) -> Optional[float]:
   return float(np.quantile(values, q)) if values.size else None
 
