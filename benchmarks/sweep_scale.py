@@ -137,12 +137,11 @@ def engine_row(work: pathlib.Path, chunks: int) -> dict:
   from asmc_jax.engines.devices import BATCH_AXIS, local_mesh
   from asmc_jax.sweep.plan import expand
   from asmc_jax.sweep.run import RUNNERS, chunk_inputs, padded_batch
-  from asmc_jax.sweep.store import ChunkGrid
 
   spec = sweep.load_spec(str(work / "spec.toml"))
   plan = expand(spec)
   mesh = local_mesh()
-  grid = ChunkGrid.of(plan.shape, spec.batch_size)
+  grid = plan.grid(spec.batch_size)
   padded = padded_batch(grid.max_rollouts, mesh.size)
   engine = engine_table.resolve(plan.spec.engine, plant=plan.config.plant,
                                 record_every=plan.config.record_every,

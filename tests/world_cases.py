@@ -330,35 +330,48 @@ def test_bad_world_tables_are_refused(table, fragment):
 
 
 AXES_WORLD = {"velocity": "difference", "noise_std": 1e-5, "measurement_delay": 1,
-              "axes": {"torque_limit": [float("inf"), 30.0], "noise_std": [0.0, 1e-4]}}
+              "axes": {"torque_limit": [float("inf"), 30.0], "noise_std": [0.0, 1e-4],
+                       "measurement_delay": [1, 2]}}
 TYPED_FAULT = {"types": ["pdt", "lock", "loss", "bias", "intermittent", "ramp"],
                "bias": [2.0, 2.0, 1.0, 0.2, 0.2, 0.05], "period": 0.05, "duty": 0.6,
                "ramp": 0.04}
 
 
 def test_a_sweep_over_world_axes_and_fault_types_equals_simulate_per_rollout():
-  """Dims world_torque_limit x world_noise_std x fault_type; each rollout's world and
-  fault are its rows, and simulate with those rows gives the sweep's metrics."""
+  """Dims world_measurement_delay (a program per delay, first) x world_torque_limit x
+  world_noise_std x fault_type; each rollout's world and fault are its rows, and simulate
+  with those rows, one call per delay, gives the sweep's metrics."""
   from asmc_jax import sweep  # pylint: disable=import-outside-toplevel
   from asmc_jax.sweep.plan import expand  # pylint: disable=import-outside-toplevel
   from test_sweep import BATCH_SHAPE_RTOL, TINY  # pylint: disable=import-outside-toplevel
   raw = {**TINY, "world": AXES_WORLD, "fault": TYPED_FAULT, "onset": {"values": [0.05]},
          "phi": {**TINY["phi"], "samples": 3}, "run": {"batch_size": 40}}
   spec = sweep.load_spec(raw)
-  ds = sweep.run_sweep(spec)  # 2 x 2 x 2 x 6 x 3 = 144 rollouts in chunks of 36
-  assert ds["max_abs_error"].dims[:5] == ("controller", "world_torque_limit",
-                                          "world_noise_std", "fault_type", "sample")
+  ds = sweep.run_sweep(spec)  # 2 x 2 x 2 x 2 x 6 x 3 = 288 rollouts in chunks of 36
+  assert ds["max_abs_error"].dims[:6] == ("controller", "world_measurement_delay",
+                                          "world_torque_limit", "world_noise_std",
+                                          "fault_type", "sample")
   assert list(ds["fault_type"].values) == TYPED_FAULT["types"]
   plan = expand(spec)
+  assert plan.grid(40).chunks == (1, 1, 1, 2, 6, 3)
+  assert plan.grid(10**6).chunks == (1, 1, 2, 2, 6, 3)  # one delay a chunk, however large
   rows = np.arange(plan.num_rollouts)
-  plant, gains, fault = plan.inputs(rows)
-  world = plan.world_rows(rows).replace(rollout=rows.astype(np.uint32))
-  expected = aj.simulate(plant, plan.model, gains, fault, plan.reference, plan.config,
-                         world=world).metrics
-  for field in ("max_abs_error", "iae", "max_abs_tau", "time_saturated"):
-    want = np.asarray(getattr(expected, field)).reshape(ds[field].shape)
-    np.testing.assert_allclose(ds[field].values, want, rtol=BATCH_SHAPE_RTOL, atol=0,
-                               err_msg=field)
+  with pytest.raises(ValueError, match="rollouts of 2 loop structures"):
+    plan.world_rows(rows)
+  delay = np.unravel_index(rows, plan.shape)[1]
+  for d in (0, 1):
+    mine = rows[delay == d]
+    plant, gains, fault = plan.inputs(mine)
+    world = plan.world_rows(mine).replace(rollout=mine.astype(np.uint32))
+    assert world.measurement_delay == d + 1
+    expected = aj.simulate(plant, plan.model, gains, fault, plan.reference, plan.config,
+                           world=world).metrics
+    for field in ("max_abs_error", "iae", "max_abs_tau", "time_saturated"):
+      got = ds[field].values.reshape((len(rows),) + ds[field].shape[len(plan.shape):])[mine]
+      np.testing.assert_allclose(got, np.asarray(getattr(expected, field)),
+                                 rtol=BATCH_SHAPE_RTOL, atol=0, err_msg=f"{field}, delay {d}")
+  one, two = (ds["iae"].sel(world_measurement_delay=d) for d in (1, 2))
+  assert not np.array_equal(one.values, two.values)
   saturated = ds["time_saturated"].sum("joint")
   assert float(saturated.sel(world_torque_limit=float("inf")).max()) == 0.0
   assert float(saturated.sel(world_torque_limit=30.0).min()) > 0.0
@@ -388,9 +401,11 @@ def test_typed_faults_act_on_the_joints_phi_degrades():
 
 
 @pytest.mark.parametrize("tables, fragment", [
-    ({"world": {"axes": {"measurement_delay": [0, 1]}}},
-     "world.axes.measurement_delay=[0, 1] is not allowed; only a numeric key varies"),
-    ({"world": {"axes": {"velocity": ["exact"]}}}, "world.axes.velocity=['exact'] is not"),
+    ({"world": {"axes": {"measurement_delay": [0, 10**6]}}},
+     "world.axes.measurement_delay[1]=1000000 is not allowed; a delay must be shorter"),
+    ({"world": {"axes": {"command_delay": [1, 1]}}}, "the levels must be distinct"),
+    ({"world": {"axes": {"velocity": ["exact", "kalman"]}}},
+     "world.axes.velocity[1]='kalman' is not allowed"),
     ({"world": {"axes": {"noise_std": [0.0, -1e-5]}}},
      "world.axes.noise_std[1]=-1e-05 is not allowed"),
     ({"world": {"axes": {"torque_limit": [150.0, 150.0]}}}, "the levels must be distinct"),

@@ -92,9 +92,8 @@ def run(args) -> int:
           f"steps each, batch size {spec.batch_size}, spec hash {spec.hash[:12]}, "
           f"{spec.robot.describe()}")
     from asmc_jax.sweep.size import estimate
-    from asmc_jax.sweep.store import ChunkGrid
     est = estimate(spec.spec)
-    grid = ChunkGrid.of(plan.shape, spec.batch_size)
+    grid = plan.grid(spec.batch_size)
     print(f"estimate: {grid.num_chunks} chunks, {est['steps']:.3g} robot-steps, inputs "
           f"{est['input_bytes'] / 2**20:.3g} MiB, one chunk's results "
           f"{est['chunk_bytes'] / 2**20:.3g} MiB, results {est['result_bytes'] / 2**20:.3g} "

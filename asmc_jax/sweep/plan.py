@@ -43,7 +43,8 @@ from asmc_jax.model.parameters import random_parameter_error, scale_parameters
 from asmc_jax.plants import plant_params
 from asmc_jax.engines.config import RolloutConfig, RolloutResult
 from asmc_jax.engines.xla import rollout
-from asmc_jax.sweep.spec import PHI_STREAM, PLANT_STREAM, SweepSpec
+from asmc_jax.sweep.spec import PHI_STREAM, PLANT_STREAM, STATIC_WORLD_AXES, SweepSpec
+from asmc_jax.sweep.store import ChunkGrid
 
 # Trailing dims of the plant parameters stored as coordinates (a DH Robot's and a
 # SerialChain's perturbable fields).
@@ -82,8 +83,8 @@ class Plan:
       paper's reference starts at 0).
     world: the ``[world]`` table as a ``World`` ((n,) leaves, no ``rollout``: each
       rollout's noise is keyed by its flat index in the sweep), or None: the ideal loop.
-    worlds: the world of each point of the world dims (``World``, (k, n) leaves), or
-      None: the ideal loop.
+    world_axes: the world dims and the world of each of their points (``WorldAxes``),
+      or None: the ideal loop.
     fault_type: (k,) index in ``faults.TYPES`` of each point of the fault_type dim.
     fault: the ``[fault]`` table (None: the paper's PDT alone).
   """
@@ -101,7 +102,7 @@ class Plan:
   plant: Table
   q0: Any = None
   world: Any = None
-  worlds: Optional[Table] = None
+  world_axes: Optional["WorldAxes"] = None
   fault_type: Optional[Table] = None
   fault: Optional[dict] = None
 
@@ -155,17 +156,40 @@ class Plan:
     """The first rollout's fault: the structure every rollout's fault has."""
     return jax.tree.map(lambda x: x[0], self.inputs(np.zeros(1, np.int64))[2])
 
+  def grid(self, batch_size: int):
+    """The chunks of the sweep (``store.ChunkGrid``): a chunk holds one point of the
+    dims up to the last one that sets the loop's structure (``WorldAxes.static_dims``),
+    so that one compiled program runs it."""
+    static = () if self.world_axes is None else self.world_axes.static_dims
+    leading = max((self.dims.index(d) + 1 for d in static), default=0)
+    return ChunkGrid.of(self.shape, batch_size, leading)
+
   def world_rows(self, rollouts: np.ndarray) -> Optional[World]:
     """The ``World`` of the given flat rollout indices (leaves (B, ...), no ``rollout``);
-    None for the ideal loop."""
-    if self.worlds is None:
+    None for the ideal loop.
+
+    Raises:
+      ValueError: the rollouts span points of a dim that sets the loop's structure
+        (a chunk of ``grid`` never does).
+    """
+    if self.world_axes is None:
       return None
     index = dict(zip(self.dims, np.unravel_index(np.asarray(rollouts), self.shape)))
     size = dict(zip(self.dims, self.shape))
-    table = self.worlds
-    i = (np.ravel_multi_index([index[d] for d in table.dims], [size[d] for d in table.dims])
-         if table.dims else np.zeros(len(rollouts), np.int64))
-    return jax.tree.map(lambda x: x[i], table.values)
+
+    def rows(table: Table):
+      if not table.dims:
+        return np.zeros(len(rollouts), np.int64)
+      return np.ravel_multi_index([index[d] for d in table.dims],
+                                  [size[d] for d in table.dims])
+
+    axes = self.world_axes
+    world = jax.tree.map(lambda x: x[rows(axes.worlds)], axes.worlds.values)
+    structures = np.unique(axes.structures.values[rows(axes.structures)])
+    if len(structures) > 1:
+      raise ValueError(f"rollouts of {len(structures)} loop structures "
+                       f"({', '.join(axes.static_dims)}) cannot run as one batch")
+    return world.replace(**axes.structure_list[int(structures[0])])
 
 
 def typed_faults(types: np.ndarray, fault: Fault, table: dict) -> Fault:
@@ -316,23 +340,53 @@ def _gains(controllers: dict, dtype) -> tuple[Table, dict]:
   return Table(("controller",), gains), coords
 
 
-def _worlds(table: Optional[dict], n: int, dtype) -> tuple[tuple[str, ...], dict,
-                                                          Optional[Table], dict]:
-  """(dims, sizes, table, coords) of the world dims (``[world.axes]``)."""
+class WorldAxes(NamedTuple):
+  """The world dims of a sweep (``[world.axes]``).
+
+  Attributes:
+    static_dims: dims of the keys that set the loop's structure
+      (``spec.STATIC_WORLD_AXES``), first.
+    dims: dims of the numeric keys.
+    sizes: dim -> length.
+    worlds: ``Table`` over ``dims``: the ``World`` of each point, (k, n) leaves.
+    structures: ``Table`` over ``static_dims``: an index into ``structure_list``.
+    structure_list: the static fields (``World.replace`` keywords) of each point.
+    coords: the dims' coordinates.
+  """
+
+  static_dims: tuple
+  dims: tuple
+  sizes: dict
+  worlds: Table
+  structures: Table
+  structure_list: tuple
+  coords: dict
+
+
+def _worlds(table: Optional[dict], n: int, dtype) -> Optional[WorldAxes]:
+  """The world dims of a normalised ``[world]`` table; None for the ideal loop."""
   base = spec_world.to_world(table, dtype)
   if base is None:
-    return (), {}, None, {}
+    return None
   axes = table.get("axes", {})
-  dims = tuple(f"world_{name}" for name in axes)
-  grids = np.meshgrid(*[np.asarray(v, dtype) for v in axes.values()], indexing="ij")
-  points = math.prod(len(v) for v in axes.values())
+  static = {k: axes[k] for k in STATIC_WORLD_AXES if k in axes}
+  numeric = {k: v for k, v in axes.items() if k not in STATIC_WORLD_AXES}
+  static_dims = tuple(f"world_{name}" for name in static)
+  dims = tuple(f"world_{name}" for name in numeric)
+  grids = np.meshgrid(*[np.asarray(v, dtype) for v in numeric.values()], indexing="ij")
+  points = math.prod(len(v) for v in numeric.values())
   leaves = {name: np.broadcast_to(np.asarray(getattr(base, name)), (points, n)).copy()
             for name in spec_world.CHECKS}
-  for name, grid in zip(axes, grids):
+  for name, grid in zip(numeric, grids):
     leaves[name] = np.repeat(grid.reshape(-1, 1), n, axis=1)
   worlds = base.replace(**leaves, seed=np.full(points, base.seed, np.uint32))
-  coords = {d: ((d,), np.asarray(v, dtype)) for d, v in zip(dims, axes.values())}
-  return dims, {d: len(v) for d, v in zip(dims, axes.values())}, Table(dims, worlds), coords
+  structure_list = tuple(dict(zip(static, combo))
+                         for combo in itertools.product(*static.values()))
+  coords = {d: ((d,), np.asarray(v, dtype)) for d, v in zip(dims, numeric.values())}
+  coords |= {d: ((d,), np.asarray(v)) for d, v in zip(static_dims, static.values())}
+  sizes = {d: len(v) for d, v in zip(static_dims + dims, [*static.values(), *numeric.values()])}
+  return WorldAxes(static_dims, dims, sizes, Table(dims, worlds),
+                   Table(static_dims, np.arange(len(structure_list))), structure_list, coords)
 
 
 def expand(spec: SweepSpec) -> Plan:
@@ -368,8 +422,10 @@ def expand(spec: SweepSpec) -> Plan:
   coords.update(phi_coords)
   coords.update(plant_coords)
 
-  world_dims, world_sizes, worlds, world_coords = _worlds(s.get("world"), n, dtype)
-  coords.update(world_coords)
+  world_axes = _worlds(s.get("world"), n, dtype)
+  world_dims = () if world_axes is None else world_axes.static_dims + world_axes.dims
+  if world_axes is not None:
+    coords.update(world_axes.coords)
   fault = s.get("fault")
   types = fault["types"] if fault is not None else ["pdt"]
   type_dims = ("fault_type",) if len(types) > 1 else ()
@@ -377,7 +433,8 @@ def expand(spec: SweepSpec) -> Plan:
   fault_type = Table(type_dims, np.array([faults_lib.TYPES.index(t) for t in types]))
 
   sizes = {"controller": len(s["controllers"]["names"]), "onset": len(onsets),
-           "fault_type": len(types), **world_sizes, **plant_sizes,
+           "fault_type": len(types), **({} if world_axes is None else world_axes.sizes),
+           **plant_sizes,
            **dict(zip(phi_dims, phi_shape))}
   dims = ("controller",) + world_dims + type_dims + onset_dims
   dims += tuple(d for d in plant_dims if d not in phi_dims) + phi_dims
@@ -392,4 +449,4 @@ def expand(spec: SweepSpec) -> Plan:
       gains=gains, onset=Table(onset_dims, onsets), phi=Table(phi_dims, phi_table),
       plant=Table(plant_dims, plant_table),
       q0=None if q0 is None else np.asarray(q0), world=spec_world.to_world(s.get("world"), dtype),
-      worlds=worlds, fault_type=fault_type, fault=fault)
+      world_axes=world_axes, fault_type=fault_type, fault=fault)

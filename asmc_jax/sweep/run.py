@@ -43,8 +43,7 @@ from asmc_jax.engines.fused import engine as fused
 from asmc_jax.plants import plant_params
 from asmc_jax.engines.config import RolloutConfig
 from asmc_jax.engines.xla import rollout
-from asmc_jax.sweep.store import (CLAIM_POLL_S, ChunkGrid, chunk_range, chunk_values,
-                                  result_layout)
+from asmc_jax.sweep.store import CLAIM_POLL_S, chunk_values, result_layout
 
 
 @dataclasses.dataclass
@@ -168,7 +167,7 @@ def chunk_inputs(plan, index: int, batch_size: int, padded: int):
   """(start, stop, (plant, gains, fault, world, rows)) of chunk ``index``, padded to
   ``padded`` rows; ``rows`` (padded,) uint32 are the rollouts' flat indices (the noise's
   key); world is None for the ideal loop."""
-  start, stop = chunk_range(index, plan.shape, batch_size)
+  start, stop = plan.grid(batch_size).range(index)
   rows = np.arange(start, stop)
   rows = np.concatenate([rows, np.full(padded - len(rows), stop - 1)])
   return start, stop, (*plan.inputs(rows), plan.world_rows(rows), rows.astype(np.uint32))
@@ -191,7 +190,7 @@ def run_chunks(plan, store, *, progress: bool = True, mesh: Optional[Mesh] = Non
   mesh = mesh or local_mesh()
   processes, process = jax.process_count(), jax.process_index()
   batch_size = store.batch_size
-  grid = ChunkGrid.of(plan.shape, batch_size)
+  grid = plan.grid(batch_size)
   chunks, skipped = my_chunks(grid.num_chunks, store.completed(), process, processes)
   stats = RunStats(skipped_chunks=skipped, num_steps=plan.num_steps, devices=mesh.size,
                    processes=processes)

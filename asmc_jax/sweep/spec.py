@@ -34,11 +34,13 @@ torque_limit = 150.0            # asmc_jax.spec.world (limits, encoder, noise, q
 noise_std = 1e-5                # estimate, delays); [the paper's ideal loop]
 velocity = "difference"
 measurement_delay = 1
-[world.axes]                    # optional: a dim "world_<key>" per key, its LEVELS one
-noise_std = [0.0, 1e-5, 1e-4]   # value for every joint (replacing the table's): the
-torque_limit = [inf, 150.0]     # numeric keys (torque_limit, rate_limit, drive_lag,
-                                # encoder_counts, noise_std, velocity_cutoff); not the
-                                # delays or velocity (they set the compiled program)
+[world.axes]                    # optional: a dim "world_<key>" per key, replacing the
+noise_std = [0.0, 1e-5, 1e-4]   # table's value: LEVELS (one value for every joint) of
+torque_limit = [inf, 150.0]     # a numeric key (torque_limit, rate_limit, drive_lag,
+measurement_delay = [0, 1, 2]   # encoder_counts, noise_std, velocity_cutoff), distinct
+                                # whole numbers of a delay, or names of velocity; the
+                                # last three set the compiled program (one per value,
+                                # each chunk holds one: their dims come first)
 
 [fault]                         # optional: the fault's type (asmc_jax.model.faults) on
 types = ["pdt", "lock"]         # the joints the phi dims degrade (phi_i < 1); [["pdt"]],
@@ -156,7 +158,7 @@ from asmc_jax.engines import table as engine_table
 from asmc_jax.io import gains as gains_io
 from asmc_jax.plants import PLANTS
 from asmc_jax.model.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
-from asmc_jax.model.world import World
+from asmc_jax.model.world import VELOCITY_ESTIMATES, World
 from asmc_jax.spec.robot import RobotRef
 from asmc_jax.sweep.size import check_size
 from asmc_jax.spec import world as spec_world
@@ -190,8 +192,10 @@ PHI_KEYS = {"random": ("samples", "low", "high", "seed"),
 ERROR_KEYS = {"none": (), "scale": ("levels", "fields"),
               "random": ("levels", "fields", "seed", "draws")}
 FAULT_DEFAULTS = {"types": ["pdt"], "ramp": 0.5, "period": 0.5, "duty": 0.5, "bias": None}
-# World keys a sweep axis may vary (the others set the loop's structure, a program each).
+# World keys a sweep axis varies: numeric ones, batched in one program, and the static
+# ones that set the loop's structure (a program per value).
 WORLD_AXES = spec_world.CHECKS
+STATIC_WORLD_AXES = ("velocity", "measurement_delay", "command_delay")
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
 RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla", "allow_large": False}
 ENGINES = engine_table.CHOICES
@@ -444,18 +448,33 @@ def _apply_size(mode: str, table: dict, size: int) -> dict:
   return {**table, "levels": resize("phi.levels", table.get("levels"))}
 
 
-def _world_axes(table) -> dict:
+def _static_levels(key: str, name: str, value, num_steps: int) -> list:
+  """Distinct values of a static world key: velocity names or delays < the horizon."""
+  if not isinstance(value, list) or not value:
+    schema.fail(key, value, "it must be a non-empty list")
+  if name == "velocity":
+    levels = [schema.choice(f"{key}[{i}]", v, VELOCITY_ESTIMATES) for i, v in enumerate(value)]
+  else:
+    levels = [schema.integer(f"{key}[{i}]", v, 0) for i, v in enumerate(value)]
+    for i, v in enumerate(levels):
+      if v >= num_steps:
+        schema.fail(f"{key}[{i}]", v, f"a delay must be shorter than the horizon's "
+                    f"{num_steps} control periods")
+  if len(set(levels)) != len(levels):
+    schema.fail(key, value, "the levels must be distinct")
+  return levels
+
+
+def _world_axes(table, num_steps: int) -> dict:
   """``[world.axes]``: key -> distinct levels, each checked as the ``[world]`` key."""
   table = schema.table("world.axes", table)
-  for name, value in table.items():
-    if name in spec_world.DEFAULTS and name not in WORLD_AXES:
-      schema.fail(f"world.axes.{name}", value, "only a numeric key varies along an axis "
-                  f"({', '.join(WORLD_AXES)}); {name} sets the loop's structure (a compiled "
-                  "program of its own): run one sweep per value")
-  schema.check_keys("world.axes", table, WORLD_AXES)
+  schema.check_keys("world.axes", table, tuple(WORLD_AXES) + STATIC_WORLD_AXES)
   axes = {}
   for name, value in table.items():
     key = f"world.axes.{name}"
+    if name in STATIC_WORLD_AXES:
+      axes[name] = _static_levels(key, name, value, num_steps)
+      continue
     if isinstance(value, dict):
       levels = _levels(key, value, 0.0)
     elif isinstance(value, list) and value:
@@ -478,7 +497,7 @@ def _world(raw, robot: RobotRef, num_steps: int) -> Optional[dict]:
   axes = table.pop("axes", None)
   world = spec_world.normalise("world", table, robot, num_steps)
   if axes is not None:  # a world without axes keeps its form (and its stores)
-    world["axes"] = _world_axes(axes)
+    world["axes"] = _world_axes(axes, num_steps)
   return world
 
 

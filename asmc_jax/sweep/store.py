@@ -161,12 +161,14 @@ def variable_attrs(name: str) -> dict:
 # ---------------------------------------------------------------- chunk grid
 
 
-def chunk_shape(shape: tuple, batch_size: int) -> tuple[int, ...]:
+def chunk_shape(shape: tuple, batch_size: int, leading_ones: int = 0) -> tuple[int, ...]:
   """The block of the sweep grid of each chunk: whole trailing dims, then a run of
-  the first dim that does not fit whole, ones before it; at most ``batch_size`` points."""
+  the first dim that does not fit whole, ones before it; at most ``batch_size`` points.
+  The first ``leading_ones`` dims are one per chunk whatever the batch size (dims that
+  set the compiled program: a chunk holds one value of each)."""
   chunks = [1] * len(shape)
   rest = 1
-  for k in range(len(shape) - 1, -1, -1):
+  for k in range(len(shape) - 1, leading_ones - 1, -1):
     if shape[k] * rest <= batch_size:
       chunks[k] = shape[k]
       rest *= shape[k]
@@ -183,9 +185,9 @@ class ChunkGrid(NamedTuple):
   chunks: tuple
 
   @classmethod
-  def of(cls, shape, batch_size: int) -> "ChunkGrid":
+  def of(cls, shape, batch_size: int, leading_ones: int = 0) -> "ChunkGrid":
     shape = tuple(int(s) for s in shape)
-    return cls(shape, chunk_shape(shape, batch_size))
+    return cls(shape, chunk_shape(shape, batch_size, leading_ones))
 
   @property
   def blocks(self) -> tuple[int, ...]:
@@ -289,7 +291,7 @@ def chunk_values(result, layout) -> dict[str, np.ndarray]:
 def metadata(plan, batch_size: int) -> dict:
   """Attributes of a store (the same for every run of the same sweep)."""
   spec = plan.spec
-  grid = ChunkGrid.of(plan.shape, batch_size)
+  grid = plan.grid(batch_size)
   return {
       "format": STORE_FORMAT,
       "Conventions": "CF-1.10",
@@ -364,7 +366,7 @@ class MemoryStore:
     self.coords = {k: (dims, np.asarray(v)) for k, (dims, v) in plan.coords.items()}
     self.layout = result_layout(plan)
     self.dims = tuple(plan.dims)
-    self.grid = ChunkGrid.of(plan.shape, batch_size)
+    self.grid = plan.grid(batch_size)
     shape = self.grid.shape
     self.arrays = {k: np.full(shape + trailing, _fill(dtype), dtype)
                    for k, (_, trailing, dtype) in self.layout.items()}
@@ -1019,7 +1021,7 @@ def _build_skeleton(folder: pathlib.Path, plan, batch_size: int) -> None:
   """Writes a new store's metadata, coordinates and manifest into ``folder`` (absent)."""
   attrs = metadata(plan, batch_size)
   layout = result_layout(plan)
-  grid = ChunkGrid.of(plan.shape, batch_size)
+  grid = plan.grid(batch_size)
   dims = tuple(plan.dims)
   group = zarr.open_group(str(folder), mode="w-", zarr_format=3)
   for name, (coord_dims, value) in plan.coords.items():
