@@ -75,8 +75,9 @@ class CaseStudy(NamedTuple):
   is_paper: bool = True
 
 
-class Arm(NamedTuple):
-  """The arm of a case study, unpacked by ``resolve_robot``.
+class StudyArm(NamedTuple):
+  """The arm of a case study: a ``LoadedRobot`` as ``resolve_robot`` resolves it, and
+  whether it is the paper's.
 
   Attributes:
     model: the nominal parameters (a ``Robot`` or a ``SerialChain``).
@@ -100,7 +101,7 @@ class Arm(NamedTuple):
 RobotLike = Union[None, Robot, SerialChain, LoadedRobot]
 
 
-def resolve_robot(robot: RobotLike = None, joint_range=None, dtype=None) -> Arm:
+def resolve_robot(robot: RobotLike = None, joint_range=None, dtype=None) -> StudyArm:
   """The arm of ``run_case_study``'s ``robot`` and ``joint_range`` arguments.
 
   Args:
@@ -141,7 +142,7 @@ def resolve_robot(robot: RobotLike = None, joint_range=None, dtype=None) -> Arm:
     low, high = paper.UNLIMITED_RANGE
     notes += (f"joints {unlimited} have no range: the reference takes [{low:.4g}, {high:.4g}] "
               "rad for them (paper.UNLIMITED_RANGE)",)
-  return Arm(model, robot.name, names, ranges, notes, is_paper, robot.velocity_limit)
+  return StudyArm(model, robot.name, names, ranges, notes, is_paper, robot.velocity_limit)
 
 
 def speed_notes(reference, joint_names, velocity_limit) -> tuple[str, ...]:
