@@ -59,6 +59,8 @@ def test_the_store_opens_as_the_labelled_cube_in_plain_xarray(good):
   assert cube["tau_sq_integral"].attrs["units"] == "N2 m2 s"
   xr.testing.assert_identical(cube.load(), ds)
   xr.testing.assert_identical(sweep.load_results(out), ds)
+  from asmc_jax.sweep.summary import per_rollout_of_store  # pylint: disable=import-outside-toplevel
+  assert sweep.summarize(per_rollout_of_store(out)) == sweep.summarize(ds)
   some = sweep.load_results(out, variables=["max_abs_error", "diverged"])
   rollout_variables = [v for v in ds.data_vars if "controller" in ds[v].dims]
   assert sorted(v for v in some.data_vars if v in rollout_variables) == [

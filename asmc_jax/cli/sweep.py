@@ -68,7 +68,7 @@ def run(args) -> int:
   initialize_distributed(args.coordinator, args.num_processes, args.process_id)
   import jax
   from asmc_jax import sweep
-  from asmc_jax.sweep.summary import SUMMARY_VARIABLES
+  from asmc_jax.sweep.summary import per_rollout_of_store
 
   batch_size = args.batch_size
   if args.batch_per_device is not None:
@@ -113,13 +113,11 @@ def run(args) -> int:
   # Until the bar opens: preparing the store, then compiling (or loading) the chunk's code.
   with Ticker(f"sweep {spec.name}: compiling the first chunk", until=tqdm_bar_open,
               enabled=main_process and not args.no_progress) as ticker:
-    # The summary's variables only (the others stay on disk; a process that prints no
-    # summary reads none).
+    # No rollout variable read back: the summary reads its own, one at a time.
     result = sweep.execute(spec, args.out, progress=not args.no_progress,
-                           on_compiled=ticker.stop,
-                           variables=SUMMARY_VARIABLES if main_process else ())
+                           on_compiled=ticker.stop, variables=())
   if main_process:
-    summary = sweep.summarize(result.dataset)
+    summary = sweep.summarize(per_rollout_of_store(args.out))
     print(sweep.format_summary(result.dataset, summary, result.throughput()))
     print(f"results: {args.out}")
     if args.summary_json:

@@ -13,11 +13,44 @@ import xarray as xr
 
 from asmc_jax.model import paper
 from asmc_jax.sweep.api import SweepRun
+from asmc_jax.sweep.store import load_results
 
 
+# Each per-rollout quantity of the summary: (the rollout variable it reduces, how).
+_REDUCTIONS = {
+    "worst": ("max_abs_error", lambda ds: ds["max_abs_error"].max("joint")),
+    "chattering": ("tau_variation", lambda ds: ds["tau_variation"].sum("joint")),
+    "steady": ("steady_tau_variation", lambda ds: ds["steady_tau_variation"].sum("joint")),
+    "max_tau": ("max_abs_tau", lambda ds: ds["max_abs_tau"].max("joint")),
+    "ratio": ("final_psi_hat", lambda ds: float(ds.attrs["dt"]) * np.maximum(
+        ds["final_psi_hat"] / ds["gain_boundary"], ds["gain_alpha"]).max("joint")),
+    "diverged": ("diverged", lambda ds: ds["diverged"]),
+}
 # The rollout variables ``summarize`` reads (``load_results(path, variables=...)``).
-SUMMARY_VARIABLES = ("max_abs_error", "tau_variation", "steady_tau_variation", "max_abs_tau",
-                     "final_psi_hat", "diverged")
+SUMMARY_VARIABLES = tuple(name for name, _ in _REDUCTIONS.values())
+
+
+def per_rollout(ds: xr.Dataset) -> xr.Dataset:
+  """The summary's per-rollout quantities of results ``ds``: ``worst`` (max over the
+  joints of max|e|), ``chattering`` and ``steady`` (sum over the joints of TV(tau_c),
+  whole horizon and t >= transient), ``max_tau``, the stability ``ratio`` dt max(psi_hat(T)
+  / a, alpha) over the joints, ``diverged`` and ``completed``; no ``joint`` dim."""
+  out = xr.Dataset({key: reduce(ds) for key, (_, reduce) in _REDUCTIONS.items()},
+                   attrs=ds.attrs)
+  out["completed"] = ds["completed"]
+  return out
+
+
+def per_rollout_of_store(path) -> xr.Dataset:
+  """``per_rollout`` of the store at ``path``, read one variable at a time: at most one
+  per-joint variable in memory (a tenth of the results), not all of them."""
+  parts = {}
+  for key, (name, reduce) in _REDUCTIONS.items():
+    ds = load_results(path, variables=[name])
+    parts[key] = reduce(ds)
+  out = xr.Dataset(parts, attrs=ds.attrs)
+  out["completed"] = ds["completed"]
+  return out
 
 
 def _quantile(values: np.ndarray, q: float) -> Optional[float]:
@@ -45,7 +78,8 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
   (its max over joints) use the completed rollouts that did not diverge.
 
   Args:
-    ds: results (``load_results`` / ``run_sweep``).
+    ds: results (``load_results`` / ``run_sweep``), or their ``per_rollout``
+      quantities (``per_rollout_of_store`` reads those of a large store).
     tolerance: [rad]; defaults to the spec's ``summary.tolerance``.
 
   Returns:
@@ -63,12 +97,10 @@ def summarize(ds: xr.Dataset, tolerance: Optional[float] = None) -> dict:
   if tolerance is None:
     tolerance = ds.attrs.get("tolerance", paper.TRACKING_BAND)
   tolerance = float(tolerance)
-  worst = ds["max_abs_error"].max("joint")
-  chattering = ds["tau_variation"].sum("joint")
-  steady = ds["steady_tau_variation"].sum("joint")
-  max_tau = ds["max_abs_tau"].max("joint")
-  ratio = float(ds.attrs["dt"]) * np.maximum(ds["final_psi_hat"] / ds["gain_boundary"],
-                                             ds["gain_alpha"]).max("joint")
+  if "worst" not in ds:
+    ds = per_rollout(ds)
+  worst, chattering, steady, max_tau, ratio = (
+      ds[key] for key in ("worst", "chattering", "steady", "max_tau", "ratio"))
   controllers = {}
   for label in ds["controller"].values:
     sel = {"controller": label}
