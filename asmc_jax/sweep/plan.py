@@ -3,8 +3,9 @@
 The rollouts of a sweep are the points of an N-D grid whose dims are, in this
 order (a dim of one point is left out, its value kept as a scalar coordinate):
 
-  controller, the world dims (``world_<key>``, one per key of ``[world.axes]``),
-  fault_type, onset, param_error, draw, then the phi dims of ``phi.mode``
+  controller, the world dims (``world_<key>``, one per key of ``[world.axes]``, those
+  that set the loop's structure first), fault_type, onset, param_error, draw, then the
+  phi dims of ``phi.mode``
   (sample | pair, phi_i, phi_j | phi_level | phi_1 ... phi_n | case).
 
 n is the robot's number of joints (``spec.robot``; the irb120's 6 by default),
