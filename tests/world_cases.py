@@ -142,15 +142,6 @@ FAULTS = {
 }
 
 
-def _every_field(fault, n=6):
-  """``fault`` with every optional field given, neutral where it was not (so that faults
-  of every type batch into one call, as a sweep mixes them)."""
-  neutral = dict(ramp=0.0, period=1e9, duty=1.0, lock=np.zeros(n), bias=np.zeros(n))
-  return fault._replace(**{name: jnp.asarray(getattr(fault, name) if getattr(fault, name)
-                                             is not None else value, jnp.float64)
-                           for name, value in neutral.items()})
-
-
 def _check_rows(got, expected_rows):
   for b, expected in enumerate(expected_rows):
     np.testing.assert_allclose(np.asarray(got.series.q[b]), expected["q"], rtol=0,
@@ -170,7 +161,7 @@ def test_the_loop_in_a_world_matches_an_independent_pinocchio_loop(world_name):
   world = WORLDS[world_name]
   config = aj.RolloutConfig(dt=DT, horizon=STEPS * DT, transient=0.03, record_every=1)
   names = sorted(FAULTS) if world_name == "everything" else ["pdt"]
-  rows = [_every_field(FAULTS[name]) for name in names]
+  rows = [faults.every_field(FAULTS[name]) for name in names]  # types batch together
   fault = jax.tree.map(lambda *leaves: jnp.stack(leaves), *rows)
   got = aj.simulate(plant, model, gains, fault, reference, config, world=world)
   assert np.any(got.metrics.time_saturated > 0) == (world_name != "exact_velocity_delayed")
