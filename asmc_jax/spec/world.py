@@ -62,6 +62,20 @@ def _whole(key: str, value) -> float:
 
 CHECKS = {"torque_limit": _limit, "rate_limit": _limit, "drive_lag": _nonnegative,
           "encoder_counts": _whole, "noise_std": _nonnegative, "velocity_cutoff": _limit}
+# The keys that set the loop's structure (static fields of ``World``: a program each).
+STATIC = ("velocity", "measurement_delay", "command_delay")
+
+
+def static_value(key: str, name: str, value, num_steps: int):
+  """A value of the static key ``name``: a velocity estimate, or a delay (whole control
+  periods) shorter than the horizon's ``num_steps``."""
+  if name == "velocity":
+    return schema.choice(key, value, VELOCITY_ESTIMATES)
+  periods = schema.integer(key, value, 0)
+  if periods >= num_steps:
+    schema.fail(key, periods, f"a delay must be shorter than the horizon's {num_steps} "
+                "control periods")
+  return periods
 
 
 def normalise(key: str, table, robot: spec_robot.RobotRef, num_steps: int) -> dict:
@@ -72,12 +86,8 @@ def normalise(key: str, table, robot: spec_robot.RobotRef, num_steps: int) -> di
   t = {**DEFAULTS, **table}
   out = {name: spec_robot.per_joint(f"{key}.{name}", t[name], robot, check)
          for name, check in CHECKS.items()}
-  out["velocity"] = schema.choice(f"{key}.velocity", t["velocity"], VELOCITY_ESTIMATES)
-  for name in ("measurement_delay", "command_delay"):
-    out[name] = schema.integer(f"{key}.{name}", t[name], 0)
-    if out[name] >= num_steps:
-      schema.fail(f"{key}.{name}", out[name], f"a delay must be shorter than the horizon's "
-                  f"{num_steps} control periods")
+  for name in STATIC:
+    out[name] = static_value(f"{key}.{name}", name, t[name], num_steps)
   out["seed"] = schema.integer(f"{key}.seed", t["seed"], 0)
   return out
 

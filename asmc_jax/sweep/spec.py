@@ -158,7 +158,7 @@ from asmc_jax.engines import table as engine_table
 from asmc_jax.io import gains as gains_io
 from asmc_jax.plants import PLANTS
 from asmc_jax.model.robot import INERTIAL_FIELDS, PERTURBABLE_FIELDS
-from asmc_jax.model.world import VELOCITY_ESTIMATES, World
+from asmc_jax.model.world import World
 from asmc_jax.spec.robot import RobotRef
 from asmc_jax.sweep.size import check_size
 from asmc_jax.spec import world as spec_world
@@ -195,7 +195,7 @@ FAULT_DEFAULTS = {"types": ["pdt"], "ramp": 0.5, "period": 0.5, "duty": 0.5, "bi
 # World keys a sweep axis varies: numeric ones, batched in one program, and the static
 # ones that set the loop's structure (a program per value).
 WORLD_AXES = spec_world.CHECKS
-STATIC_WORLD_AXES = ("velocity", "measurement_delay", "command_delay")
+STATIC_WORLD_AXES = spec_world.STATIC
 OUTPUT_DEFAULTS = {"series": False, "series_every": 10}
 RUN_DEFAULTS = {"batch_size": 1024, "engine": "xla", "allow_large": False}
 ENGINES = engine_table.CHOICES
@@ -448,23 +448,6 @@ def _apply_size(mode: str, table: dict, size: int) -> dict:
   return {**table, "levels": resize("phi.levels", table.get("levels"))}
 
 
-def _static_levels(key: str, name: str, value, num_steps: int) -> list:
-  """Distinct values of a static world key: velocity names or delays < the horizon."""
-  if not isinstance(value, list) or not value:
-    schema.fail(key, value, "it must be a non-empty list")
-  if name == "velocity":
-    levels = [schema.choice(f"{key}[{i}]", v, VELOCITY_ESTIMATES) for i, v in enumerate(value)]
-  else:
-    levels = [schema.integer(f"{key}[{i}]", v, 0) for i, v in enumerate(value)]
-    for i, v in enumerate(levels):
-      if v >= num_steps:
-        schema.fail(f"{key}[{i}]", v, f"a delay must be shorter than the horizon's "
-                    f"{num_steps} control periods")
-  if len(set(levels)) != len(levels):
-    schema.fail(key, value, "the levels must be distinct")
-  return levels
-
-
 def _world_axes(table, num_steps: int) -> dict:
   """``[world.axes]``: key -> distinct levels, each checked as the ``[world]`` key."""
   table = schema.table("world.axes", table)
@@ -472,16 +455,16 @@ def _world_axes(table, num_steps: int) -> dict:
   axes = {}
   for name, value in table.items():
     key = f"world.axes.{name}"
+    if isinstance(value, dict) and name in WORLD_AXES:
+      value = _levels(key, value, 0.0)
+    if not isinstance(value, list) or not value:
+      schema.fail(key, value, "it must be a non-empty list" + (
+          "" if name in STATIC_WORLD_AXES else " of numbers or {start, stop, num}"))
     if name in STATIC_WORLD_AXES:
-      axes[name] = _static_levels(key, name, value, num_steps)
-      continue
-    if isinstance(value, dict):
-      levels = _levels(key, value, 0.0)
-    elif isinstance(value, list) and value:
-      levels = [float(v) for v in value]
+      levels = [spec_world.static_value(f"{key}[{i}]", name, v, num_steps)
+                for i, v in enumerate(value)]
     else:
-      schema.fail(key, value, "it must be a non-empty list of numbers or {start, stop, num}")
-    levels = [WORLD_AXES[name](f"{key}[{i}]", v) for i, v in enumerate(levels)]
+      levels = [WORLD_AXES[name](f"{key}[{i}]", v) for i, v in enumerate(value)]
     if len(set(levels)) != len(levels):
       schema.fail(key, value, "the levels must be distinct")
     axes[name] = levels
