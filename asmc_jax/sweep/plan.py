@@ -134,17 +134,19 @@ class Plan:
 
     return jax.eval_shape(one, plant, gains, fault)
 
-  def inputs(self, rollouts: np.ndarray) -> tuple[Any, Gains, Fault]:
-    """(plant, gains, fault) of the given flat rollout indices, each leaf (B, ...)."""
+  def _row_index(self, table: Table, rollouts: np.ndarray) -> np.ndarray:
+    """(B,) the row of ``table`` of each flat rollout index."""
+    if not table.dims:
+      return np.zeros(len(rollouts), np.int64)
     index = dict(zip(self.dims, np.unravel_index(np.asarray(rollouts), self.shape)))
     size = dict(zip(self.dims, self.shape))
+    return np.ravel_multi_index([index[d] for d in table.dims], [size[d] for d in table.dims])
+
+  def inputs(self, rollouts: np.ndarray) -> tuple[Any, Gains, Fault]:
+    """(plant, gains, fault) of the given flat rollout indices, each leaf (B, ...)."""
 
     def rows(table: Table):
-      if table.dims:
-        i = np.ravel_multi_index([index[d] for d in table.dims],
-                                 [size[d] for d in table.dims])
-      else:
-        i = np.zeros(len(rollouts), np.int64)
+      i = self._row_index(table, rollouts)
       return jax.tree.map(lambda x: x[i], table.values)
 
     fault = Fault(rows(self.phi), rows(self.onset))
@@ -175,18 +177,10 @@ class Plan:
     """
     if self.world_axes is None:
       return None
-    index = dict(zip(self.dims, np.unravel_index(np.asarray(rollouts), self.shape)))
-    size = dict(zip(self.dims, self.shape))
-
-    def rows(table: Table):
-      if not table.dims:
-        return np.zeros(len(rollouts), np.int64)
-      return np.ravel_multi_index([index[d] for d in table.dims],
-                                  [size[d] for d in table.dims])
-
     axes = self.world_axes
-    world = jax.tree.map(lambda x: x[rows(axes.worlds)], axes.worlds.values)
-    structures = np.unique(axes.structures.values[rows(axes.structures)])
+    i = self._row_index(axes.worlds, rollouts)
+    world = jax.tree.map(lambda x: x[i], axes.worlds.values)
+    structures = np.unique(axes.structures.values[self._row_index(axes.structures, rollouts)])
     if len(structures) > 1:
       raise ValueError(f"rollouts of {len(structures)} loop structures "
                        f"({', '.join(axes.static_dims)}) cannot run as one batch")

@@ -240,14 +240,6 @@ class ChunkGrid(NamedTuple):
             int(np.ravel_multi_index(last, self.shape)) + 1)
 
 
-def num_chunks(shape, batch_size: int) -> int:
-  return ChunkGrid.of(shape, batch_size).num_chunks
-
-
-def chunk_range(index: int, shape, batch_size: int) -> tuple[int, int]:
-  return ChunkGrid.of(shape, batch_size).range(index)
-
-
 # ---------------------------------------------------------------- layout
 
 
