@@ -53,8 +53,10 @@ def add_parser(subparsers) -> None:
                       help="plant backend")
   parser.add_argument("--dtype", default="float32", metavar=choices_metavar(DTYPES),
                       help="floating-point precision of the simulation")
-  parser.add_argument("--gains", default=None,
-                      help="JSON gains file (from `asmc tune`) replacing the paper's gains")
+  parser.add_argument("--gains", default=None, metavar="FILE|NAME|auto",
+                      help="gains replacing the paper's: a JSON gains file (from `asmc tune`), "
+                           "a shipped set's name, or 'auto' (sized to the arm by "
+                           "control.starting_gains; written to OUT/starting_gains.json)")
   parser.add_argument("--plant-error", type=float, default=0.1,
                       help="relative error of the plant's masses, centroids and inertias")
   parser.add_argument("--switching", default="sat", metavar=choices_metavar(SWITCHINGS),
@@ -79,8 +81,8 @@ def _config(args):
 
 def _load_gains(path, dtype, robot=None):
   """The gains file's gains, by controller, for ``robot`` (None: the paper's IRB 120)."""
-  if path is None:
-    return None
+  if path is None or path == "auto":
+    return path
   from asmc_jax.io.gains import SHIPPED, load_gains  # pylint: disable=import-outside-toplevel
   if path not in SHIPPED and not os.path.isfile(path):
     raise FileNotFoundError(f"--gains {path}: no such file (nor a shipped set: "
@@ -128,6 +130,27 @@ def write_figures(study, out: str) -> list[str]:
     plotting.save_png(fig, path, dpi=100)
     written.append(path)
   return written
+
+
+def write_starting_gains(study, out: str) -> dict:
+  """Writes ``OUT/starting_gains.json`` (``--gains auto``'s gains, format asmc-jax-gains/1,
+  usable as ``--gains FILE``) and returns what summary.json records of them."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from asmc_jax.io import gains as gains_io  # pylint: disable=import-outside-toplevel
+
+  starting = study.starting
+  why = dict(rule="asmc_jax.control.starting_gains",
+             disturbance=np.asarray(starting.disturbance).tolist(),
+             effective_gain=np.asarray(starting.effective_gain).tolist(),
+             predicted_error=np.asarray(starting.predicted_error).tolist(),
+             design_phi=np.asarray(starting.design_phi).tolist(),
+             dt=study.config.dt, horizon=study.config.horizon, plant_error=study.plant_error)
+  path = os.path.join(out, "starting_gains.json")
+  gains_io.save_gains(path, {"smc": starting.smc, "asmc": starting.asmc},
+                      metadata=dict(why, robot=dict(name=study.robot_name,
+                                                    num_joints=len(study.joint_names))))
+  return dict(why, file="starting_gains.json",
+              smc=gains_io.gains_to_dict(starting.smc), asmc=gains_io.gains_to_dict(starting.asmc))
 
 
 def _locks(items) -> Optional[dict]:
@@ -213,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
   if other is not None:  # the paper's summary.json stays as it was
     summary["robot"] = robot_summary(study, args.robot, args.tool, args.tip, _locks(args.lock),
                                      args.base)
+  if study.starting is not None:
+    summary["starting_gains"] = write_starting_gains(study, out)
   with open(os.path.join(out, "summary.json"), "w", encoding="utf-8") as f:
     json.dump(summary, f, indent=2)
   with open(os.path.join(out, "summary.md"), "w", encoding="utf-8") as f:

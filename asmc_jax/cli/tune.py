@@ -42,6 +42,10 @@ def add_parser(subparsers) -> None:
   parser.add_argument("--robot", default=None, metavar="NAME|FILE",
                       help="robot replacing the config's robot: a shipped model (irb120, ur5e, "
                            "panda) or an MJCF / URDF file (relative to the working directory)")
+  parser.add_argument("--init", default=None, metavar="FILE|NAME",
+                      help="initial gains from a gains file (relative to the working "
+                           "directory; e.g. OUT/starting_gains.json of `asmc paper --gains "
+                           "auto`) or a shipped set: replaces [init] file")
   parser.add_argument("--cpu-devices", type=int, default=None,
                       help="JAX devices the CPU is split into, each running its share of the "
                            "scenarios (default: one per core; no effect on a GPU)")
@@ -96,6 +100,13 @@ def run(args) -> int:
   entries = {}
   for assignment in args.set:
     entries = schema.merge(entries, schema.parse_assignment(assignment))
+  if args.init is not None:
+    from asmc_jax.io.gains import SHIPPED
+    if args.init not in SHIPPED and not os.path.isfile(args.init):
+      raise FileNotFoundError(f"--init {args.init}: no such file (nor a shipped set: "
+                              f"{', '.join(SHIPPED)})")
+    init = args.init if args.init in SHIPPED else os.path.abspath(args.init)
+    entries = schema.merge(entries, {"init": {"file": init}})
   set_dtype(_peek_dtype(args.config, args.quick, entries))
   configure_runtime(args.cpu_devices)
   from tqdm import tqdm

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from asmc_jax.control import controllers
+from asmc_jax.control import starting_gains
 from asmc_jax.model import paper
 from asmc_jax.model import trajectory
 from asmc_jax import validation
@@ -39,6 +40,7 @@ CONTROLLERS = ("SMC", "ASMC")
 TRACKING_BAND = paper.TRACKING_BAND
 MAX_PLANT_ERROR = 100.0  # a plant 101 x the nominal parameters
 PAPER_ROBOT = "irb120"  # the name of the paper's arm (``loaders.load_robot``)
+AUTO_GAINS = "auto"  # gains= value: ``starting_gains`` sized to the arm
 
 
 class CaseStudy(NamedTuple):
@@ -59,6 +61,8 @@ class CaseStudy(NamedTuple):
     notes: what the model file holds that the simulation ignores (loader's notes).
     is_paper: whether this is the paper's arm and reference, so that its claims
       are the paper's own rather than checked on another arm.
+    starting: the ``StartingGains`` of ``gains="auto"`` (what the rule chose and
+      why), else None.
   """
 
   labels: tuple[tuple[str, str], ...]
@@ -73,6 +77,7 @@ class CaseStudy(NamedTuple):
   q0: Optional[np.ndarray] = None
   notes: tuple[str, ...] = ()
   is_paper: bool = True
+  starting: Optional[starting_gains.StartingGains] = None
 
 
 class StudyArm(NamedTuple):
@@ -184,7 +189,8 @@ def uses_paper_reference(joint_range) -> bool:
   return ranges.shape[0] == paper.NUM_JOINTS and not np.isfinite(ranges).any()
 
 
-def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers.Gains]],
+def check_inputs(config: RolloutConfig,
+                 gains: Union[None, str, Mapping[str, controllers.Gains]],
                  plant_error, robot: RobotLike = None) -> None:
   """The checks of ``run_case_study``, without running anything.
 
@@ -211,6 +217,11 @@ def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers
       or not np.isfinite(plant_error) or not -1.0 < plant_error <= MAX_PLANT_ERROR):
     raise ValueError(f"plant_error={plant_error!r} is not allowed; it must be a finite number "
                      f"in (-1, {MAX_PLANT_ERROR}]")
+  if isinstance(gains, str):
+    if gains != AUTO_GAINS:
+      raise ValueError(f"gains={gains!r} is not allowed; give {AUTO_GAINS!r} or gains by "
+                       f"controller name {CONTROLLERS}")
+    gains = None
   for name, g in (gains or {}).items():
     validation.check_choice("gains key", name, CONTROLLERS)
     validation.check_gains(g, num_joints)
@@ -220,7 +231,7 @@ def check_inputs(config: RolloutConfig, gains: Optional[Mapping[str, controllers
 
 
 def run_case_study(config: RolloutConfig = RolloutConfig(),
-                   gains: Optional[Mapping[str, controllers.Gains]] = None,
+                   gains: Union[None, str, Mapping[str, controllers.Gains]] = None,
                    plant_error: float = paper.PLANT_ERROR,
                    error_fields=INERTIAL_FIELDS,
                    dtype=None, robot: RobotLike = None, joint_range=None,
@@ -230,7 +241,10 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   Args:
     config: rollout options (1 ms, 4 s, RK4, sat switching by default).
     gains: gains per controller name ("SMC", "ASMC"), leaves (n,); the
-      paper's (on every joint) by default.
+      paper's (on every joint) by default; ``"auto"``: both controllers'
+      ``starting_gains`` for this arm, plant, reference and step (a starting
+      point for an arm other than the paper's; ``CaseStudy.starting`` says
+      what it chose).
     plant_error: relative error of the plant parameters (0.1: "an error of
       10% in all parameters", as a factor 1.1).
     error_fields: which parameters carry the error (masses, centroids and
@@ -253,6 +267,16 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   dtype = model.mass.dtype
   n = model.num_joints
   plant = scale_parameters(model, 1.0 + plant_error, error_fields)
+  is_paper = arm.is_paper and reference is None
+  if reference is None:
+    reference = reference_for(arm.joint_range, dtype)
+  notes = arm.notes + speed_notes(reference, arm.joint_names, arm.velocity_limit)
+  starting = None
+  if isinstance(gains, str):  # check_inputs let only AUTO_GAINS through
+    starting = starting_gains.starting_gains(model, plant, reference, dt=config.dt,
+                                             horizon=config.horizon, dtype=dtype)
+    gains = {"SMC": starting.smc, "ASMC": starting.asmc}
+    notes += (starting_gains.describe(starting),)
   gains = dict({"SMC": controllers.paper_gains("smc", n, dtype),
                 "ASMC": controllers.paper_gains("asmc", n, dtype)}, **(gains or {}))
   gains = dict(zip(gains, controllers.same_structure(*gains.values())))
@@ -261,10 +285,6 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
   stacked = jax.tree.map(lambda *g: jnp.stack([jnp.asarray(x, dtype) for x in g]),
                          *[gains[name] for _, name in labels])
   fault = Fault(phi=phi, onset=jnp.zeros(len(labels), dtype))
-  is_paper = arm.is_paper and reference is None
-  if reference is None:
-    reference = reference_for(arm.joint_range, dtype)
-  notes = arm.notes + speed_notes(reference, arm.joint_names, arm.velocity_limit)
   q0 = trajectory.start(reference)
   result = simulate(plant, model, stacked, fault, reference, config, q0=q0)
   result = jax.device_get(result)
@@ -272,7 +292,7 @@ def run_case_study(config: RolloutConfig = RolloutConfig(),
                    config=config, plant_error=plant_error, robot_name=arm.name,
                    joint_names=arm.joint_names, joint_range=arm.joint_range,
                    reference=jax.device_get(reference), q0=np.asarray(q0), notes=notes,
-                   is_paper=is_paper)
+                   is_paper=is_paper, starting=starting)
 
 
 def summary_table(labels, result: RolloutResult) -> list[dict]:

@@ -22,6 +22,7 @@ import numpy as np
 from asmc_jax import validation
 from asmc_jax.control import controllers
 from asmc_jax.control.controllers import paper_gains
+from asmc_jax.io import gains as gains_io
 from asmc_jax.model import paper
 from asmc_jax.spec import schema, robot as spec_robot
 from asmc_jax.model.robot import INERTIAL_FIELDS
@@ -543,6 +544,29 @@ def _section(config: Mapping, name: str, allowed) -> dict:
   return table
 
 
+def _init_file(value, controller: str, num_joints: int, robot_name: str,
+               base_dir: Optional[str]) -> controllers.Gains:
+  """``init.file``: the ``controller``'s gains of a gains file (relative to the spec's
+  folder) or shipped set, e.g. the ``starting_gains.json`` of ``asmc paper --gains auto``."""
+  if not isinstance(value, str) or not value:
+    schema.fail("init.file", value, "it must be the path of a gains file or a shipped set's "
+                f"name {tuple(gains_io.SHIPPED)}")
+  path = value
+  if value not in gains_io.SHIPPED and not os.path.isabs(value):
+    path = os.path.join(base_dir or os.getcwd(), value)
+  if value not in gains_io.SHIPPED and not os.path.isfile(path):
+    schema.fail("init.file", value, f"there is no such file ({path}) nor shipped set "
+                f"{tuple(gains_io.SHIPPED)}")
+  try:
+    loaded = gains_io.load_gains(path, num_joints=num_joints, robot=robot_name)
+  except ValueError as err:
+    raise ValueError(f"init.file={value!r}: {err}") from None
+  if controller not in loaded:
+    schema.fail("init.file", value, f"it holds no {controller!r} gains (it has "
+                f"{sorted(loaded)})")
+  return loaded[controller]
+
+
 def _fields_of(cls) -> tuple[str, ...]:
   return tuple(f.name for f in dataclasses.fields(cls))
 
@@ -565,7 +589,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
       config's; default the working directory).
     robot: a shipped name or model file (relative to the working directory)
       replacing ``robot``.
-    overrides: a document merged over ``config`` after ``[quick]`` (``asmc tune
+    overrides: a document merged over ``config`` after ``[quick]``; one with an
+      ``init.file`` replaces the config's whole ``[init]`` (``asmc tune
       --set``; ``schema.parse_assignment``).
 
   Raises:
@@ -579,6 +604,8 @@ def spec_from_dict(config: Mapping, quick: bool = False,
     config = schema.merge(config, overrides)
   if extra:
     schema.check_keys("--set", extra, _SECTIONS[:-1] + _TOP)
+    if "file" in schema.table("init", extra.get("init", {})):  # a new start, whole
+      config.pop("init", None)
     config = schema.merge(config, extra)
   controller = config.get("controller", "asmc")
   validation.check_choice("controller", controller, CONTROLLERS)
@@ -594,8 +621,10 @@ def spec_from_dict(config: Mapping, quick: bool = False,
     rollout_cfg = RolloutConfig(**{"horizon": 2.0, **rollout_kw, "record_every": 0})
   except ValueError as err:  # RolloutConfig names its own fields; the spec's are rollout.*
     raise ValueError(f"rollout.{err}") from None
-  init_kw = _section(config, "init", controllers.Gains._fields)
+  init_kw = _section(config, "init", controllers.Gains._fields + ("file",))
   base = paper_gains(controller, num_joints=n)
+  if "file" in init_kw:
+    base = _init_file(init_kw.pop("file"), controller, n, robot_ref.name, base_dir)
   init = controllers.Gains(**{
       f: jnp.asarray(np.asarray(spec_robot.per_joint(f"init.{f}", init_kw[f], robot_ref), float))
       if f in init_kw else getattr(base, f)
