@@ -102,6 +102,35 @@ def test_the_chain_cut_at_a_tip_carries_the_gripper_as_payload(arm_file):
   _check_against_full_model(loaded.robot, [0, 1, 2], model.qpos0, arm_file)
 
 
+COUPLED_GRIPPER = GRIPPER_ARM.replace("</worldbody>", """</worldbody>
+  <tendon><fixed name="split"><joint joint="finger_left" coef="0.5"/>
+    <joint joint="finger_right" coef="0.5"/></fixed></tendon>
+  <equality><joint joint1="finger_left" joint2="finger_right"/></equality>
+  <actuator><motor name="m1" joint="j1"/><general name="grip" tendon="split"/></actuator>
+  <sensor><jointpos name="finger_pos" joint="finger_left"/></sensor>
+  <keyframe><key name="home" qpos="0 0.3 0.2 0.01 0.01"/></keyframe>""")
+
+
+def test_a_cut_drops_what_acts_on_the_welded_joints_only(tmp_path):
+  path = tmp_path / "coupled.xml"  # Menagerie's panda.xml couples its fingers so
+  path.write_text(COUPLED_GRIPPER)
+  loaded = aj.load_robot(path, tip="hand", dtype=jnp.float64)
+  assert loaded.joint_names == ("j1", "j2", "j3")
+  for note in ("tendons ['split'] dropped", "equality constraints ['finger_left=finger_right'] "
+               "dropped", "actuators ['grip'] dropped", "sensors ['finger_pos'] dropped",
+               "keyframes ['home'] dropped (their qpos holds the welded joints)",
+               "1 actuator(s) ignored"):
+    assert any(n.startswith(note) for n in loaded.notes), (note, loaded.notes)
+  model = mujoco.MjModel.from_xml_path(str(path))
+  _check_against_full_model(loaded.robot, [0, 1, 2], model.qpos0, path)
+  on_the_chain = COUPLED_GRIPPER.replace('<joint joint="finger_right" coef="0.5"/>',
+                                         '<joint joint="j3" coef="0.5"/>')
+  path.write_text(on_the_chain)
+  with pytest.raises(ValueError, match=r"tendon 'split' couples the chain's joints \['j3'\] "
+                     "with welded or locked ones; tendons are not supported"):
+    aj.load_robot(path, tip="hand")
+
+
 def test_a_locked_joint_is_frozen_at_its_angle(arm_file):
   loaded = aj.load_robot(arm_file, tip="hand", lock={"j2": 0.7}, dtype=jnp.float64)
   assert loaded.joint_names == ("j1", "j3")

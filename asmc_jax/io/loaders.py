@@ -51,6 +51,7 @@ its reference.
 MuJoCo is the optional dependency ``asmc-jax[mujoco]``.
 """
 
+import collections
 import contextlib
 import math
 import os
@@ -568,6 +569,57 @@ def _lock_joints(mujoco, spec, lock) -> list[str]:
   return notes
 
 
+def _drop_dependents(mujoco, spec, removed: set) -> list[str]:
+  """Deletes what acts only on the welded or locked joints ``removed`` (a gripper's
+  tendon, its equality constraint, actuators and sensors on them) and the keyframes, whose
+  qpos no longer fits; returns a note per kind. A tendon or constraint that also acts on
+  a joint of the chain stays, and the chain's checks refuse it."""
+  if not removed:
+    return []
+  dropped = collections.defaultdict(list)
+  tendons = set()
+  for tendon in list(spec.tendons):
+    path = list(tendon.path)  # a deleted joint's wrap targets None
+    wrapped = [None if w.target is None else w.target.name for w in path
+               if w.type == mujoco.mjtWrap.mjWRAP_JOINT]
+    name = tendon.name or f"#{tendon.id}"
+    if len(wrapped) == len(path) and set(wrapped) <= removed | {None}:
+      tendons.add(tendon.name)
+      dropped["tendon"].append(name)
+      spec.delete(tendon)
+    elif set(wrapped) & (removed | {None}):
+      kept = sorted(w for w in wrapped if w is not None and w not in removed)
+      raise ValueError(f"tendon {name!r} couples the chain's joints {kept} with welded or "
+                       "locked ones; tendons are not supported: cut or lock so that it acts "
+                       "on welded joints only, or remove it from the file")
+  gone = removed | tendons
+  for equality in list(spec.equalities):
+    names = {equality.name1, equality.name2} - {""}
+    if equality.type not in (mujoco.mjtEq.mjEQ_JOINT, mujoco.mjtEq.mjEQ_TENDON):
+      continue
+    if names <= gone:
+      dropped["equality constraint"].append(equality.name or "=".join(sorted(names)))
+      spec.delete(equality)
+    elif names & gone:
+      raise ValueError(f"equality constraint {equality.name or '='.join(sorted(names))!r} "
+                       f"couples {sorted(names - gone)} of the chain with welded or locked "
+                       "joints; equality constraints (closed chains) are not supported")
+  for actuator in list(spec.actuators):
+    if actuator.target in gone:
+      dropped["actuator"].append(actuator.name or actuator.target)
+      spec.delete(actuator)
+  for sensor in list(spec.sensors):
+    if sensor.objname in gone:
+      dropped["sensor"].append(sensor.name or sensor.objname)
+      spec.delete(sensor)
+  for key in list(spec.keys):
+    dropped["keyframe"].append(key.name or f"#{key.id}")
+    spec.delete(key)
+  return [f"{kind}s {names} dropped (they acted on welded joints only)" if kind != "keyframe"
+          else f"keyframes {names} dropped (their qpos holds the welded joints)"
+          for kind, names in dropped.items()]
+
+
 @contextlib.contextmanager
 def _mujoco_warnings(mujoco, into: list):
   """Collects MuJoCo's warnings (printed to stderr by default) into ``into``."""
@@ -607,6 +659,7 @@ def _compile_quietly(mujoco, source, is_path: bool, tip, lock, base):
   for mesh in list(spec.meshes):
     spec.delete(mesh)
   cut = []
+  joints_before = set(_joint_names(spec))
   if base is not None:
     welded = _cut_at_base(spec, base, tip)
     if welded:
@@ -617,6 +670,7 @@ def _compile_quietly(mujoco, source, is_path: bool, tip, lock, base):
       cut.append(f"cut at body {tip!r}: joints {welded} welded at the file's pose")
   if lock:
     cut.extend(_lock_joints(mujoco, spec, lock))
+  cut.extend(_drop_dependents(mujoco, spec, joints_before - set(_joint_names(spec))))
   try:
     model = spec.compile()
   except ValueError as err:
