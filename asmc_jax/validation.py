@@ -14,12 +14,13 @@ Limits on finite but absurd numbers (each names the bad value when exceeded):
   ``INERTIA_RTOL`` (times the dtype's epsilon) of the largest moment.
 """
 
-import numbers
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from asmc_jax.checks import (check_choice, check_finite_scalar, check_int,  # the scalars
+                             check_positive_scalar, fail, is_finite, is_number)
 from asmc_jax.model import chain as chain_lib
 from asmc_jax.model import world as world_lib
 
@@ -41,27 +42,6 @@ def _is_traced(x) -> bool:
 
 def _dtype(x) -> np.dtype:
   return np.dtype(x.dtype) if hasattr(x, "dtype") else np.result_type(x)
-
-
-def check_positive_scalar(name: str, value) -> None:
-  if (not isinstance(value, numbers.Real) or isinstance(value, bool)
-      or not np.isfinite(value) or value <= 0):
-    raise ValueError(f"{name}={value!r} is not allowed; it must be a finite number > 0")
-
-
-def check_finite_scalar(name: str, value) -> None:
-  if not isinstance(value, numbers.Real) or not np.isfinite(value):
-    raise ValueError(f"{name}={value!r} is not allowed; it must be a finite number")
-
-
-def check_int(name: str, value, minimum: int) -> None:
-  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-    raise ValueError(f"{name}={value!r} is not allowed; it must be an integer >= {minimum}")
-
-
-def check_choice(name: str, value, allowed) -> None:
-  if value not in allowed:
-    raise ValueError(f"{name}={value!r} is not allowed; choose one of {tuple(allowed)}")
 
 
 def _first_bad(values: np.ndarray, bad: np.ndarray):

@@ -15,8 +15,8 @@ PACKAGE = pathlib.Path(asmc_jax.__file__).parent
 # below it, never one above (the CLI sits on top and nothing imports it).
 LAYERS = ("model", "dynamics", "control", "io", "plants", "engines", "spec",
           "sweep", "tuning", "studies", "viz", "cli")
-# Shared modules every stage may use (they import only ``model``).
-SHARED = ("asmc_jax.validation", "asmc_jax.runtime")
+# Shared modules every stage may use (they import only ``model`` and each other).
+SHARED = ("asmc_jax.checks", "asmc_jax.validation", "asmc_jax.runtime")
 
 
 def _modules() -> dict[str, pathlib.Path]:
@@ -113,7 +113,7 @@ def test_no_stage_imports_a_stage_above_it():
 def test_shared_modules_import_only_the_model():
   graph = _graph()
   for module in SHARED:
-    assert {_stage(m) for m in graph[module]} <= {"model"}, graph[module]
+    assert {_stage(m) for m in graph[module] if m not in SHARED} <= {"model"}, graph[module]
 
 
 def test_nothing_below_the_cli_imports_it():

@@ -20,17 +20,12 @@ import os
 import tomllib
 from typing import Any, Callable, Mapping
 
+from asmc_jax import checks
 from asmc_jax.model import paper
 
 
-def fail(key: str, value, allowed: str):
-  """Raises the one error of every check: ``key=value is not allowed; allowed``."""
-  raise ValueError(f"{key}={value!r} is not allowed; {allowed}")
-
-
-def is_number(value) -> bool:
-  """A real number, not a bool."""
-  return isinstance(value, numbers.Real) and not isinstance(value, bool)
+fail = checks.fail
+is_number = checks.is_number
 
 
 def table(key: str, value) -> dict:
@@ -51,7 +46,7 @@ def check_keys(key: str, table_: Mapping, allowed, context: str = "") -> None:
 
 def number(key: str, value, low=-math.inf, high=math.inf, low_open=False) -> float:
   """A finite number in [low, high] ((low, high] if ``low_open``)."""
-  if not is_number(value) or not math.isfinite(value):
+  if not is_number(value) or not checks.is_finite(value):
     fail(key, value, "it must be a finite number")
   if value < low or value > high or (low_open and value == low):
     bracket = "(" if low_open else "["
@@ -60,23 +55,20 @@ def number(key: str, value, low=-math.inf, high=math.inf, low_open=False) -> flo
 
 
 def positive(key: str, value) -> float:
-  """A finite number > 0."""
-  if not is_number(value) or not math.isfinite(value) or value <= 0:
-    fail(key, value, "it must be a finite number > 0")
+  """A finite number > 0 (``checks.check_positive_scalar``)."""
+  checks.check_positive_scalar(key, value)
   return float(value)
 
 
 def integer(key: str, value, minimum: int) -> int:
-  """An integer >= ``minimum`` (not a bool)."""
-  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-    fail(key, value, f"it must be an integer >= {minimum}")
+  """An integer >= ``minimum``, not a bool (``checks.check_int``)."""
+  checks.check_int(key, value, minimum)
   return int(value)
 
 
 def choice(key: str, value, allowed) -> Any:
-  """One of ``allowed``."""
-  if isinstance(value, (list, dict)) or value not in allowed:
-    fail(key, value, f"choose one of {tuple(allowed)}")
+  """One of ``allowed`` (``checks.check_choice``)."""
+  checks.check_choice(key, value, allowed)
   return value
 
 
