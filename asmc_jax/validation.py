@@ -180,6 +180,8 @@ def _check_chain(name: str, robot) -> None:
   shapes = {"rotation": (n, 3, 3), "translation": (n, 3), "mass": (n,), "com": (n, 3),
             "inertia": (n, 3, 3), "gravity": (), "tool_rotation": (3, 3),
             "tool_translation": (3,)}
+  if robot.armature is not None:
+    shapes["armature"] = (n,)
   for field, shape in shapes.items():
     value = np.shape(getattr(robot, field))
     if value[len(value) - len(shape):] != shape or len(value) < len(shape):
@@ -188,6 +190,8 @@ def _check_chain(name: str, robot) -> None:
   check_batch_axes(name, robot, list(chain_lib.UNBATCHED_NDIM))
   check_finite(name, robot)
   check_positive(f"{name}.mass", robot.mass)
+  if robot.armature is not None:
+    check_nonnegative(f"{name}.armature", robot.armature)
   check_nonnegative(f"{name}.gravity", robot.gravity)
   check_inertia(f"{name}.inertia", robot.inertia)
   check_rotation(f"{name}.rotation", robot.rotation)

@@ -1,8 +1,10 @@
 """The engines on a ``SerialChain``: fused against XLA, and a DH robot's chain against the robot.
 
 * ``simulate_fused`` (its XLA form, and 3 steps in Pallas' interpreter) and
-  ``simulate`` agree on the 7-joint Panda chain loaded from its URDF, started
-  on its range reference (``range_reference``, ``trajectory.start``);
+  ``simulate`` agree on the 7-joint Panda chain loaded from its URDF, given a
+  rotor armature per joint (the URDF has none; Menagerie's files do) and
+  started on its range reference (``range_reference``, ``trajectory.start``),
+  and so do their gradients, which central differences confirm for the armature;
 * ``simulate`` on ``from_dh(irb120())`` equals ``simulate`` on ``irb120()``
   under the paper's plant error (``scale_parameters(robot, 1.1)``): the chain
   form of the dynamics and of the parameter error are the DH ones.
@@ -19,6 +21,9 @@ from asmc_jax.model import trajectory
 
 TOLERANCE = dict(rtol=1e-10, atol=1e-13)  # float64 metrics, engine against engine
 BATCH = 2
+ARMATURE = jnp.linspace(0.02, 0.1, 7)  # kg m^2, about the Menagerie Panda's 0.1
+GRAD_RTOL = 1e-8  # float64, fused adjoint vs XLA reverse mode
+FD_RTOL = 1e-6  # central differences, step 1e-6
 
 
 def _tile(tree, batch=BATCH):
@@ -39,7 +44,7 @@ def _assert_metrics_equal(got, expected):
 def panda_inputs():
   """(plant, model, gains, fault, reference), each batched over B = 2, and q0: (B, 7)."""
   loaded = aj.load_robot("panda", dtype=jnp.float64)
-  nominal = loaded.robot
+  nominal = loaded.robot._replace(armature=ARMATURE)
   plant = jax.vmap(lambda s: aj.scale_parameters(nominal, s))(jnp.array([1.1, 0.9]))
   reference = aj.range_reference(loaded.joint_range, dtype=jnp.float64)
   gains = aj.asmc_gains(num_joints=7, dtype=jnp.float64)
@@ -67,6 +72,46 @@ def test_fused_interpret_equals_simulate_on_a_panda_chain(panda_inputs):
   got = fused.simulate_fused(*inputs, config=config, q0=q0, block=2,
                              backend="interpret").metrics
   _assert_metrics_equal(got, expected)
+
+
+def _three_links(tree):
+  """The first three joints of the Panda's inputs (the gradient's compile grows fast with n)."""
+  def cut(x):
+    if x.ndim >= 2 and x.shape[1] == 7:
+      return x[:, :3]
+    return x
+  return jax.tree.map(cut, tree)
+
+
+def _grad_loss(simulate, inputs, q0, config, wrt):
+  plant, model, gains, fault, reference = inputs
+
+  def loss(wrt):
+    merged = gains._replace(alpha=wrt["alpha"])
+    metrics = simulate(plant._replace(armature=wrt["armature"]), model, merged, fault,
+                       reference, config=config, q0=q0).metrics
+    return jnp.sum(metrics.ise) + jnp.sum(metrics.soft_max_error)
+  return jax.jit(jax.value_and_grad(loss))(wrt)
+
+
+def test_gradients_through_a_chain_with_armature_agree(panda_inputs):
+  inputs, q0 = _three_links(panda_inputs)
+  config = aj.RolloutConfig(horizon=0.02, transient=0.005, record_every=0)
+  wrt = {"alpha": inputs[2].alpha, "armature": inputs[0].armature}
+  value, expected = _grad_loss(aj.simulate, inputs, q0, config, wrt)
+  fused_xla = lambda *a, **k: fused.simulate_fused(*a, **k, backend="xla", validate=False)
+  fused_value, got = _grad_loss(fused_xla, inputs, q0, config, wrt)
+  np.testing.assert_allclose(float(fused_value), float(value), rtol=GRAD_RTOL)
+  for name in wrt:
+    np.testing.assert_allclose(got[name], expected[name], rtol=GRAD_RTOL,
+                               atol=GRAD_RTOL * np.abs(expected[name]).max(), err_msg=name)
+  assert np.all(np.abs(np.asarray(expected["armature"])) > 0)
+  step, direction = 1e-6, np.array([1.0, -0.5, 0.25])
+  shifted = lambda sign: _grad_loss(aj.simulate, inputs, q0, config, dict(
+      wrt, armature=wrt["armature"] + sign * step * direction))[0]
+  central = (float(shifted(1.0)) - float(shifted(-1.0))) / (2 * step)
+  directional = float(np.sum(np.asarray(expected["armature"]) * direction))
+  np.testing.assert_allclose(directional, central, rtol=FD_RTOL)
 
 
 def test_simulate_on_the_chain_of_a_dh_robot_equals_simulate_on_the_robot():

@@ -51,7 +51,8 @@ SYNTHETIC = """
           <inertial pos="0.01 0.02 0.03" quat="0.5 0.5 0.5 0.5" mass="0.7"
                     diaginertia="0.01 0.02 0.025"/>
           <body name="l2" pos="0 0.1 0.05">
-            <joint name="j2" axis="1 1 0" ref="0.4" pos="0.01 0 0" range="-0.5 1.5"/>
+            <joint name="j2" axis="1 1 0" ref="0.4" pos="0.01 0 0" range="-0.5 1.5"
+                   armature="0.05"/>
             <inertial pos="0.1 0 0.02" quat="0.7 0.1 0.6 -0.2" mass="1.5"
                       diaginertia="0.02 0.025 0.03"/>
             <body name="l3" pos="0.3 0 0" axisangle="0 0 1 0.5">
@@ -59,7 +60,7 @@ SYNTHETIC = """
               <inertial pos="0.02 0.03 0.1" mass="0.9"
                         fullinertia="0.004 0.005 0.003 0.0002 0.0001 -0.0003"/>
               <body name="l4" pos="0.05 0 0.2" quat="0.6 0 0.8 0">
-                <joint name="j4" axis="1e-8 0 -1" ref="-0.3"/>
+                <joint name="j4" axis="1e-8 0 -1" ref="-0.3" armature="0.012"/>
                 <inertial pos="0 0.01 0.05" quat="0.9 0 0 0.4" mass="0.5"
                           diaginertia="0.001 0.002 0.0025"/>
                 <body name="tip" pos="0.01 0 0.08" euler="0.3 0 0">
@@ -187,7 +188,9 @@ def test_irb120_from_its_mjcf_equals_the_dh_robot(irb120_file):
 
 
 def test_synthetic_mjcf_equals_mujoco_c():
+  """SYNTHETIC's joints 2 and 4 have an armature: it is in M and in the torques."""
   loaded = aj.from_mjcf(SYNTHETIC)
+  np.testing.assert_allclose(loaded.armature, [0.0, 0.05, 0.0, 0.012], rtol=0, atol=0)
   model = mujoco.MjModel.from_xml_string(SYNTHETIC)
   assert model.nv == loaded.num_joints == 4
   q, qd, qdd = _states(4, seed=4)
@@ -235,6 +238,8 @@ def test_load_robot_of_a_file_gives_joint_names_and_ranges(tmp_path):
   assert loaded.notes == ("body 'spacer' (0.7 kg) is welded into link 'l1'",
                           "body 'tip' (0.2 kg) is welded into link 'l4'",
                           "tool frame: site 'tool'",
+                          "joint armature [0.0, 0.05, 0.0, 0.012] kg m^2 (rotor inertia) is "
+                          "in M(q), on its diagonal",
                           "joint ranges are read for the reference only, never enforced",
                           "joints ['j3', 'j4'] have no range (unlimited)")
 
@@ -333,7 +338,9 @@ def test_notes_list_what_the_chain_ignores(tmp_path):
   path.write_text(_arm('<joint name="j2" axis="0 1 0" damping="0.5" armature="0.01"/>'))
   notes = aj.load_robot(path).notes
   assert "joint damping [0.0, 0.5] is ignored" in notes
-  assert "joint armature [0.0, 0.01] is ignored" in notes
+  assert ("joint armature [0.0, 0.01] kg m^2 (rotor inertia) is in M(q), on its diagonal"
+          in notes)
+  np.testing.assert_allclose(aj.load_robot(path).robot.armature, [0.0, 0.01])
   path.write_text(_arm())
   assert aj.load_robot(path).notes[0] == (
       "tool frame: the last joint's frame (no tool site or body found)")

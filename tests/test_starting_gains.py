@@ -65,12 +65,18 @@ def test_the_gains_keep_the_rules_relations():
   assert np.all(rate * DT >= sg.LAYER_RATE - 1e-12)
   assert np.all(rate * DT <= sg.MAX_LAYER_RATE + 1e-12)
   assert np.all(alpha >= sg.MIN_ALPHA) and np.all(alpha <= rate / 4 + 1e-9)
-  np.testing.assert_allclose(k * starting.effective_gain, sg.MARGIN * starting.disturbance)
+  covered = k * starting.effective_gain
+  assert np.all(covered >= sg.MARGIN * starting.disturbance * (1 - 1e-12))
+  start_rate = np.abs(np.asarray(reference.at(jnp.float64(0.0))[1]))
+  assert np.all(k >= start_rate / sg.REACH_TIME * (1 - 1e-12))
+  np.testing.assert_allclose(np.minimum(covered / (sg.MARGIN * starting.disturbance),
+                                        k * sg.REACH_TIME / start_rate), 1.0)
   assert np.all(np.asarray(smc.delta) == 0)
   np.testing.assert_allclose(np.asarray(asmc.psi0), k)
   np.testing.assert_allclose(np.asarray(asmc.psi_max) * DT / a, sg.ADAPTIVE_RATE)
   np.testing.assert_allclose(np.asarray(asmc.delta), rate / sg.ADAPTATION_TIME)
-  np.testing.assert_allclose(starting.predicted_error, a / (sg.MARGIN * alpha))
+  np.testing.assert_allclose(starting.predicted_error,
+                             starting.disturbance / (starting.effective_gain * rate * alpha))
   # The UR5e's wrist needs lambda at its cap: its predicted error says so.
   assert np.all(starting.predicted_error[:3] <= sg.TARGET_ERROR * (1 + 1e-9))
   assert np.all(starting.predicted_error[3:] > sg.TARGET_ERROR)

@@ -17,23 +17,26 @@ through an effective gain kappa_i = min_t diag(M_plant^-1 Phi M_hat)_ii (about
 phi / (1 + plant error)). The rule (all choices of this project, the paper is
 silent; each is an argument):
 
-* SMC switching gain k_i = ``margin`` U_i / kappa_i, at least ``min_switching``.
-* In the boundary layer the loop is s' = d - kappa (k / a) s: |s| <= a / margin,
-  and e follows s through e' = -alpha e + s, so |e| <= a / (margin alpha) =
-  U / (kappa lambda alpha) with lambda = k / a the layer's rate. The surface
+* SMC switching gain k_i = ``margin`` U_i / kappa_i, and at least |s_i(0)| /
+  ``reach_time``, so that the loop reaches the boundary layer from the study's
+  start (q(0) = q_d(0), at rest: s(0) = q'_d(0)) within that time (a quarter of
+  the paper's 1 s transient), and at least ``min_switching``.
+* In the boundary layer the loop is s' = d - kappa (k / a) s: |s| <= a U /
+  (kappa k), and e follows s through e' = -alpha e + s, so |e| <= U / (kappa
+  lambda alpha) with lambda = k / a the layer's rate. The surface
   is kept slower than the layer (alpha <= lambda / 4), so meeting |e| <=
   e_target (``target_error``) asks lambda_i >= sqrt(4 U_i / (kappa_i e_target)).
   lambda_i is that, clipped to [``layer_rate``, ``max_layer_rate``] / dt:
   dt k / a = 0.15 is the paper's SMC (1 ms, k = 30, a = 0.2), 0.5 a quarter of
   the sampled layer's limit of 2.
-* Boundary layer a_i = k_i / lambda_i; surface slope alpha_i = a_i / (margin
-  e_target), within [15 (the paper's), lambda_i / 4].
+* Boundary layer a_i = k_i / lambda_i; surface slope alpha_i = U_i / (kappa_i
+  lambda_i e_target), within [15 (the paper's), lambda_i / 4].
 * ASMC: psi_hat(0) = k_i (the adaptation starts where SMC is), delta_i =
   lambda_i / ``adaptation_time`` (the paper's 300 at lambda = 150 1/s and
   0.5 s), and psi_max_i = ``adaptive_rate`` a_i / dt (dt psi / a <= 1: half the
   sampled layer's limit), at least k_i.
 
-``StartingGains.predicted_error`` is the rule's own bound a / (margin alpha)
+``StartingGains.predicted_error`` is the rule's own bound U / (kappa lambda alpha)
 (more than e_target where lambda or alpha is at its cap); it is a design
 estimate of the continuous loop, not a guarantee of the sampled one.
 """
@@ -55,6 +58,7 @@ MAX_LAYER_RATE = 0.5
 ADAPTIVE_RATE = 0.5  # dt psi_max / a: the discrete-time margin the tuner checks (limit 2)
 TARGET_ERROR = 0.5 * paper.TRACKING_BAND  # 2.5 mrad
 ADAPTATION_TIME = 0.5  # s: the paper's delta = 300 at lambda = 150 1/s
+REACH_TIME = 0.25  # s: a quarter of the paper's transient (claims are judged after 1 s)
 MIN_SWITCHING = 1.0  # rad/s^2
 MIN_ALPHA = paper.ALPHA
 NUM_SAMPLES = 400  # points of the reference the maxima are taken over
@@ -68,7 +72,7 @@ class StartingGains(NamedTuple):
     asmc: adaptive SMC gains (eqs. 8, 11), with ``psi_max``.
     disturbance: U, the acceleration the switching term must cancel [rad/s^2].
     effective_gain: kappa, the share of the switching term the plant receives.
-    predicted_error: a / (margin alpha), the rule's bound on |e| in the layer [rad].
+    predicted_error: U / (kappa lambda alpha), the rule's bound on |e| in the layer [rad].
     design_phi: the degradation the gains cover, eq. (2).
   """
 
@@ -124,7 +128,8 @@ def starting_gains(model, plant, reference, dt: float = paper.DT,
                    adaptation_time: float = ADAPTATION_TIME,
                    min_switching: float = MIN_SWITCHING,
                    max_layer_rate: float = MAX_LAYER_RATE,
-                   adaptive_rate: float = ADAPTIVE_RATE, dtype=None) -> StartingGains:
+                   adaptive_rate: float = ADAPTIVE_RATE,
+                   reach_time: float = REACH_TIME, dtype=None) -> StartingGains:
   """Gains sized to an arm's dynamics along its reference (the module docstring's rule).
 
   Args:
@@ -142,6 +147,8 @@ def starting_gains(model, plant, reference, dt: float = paper.DT,
     min_switching: the smallest switching gain [rad/s^2], > 0.
     max_layer_rate: the largest dt k / a a joint is given, in (0, 1].
     adaptive_rate: dt psi_max / a, the bound of the adaptive gain, in (0, 1.5].
+    reach_time: seconds to reach the layer from s(0) = q'_d(0) (the rollout starts at
+      q_d(0), at rest), > 0.
     dtype: dtype of the gains; the model's if None.
 
   Raises:
@@ -159,6 +166,7 @@ def starting_gains(model, plant, reference, dt: float = paper.DT,
   min_switching = _positive("min_switching", min_switching)
   max_layer_rate = _positive("max_layer_rate", max_layer_rate, 1.0)
   adaptive_rate = _positive("adaptive_rate", adaptive_rate, 1.5)
+  reach_time = _positive("reach_time", reach_time)
   phi = np.asarray(design_phi, float)
   if phi.ndim > 1 or (phi.ndim == 1 and phi.shape != (model.num_joints,)) or not (
       np.all(np.isfinite(phi)) and np.all(phi > 0) and np.all(phi <= 1)):
@@ -171,9 +179,13 @@ def starting_gains(model, plant, reference, dt: float = paper.DT,
                      "starting gains; check the robot's inertias")
   needed = np.sqrt(4.0 * disturbance / (kappa * target_error))
   rate = np.clip(needed, layer_rate / dt, max(layer_rate, max_layer_rate) / dt)
-  switching = np.maximum(margin * disturbance / kappa, min_switching)
+  start_rate = np.abs(np.asarray(reference.at(jnp.zeros((), jnp.asarray(model.mass).dtype))[1],
+                                 float))
+  switching = np.maximum.reduce([margin * disturbance / kappa, start_rate / reach_time,
+                                 np.full_like(disturbance, min_switching)])
   boundary = switching / rate
-  alpha = np.clip(boundary / (margin * target_error), MIN_ALPHA, np.maximum(MIN_ALPHA, rate / 4))
+  layer_error = disturbance / (kappa * rate)  # |s| <= a U / (kappa k) in the layer
+  alpha = np.clip(layer_error / target_error, MIN_ALPHA, np.maximum(MIN_ALPHA, rate / 4))
   dtype = dtype or jnp.asarray(model.mass).dtype
   as_leaf = lambda x: jnp.asarray(x, dtype)
   smc = Gains(alpha=as_leaf(alpha), boundary=as_leaf(boundary), psi0=as_leaf(switching),
@@ -182,7 +194,7 @@ def starting_gains(model, plant, reference, dt: float = paper.DT,
                delta=as_leaf(rate / adaptation_time),
                psi_max=as_leaf(np.maximum(adaptive_rate * boundary / dt, switching)))
   return StartingGains(smc=smc, asmc=asmc, disturbance=disturbance, effective_gain=kappa,
-                       predicted_error=boundary / (margin * alpha),
+                       predicted_error=layer_error / alpha,
                        design_phi=np.broadcast_to(phi, alpha.shape))
 
 

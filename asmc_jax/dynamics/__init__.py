@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax.model.chain import SerialChain
-from asmc_jax.dynamics.arm import Arm, ChainArm, as_arm, body_inertias, placements, prepare
+from asmc_jax.dynamics.arm import (Arm, ChainArm, armature_of, as_arm, body_inertias, placements,
+                                   prepare)
 from asmc_jax.dynamics.kinematics import link_frames, tool_position, twist_rot_z
 from asmc_jax.dynamics.linalg import cholesky_solve
 from asmc_jax.model.robot import Robot
@@ -76,7 +77,7 @@ def inverse_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
     q, qd, qdd: (n,) joint angles, rates and accelerations.
 
   Returns:
-    tau: (n,) M(q) qdd + C(q, qd) qd + g(q) [N m].
+    tau: (n,) M(q) qdd + C(q, qd) qd + g(q) [N m]; a chain's armature is in M.
   """
   with jax.named_scope("rnea"):
     arm = as_arm(robot)
@@ -111,7 +112,9 @@ def inverse_dynamics(robot: RobotLike, q: jax.Array, qd: jax.Array,
                 + jnp.cross(position[i + 1], child_force))
       force = forces[i] + child_force
       tau[i] = moment[2]
-    return jnp.stack(tau)
+    armature = armature_of(arm)
+    tau = jnp.stack(tau)
+    return tau if armature is None else tau + armature * qdd
 
 
 def _skew_sq(p: jax.Array) -> jax.Array:
@@ -159,7 +162,9 @@ def mass_matrix(robot: RobotLike, q: jax.Array) -> jax.Array:
         force = rotation[j + 1] @ force
         moment = rotation[j + 1] @ moment + jnp.cross(position[j + 1], force)
         entries[i][j] = entries[j][i] = moment[2]
-    return jnp.stack([jnp.stack(row) for row in entries])
+    mass_matrix_ = jnp.stack([jnp.stack(row) for row in entries])
+    armature = armature_of(arm)
+    return mass_matrix_ if armature is None else mass_matrix_ + jnp.diag(armature)
 
 
 def bias_forces(robot: RobotLike, q: jax.Array, qd: jax.Array) -> jax.Array:

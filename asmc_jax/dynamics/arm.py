@@ -76,8 +76,10 @@ def prepare(robot):
   ``vmap`` it for a batch.
   """
   if isinstance(robot, SerialChain):
+    armature = jnp.zeros_like(robot.mass) if robot.armature is None else robot.armature
     return ChainArm(rotation=robot.rotation, translation=robot.translation, mass=robot.mass,
-                    com=robot.com, inertia=robot.inertia, gravity=robot.gravity)
+                    com=robot.com, inertia=robot.inertia, gravity=robot.gravity,
+                    armature=armature)
   twist = parent_dh(robot.dh_alpha)
   mass, com, inertia = body_inertias(robot)
   return Arm(theta_offset=robot.theta_offset, cos_twist=jnp.cos(twist),
@@ -170,8 +172,8 @@ class ChainArm(NamedTuple):
   """A ``SerialChain`` prepared for the recursions: the fields they read.
 
   Leaves are arrays (per link: ``rotation`` (n, 3, 3), ``translation`` and
-  ``com`` (n, 3), ``inertia`` (n, 3, 3), ``mass`` (n,)) or nested tuples of
-  scalars of the same layout (the fused engine's columns). See
+  ``com`` (n, 3), ``inertia`` (n, 3, 3), ``mass`` and ``armature`` (n,)) or nested
+  tuples of scalars of the same layout (the fused engine's columns). See
   ``asmc_jax.model.chain.SerialChain`` for the frames.
   """
 
@@ -181,6 +183,12 @@ class ChainArm(NamedTuple):
   com: jax.Array
   inertia: jax.Array
   gravity: jax.Array
+  armature: jax.Array
+
+
+def armature_of(arm):
+  """The (n,) armature of a prepared arm (a ``ChainArm``'s), or None (a DH ``Arm``: 0)."""
+  return getattr(arm, "armature", None)
 
 
 def _mul(a, b):

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from asmc_jax.dynamics import linalg
-from asmc_jax.dynamics.arm import Arm, placements
+from asmc_jax.dynamics.arm import Arm, armature_of, placements
 from asmc_jax.dynamics.vectors import JointVector, add, cross, mat_vec, scale
 
 
@@ -61,7 +61,15 @@ def rnea(arm: Arm, joints, qd, qdd) -> list:
     moment = add(add(moments[i], j.to_parent(moment)), j.offset_cross(child_force))
     force = add(forces[i], child_force)
     tau[i] = moment[2]
+  armature = armature_of(arm)
+  if armature is not None and qdd is not None:
+    tau = [t if _is_zero(a) else t + a * acc for t, a, acc in zip(tau, armature, qdd)]
   return tau
+
+
+def _is_zero(value) -> bool:
+  """A Python-number 0 (a ``ChainStructure``'s folded entry): nothing to add."""
+  return isinstance(value, (int, float)) and value == 0
 
 
 def crba(arm: Arm, joints) -> list:
@@ -99,6 +107,11 @@ def crba(arm: Arm, joints) -> list:
       force = j.to_parent(force)
       moment = add(j.to_parent(moment), j.offset_cross(force))
       entries[i][k] = entries[k][i] = moment[2]
+  armature = armature_of(arm)
+  if armature is not None:
+    for i, a in enumerate(armature):
+      if not _is_zero(a):
+        entries[i][i] = entries[i][i] + a
   return entries
 
 

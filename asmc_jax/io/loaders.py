@@ -39,8 +39,9 @@ Refused, with an error naming the element (and, for a joint that is not a
 hinge or a tree, the ``tip=`` that would cut it off): free, ball and slide
 joints, more than one joint in a body, a tree (two links below one), equality constraints
 (closed chains), tendons, and a body whose inertia MuJoCo would take from mesh
-geoms (meshes are dropped: give the body an ``<inertial>``). Ignored, and
-listed in ``LoadedRobot.notes``: joint damping, armature, friction loss,
+geoms (meshes are dropped: give the body an ``<inertial>``). A joint's armature
+(rotor inertia) is read into ``SerialChain.armature``. Ignored, and
+listed in ``LoadedRobot.notes``: joint damping, friction loss,
 springs, gravity compensation, actuators and joint limits (the ranges are
 returned for the reference, never enforced), geoms (the inertias come from
 the bodies' inertials as MuJoCo compiled them). MuJoCo's compiler warnings
@@ -341,7 +342,10 @@ def _joint_ref(model, b: int) -> float:
 
 def _notes(mujoco, model) -> tuple[str, ...]:
   notes = []
-  for label, values in (("damping", model.dof_damping), ("armature", model.dof_armature),
+  if np.any(np.asarray(model.dof_armature) != 0):
+    notes.append(f"joint armature {np.asarray(model.dof_armature).tolist()} kg m^2 (rotor "
+                 "inertia) is in M(q), on its diagonal")
+  for label, values in (("damping", model.dof_damping),
                         ("friction loss", model.dof_frictionloss),
                         ("stiffness", model.jnt_stiffness)):
     if np.any(np.asarray(values) != 0):
@@ -405,10 +409,11 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
   tool_frame = parent_anchor.inverse() @ tool_in_link
   notes.append(f"tool frame: {tool_label}")
   _check_finite("the tool frame", position=tool_frame.pos, orientation=tool_frame.rot)
+  joints = [int(model.body_jntadr[b]) for b in links]
+  armature = np.array([model.dof_armature[model.jnt_dofadr[j]] for j in joints], float)
   result = chain_lib.chain(np.stack(rotation), np.stack(translation), np.array(mass),
                            np.stack(com), np.stack(inertia), gravity, tool_frame.rot,
-                           tool_frame.pos, dtype=dtype)
-  joints = [int(model.body_jntadr[b]) for b in links]
+                           tool_frame.pos, armature=armature, dtype=dtype)
   names = tuple(_name(mujoco, model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints)
   ranges = np.array([model.jnt_range[j] if model.jnt_limited[j] else (-np.inf, np.inf)
                      for j in joints], float)

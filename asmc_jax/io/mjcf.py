@@ -248,7 +248,7 @@ def to_mjcf(robot, name: str = "robot", actuators: bool = True) -> str:
   """An MJCF document of ``robot`` with its concrete parameter values.
 
   Bodies nest along the chain (a ``Robot``'s DH frames B_i or a
-  ``SerialChain``'s joint frames J_i), one hinge (no limit, damping or
+  ``SerialChain``'s joint frames J_i), one hinge (no limit or damping; a chain's
   armature) per body about its local z; the inertias come from
   ``<inertial>`` only (``inertiafromgeom="false"``); the geoms are massless
   visual capsules from each joint to the next with collisions off, and the
@@ -279,6 +279,8 @@ def to_mjcf(robot, name: str = "robot", actuators: bool = True) -> str:
     # traced by an enclosing vmap.
     inertial = jax.tree.map(np.asarray, principal_inertias(robot64, jnp.linalg.eigh))
   ends = np.concatenate([place.pos[1:], tool_pos[None]])  # the next joint (or tool) in body i
+  armature = getattr(robot, "armature", None)
+  armature = np.zeros(n) if armature is None else np.asarray(armature, float)
   lines = [
       f'<mujoco model="{name}">',
       '  <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>',
@@ -297,7 +299,7 @@ def to_mjcf(robot, name: str = "robot", actuators: bool = True) -> str:
         f'{indent}<body name="link{i + 1}" pos="{_fmt(place.pos[i])}" '
         f'quat="{_fmt(place.quat[i])}">',
         f'{indent}  <joint name="joint{i + 1}" type="hinge" axis="0 0 1" '
-        'pos="0 0 0" limited="false" damping="0" armature="0"/>',
+        f'pos="0 0 0" limited="false" damping="0" armature="{float(armature[i])!r}"/>',
         f'{indent}  <inertial pos="{_fmt(inertial.pos[i])}" '
         f'quat="{_fmt(inertial.quat[i])}" mass="{float(inertial.mass[i])!r}" '
         f'diaginertia="{_fmt(inertial.diag[i])}"/>',

@@ -23,6 +23,8 @@ def _from_chain(pin, chain: SerialChain):
     parent = joint
   tool = pin.SE3(arr(chain.tool_rotation), arr(chain.tool_translation))
   model.addFrame(pin.Frame("tool", parent, 0, tool, pin.FrameType.OP_FRAME))
+  if chain.armature is not None:
+    model.armature = arr(chain.armature)
   return model
 
 

@@ -20,7 +20,7 @@ Every function of ``asmc_jax.dynamics`` and every engine takes a ``Robot`` or
 a ``SerialChain``.
 """
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +41,8 @@ class SerialChain(NamedTuple):
     gravity: () magnitude of gravity along -z of the base [m/s^2].
     tool_rotation: (3, 3) J_n_R_tool.
     tool_translation: (3,) origin of the tool frame in J_n [m].
+    armature: (n,) rotor inertia reflected at each joint (MuJoCo's ``armature``),
+      added to M(q)'s diagonal [kg m^2]; None, as 0, for a chain made without it.
   """
 
   rotation: jax.Array
@@ -51,6 +53,7 @@ class SerialChain(NamedTuple):
   gravity: jax.Array
   tool_rotation: jax.Array
   tool_translation: jax.Array
+  armature: Optional[jax.Array] = None
 
   @property
   def num_joints(self) -> int:
@@ -59,24 +62,28 @@ class SerialChain(NamedTuple):
 
 # Dimensions of each field of one (unbatched) chain; a batch adds a leading axis.
 UNBATCHED_NDIM = SerialChain(rotation=3, translation=2, mass=1, com=2, inertia=3, gravity=0,
-                             tool_rotation=2, tool_translation=1)
+                             tool_rotation=2, tool_translation=1, armature=1)
 
 # Fields a parameter error may scale (``asmc_jax.model.parameters.scale_parameters``).
+# The rotors' armature is not among them: the plant keeps the file's (the paper's error
+# is on the links' parameters).
 INERTIAL_FIELDS = ("mass", "com", "inertia")
 KINEMATIC_FIELDS = ("translation", "tool_translation")
 PERTURBABLE_FIELDS = INERTIAL_FIELDS + KINEMATIC_FIELDS
 
 
 def chain(rotation, translation, mass, com, inertia, gravity=paper.GRAVITY,
-          tool_rotation=None, tool_translation=None, dtype=None) -> SerialChain:
+          tool_rotation=None, tool_translation=None, armature=None,
+          dtype=None) -> SerialChain:
   """A ``SerialChain`` from array-likes, cast to ``dtype`` (JAX's default float).
 
-  The tool frame defaults to J_n itself.
+  The tool frame defaults to J_n itself, the armature to 0.
   """
   dtype = dtype or jnp.zeros(()).dtype
   tool_rotation = np.eye(3) if tool_rotation is None else tool_rotation
   tool_translation = np.zeros(3) if tool_translation is None else tool_translation
+  armature = np.zeros(np.shape(mass)) if armature is None else armature
   fields = dict(rotation=rotation, translation=translation, mass=mass, com=com,
                 inertia=inertia, gravity=gravity, tool_rotation=tool_rotation,
-                tool_translation=tool_translation)
+                tool_translation=tool_translation, armature=armature)
   return SerialChain(**{k: jnp.asarray(v, dtype) for k, v in fields.items()})

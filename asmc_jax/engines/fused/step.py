@@ -39,17 +39,19 @@ LINK_SHAPES = {
     dynamics.Arm: {"theta_offset": (), "cos_twist": (), "sin_twist": (), "a": (), "d": (),
                    "mass": (), "com": (3,), "inertia": (3, 3)},
     dynamics.ChainArm: {"rotation": (3, 3), "translation": (3,), "mass": (), "com": (3,),
-                        "inertia": (3, 3)},
+                        "inertia": (3, 3), "armature": ()},
 }
 # Entries within this of 0 or +-1 across a batch count as those constants.
 STRUCTURE_ATOL = 1e-12
 
 
 class ChainStructure(NamedTuple):
-  """The fixed entries of a batch of chains' joint placements (hashable, static).
+  """The fixed entries of a batch of chains' joint placements and armatures (hashable,
+  static).
 
   ``rotation[i][r][c]`` and ``translation[i][k]`` are a constant (0.0, 1.0,
-  -1.0) where every chain of the batch has that value, else None (a column).
+  -1.0) where every chain of the batch has that value, else None (a column);
+  ``armature[i]`` is 0.0 where every chain has none.
   The kernel folds the constants away at trace time, so a chain read from a
   file pays only for the entries its geometry needs (the generalisation of
   the DH form's structural zeros).
@@ -57,6 +59,7 @@ class ChainStructure(NamedTuple):
 
   rotation: tuple
   translation: tuple
+  armature: tuple
 
 
 def _constant(values: np.ndarray, candidates) -> Optional[float]:
@@ -68,9 +71,12 @@ def _constant(values: np.ndarray, candidates) -> Optional[float]:
 
 def chain_structure(*chains) -> Optional[ChainStructure]:
   """The ``ChainStructure`` shared by ``chains`` (batched or not); None if any is traced."""
-  leaves = [x for c in chains for x in (c.rotation, c.translation)]
+  leaves = [x for c in chains for x in (c.rotation, c.translation, c.armature)]
   if any(isinstance(x, jax.core.Tracer) for x in leaves):
     return None
+  armature = np.concatenate([np.zeros((1, c.num_joints)) if c.armature is None else
+                             np.asarray(c.armature, np.float64).reshape(-1, c.num_joints)
+                             for c in chains])
   rotation = np.concatenate([np.asarray(c.rotation, np.float64).reshape(-1, c.num_joints, 3, 3)
                              for c in chains])
   translation = np.concatenate([np.asarray(c.translation, np.float64).reshape(
@@ -80,7 +86,8 @@ def chain_structure(*chains) -> Optional[ChainStructure]:
       rotation=tuple(tuple(tuple(_constant(rotation[:, i, r, k], (0.0, 1.0, -1.0))
                                  for k in range(3)) for r in range(3)) for i in range(n)),
       translation=tuple(tuple(_constant(translation[:, i, k], (0.0,)) for k in range(3))
-                        for i in range(n)))
+                        for i in range(n)),
+      armature=tuple(_constant(armature[:, i], (0.0,)) for i in range(n)))
 
 
 def arm_type(robot) -> type:
