@@ -298,6 +298,10 @@ def test_tune_runs_the_shipped_band_config_with_cma_es(tmp_path, cache_dir):
   assert metadata["seed"] == 0 and "jax" in metadata["versions"]
   assert metadata["rollouts_run"] == report["history"][-1]["rollouts"]
   assert metadata["spec"]["loss"]["band_weight"] == 1.0
+  # Provenance without the machine's paths: files by base name and sha256.
+  for record in (metadata, report):
+    text = json.dumps(record)
+    assert str(REPO) not in text and str(tmp_path) not in text, text[:300]
 
 
 def test_tune_refuses_a_bad_optimizer_override_without_a_traceback(tmp_path, cache_dir):

@@ -19,8 +19,8 @@ from asmc_jax.tuning.run import StepRecord, TuneResult, placements, setup
 from asmc_jax.tuning.loss import LossAux, Terms, bounded_ratio, evaluate
 from asmc_jax.spec import world as spec_world
 from asmc_jax.tuning.scenarios import Scenarios, paper_scenarios, sample_scenarios
-from asmc_jax.tuning.spec import (TuneSpec, paper_gains, resolve_engine, spec_to_dict,
-                                  world_ranges)
+from asmc_jax.tuning.spec import (TuneSpec, paper_gains, resolve_engine, robot_record,
+                                  spec_to_dict, world_ranges)
 
 
 def half_dt_config(config: RolloutConfig) -> RolloutConfig:
@@ -244,11 +244,7 @@ def run_metadata(spec: TuneSpec, result: TuneResult, config_path: str,
   number of joints and, for a model file, the file's sha256 and name; the config's name
   and sha256). No absolute path of the machine it ran on is kept: the files are named by
   their base names and identified by their contents."""
-  robot = dict(name=spec.robot.name, num_joints=spec.robot.num_joints)
-  if spec.robot.sha256:
-    robot["sha256"] = spec.robot.sha256
-  if not spec.robot.shipped:
-    robot["path"] = os.path.basename(spec.robot.path)
+  robot = robot_record(spec.robot)
   history = result.history
   # The training loss at the kept gains: the loss of the step after the one that made them.
   best_train = next((r.loss for r in history if r.step == result.best_step + 1), None)

@@ -680,12 +680,29 @@ def spec_from_dict(config: Mapping, quick: bool = False,
   return spec
 
 
+def robot_record(ref: RobotRef) -> dict[str, Any]:
+  """What a run's record keeps of its robot: name, number of joints, the cut and, for a
+  model file, its sha256 and base name; no absolute path of the machine it ran on."""
+  out = dict(name=ref.name, num_joints=ref.num_joints)
+  if ref.sha256:
+    out["sha256"] = ref.sha256
+  if not ref.shipped and ref.path:
+    out["path"] = os.path.basename(ref.path)
+  if ref.cut:
+    out["cut"] = {name: list(value) if isinstance(value, tuple) else value
+                  for name, value in ref.cut}
+  return out
+
+
 def spec_to_dict(spec: TuneSpec) -> dict[str, Any]:
-  """``spec`` as plain JSON-ready values (the report's record of the run)."""
+  """``spec`` as plain JSON-ready values (the report's record of the run; the robot as
+  ``robot_record``, without the machine's paths)."""
   out = {}
   for field in dataclasses.fields(spec):
     value = getattr(spec, field.name)
-    if field.name in ("init", "reference"):
+    if field.name == "robot":
+      value = robot_record(value)
+    elif field.name in ("init", "reference"):
       value = None if value is None else {
           f: np.asarray(getattr(value, f)).tolist() for f in value._fields}
     elif dataclasses.is_dataclass(value):
