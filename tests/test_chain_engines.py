@@ -17,6 +17,7 @@ import pytest
 
 import asmc_jax as aj
 from asmc_jax.engines.fused import engine as fused
+from asmc_jax.engines.fused import step as fused_step
 from asmc_jax.model import trajectory
 
 TOLERANCE = dict(rtol=1e-10, atol=1e-13)  # float64 metrics, engine against engine
@@ -112,6 +113,38 @@ def test_gradients_through_a_chain_with_armature_agree(panda_inputs):
   central = (float(shifted(1.0)) - float(shifted(-1.0))) / (2 * step)
   directional = float(np.sum(np.asarray(expected["armature"]) * direction))
   np.testing.assert_allclose(directional, central, rtol=FD_RTOL)
+
+
+def _chain_kernel_text(armature: float) -> str:
+  chain = aj.from_dh(aj.irb120(jnp.float32))
+  chain = jax.tree.map(lambda x: x[:3] if x.ndim and x.shape[0] == 6 else x, chain)
+  chain = chain._replace(armature=jnp.full(3, armature, jnp.float32))
+  inputs = (_tile(chain), _tile(chain), _tile(aj.asmc_gains(num_joints=3, dtype=jnp.float32)),
+            _tile(aj.pdt(jnp.full(3, 0.8, jnp.float32))),
+            _tile(aj.Sinusoid(*(jnp.full(3, v, jnp.float32) for v in (1.0, 3.0, 0.0, 0.0)))))
+  config = aj.RolloutConfig(horizon=0.005, transient=0.0, record_every=0)
+  run = jax.jit(lambda *a: fused.simulate_fused(*a, config=config, block=2, backend="triton",
+                                                validate=False).metrics.iae)
+  return run.trace(*inputs).lower(lowering_platforms=("cuda",)).as_text()
+
+
+def test_a_chain_kernel_with_armature_lowers_to_triton_for_cuda():
+  """The GPU form lowers with armature columns."""
+  assert _chain_kernel_text(0.05).count('ir = "') == 1
+
+
+def test_an_armature_of_zero_is_folded_away_and_another_is_a_column():
+  chain = aj.from_dh(aj.irb120(jnp.float32))
+  turning = chain._replace(armature=chain.armature.at[2].set(0.05))
+  cases = (((chain,), (0.0,) * 6), ((chain, turning), (0.0, 0.0, None, 0.0, 0.0, 0.0)))
+  for chains, folded in cases:
+    structure = fused_step.chain_structure(*chains)
+    assert structure.armature == folded
+    rows = fused_step.columns(chain, chain, aj.asmc_gains(dtype=jnp.float32),
+                              aj.pdt(jnp.ones(6, jnp.float32)), aj.paper_reference(jnp.float32),
+                              jnp.zeros(6), jnp.zeros(6), structure)
+    assert [k for k in rows if "armature" in k] == (
+        [] if None not in folded else ["plant.armature2", "model.armature2"])
 
 
 def test_simulate_on_the_chain_of_a_dh_robot_equals_simulate_on_the_robot():
