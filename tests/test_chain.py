@@ -67,7 +67,8 @@ def test_chain_scaling_matches_the_dh_robots_plant():
   robot = aj.irb120()
   scaled_chain = aj.scale_parameters(aj.from_dh(robot), paper.PLANT_SCALE)
   chain_of_scaled = aj.from_dh(aj.scale_parameters(robot, paper.PLANT_SCALE))
-  for a, b in zip(scaled_chain, chain_of_scaled):
+  assert jax.tree.structure(scaled_chain) == jax.tree.structure(chain_of_scaled)
+  for a, b in zip(jax.tree.leaves(scaled_chain), jax.tree.leaves(chain_of_scaled)):
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-15)
   assert chain.PERTURBABLE_FIELDS == parameters.perturbable_fields(scaled_chain)
   with pytest.raises(ValueError, match=r"\['dh_d'\].*SerialChain"):

@@ -135,7 +135,7 @@ def test_a_chain_kernel_with_armature_lowers_to_triton_for_cuda():
 
 def test_an_armature_of_zero_is_folded_away_and_another_is_a_column():
   chain = aj.from_dh(aj.irb120(jnp.float32))
-  turning = chain._replace(armature=chain.armature.at[2].set(0.05))
+  turning = chain._replace(armature=jnp.zeros(6, jnp.float32).at[2].set(0.05))
   cases = (((chain,), (0.0,) * 6), ((chain, turning), (0.0, 0.0, None, 0.0, 0.0, 0.0)))
   for chains, folded in cases:
     structure = fused_step.chain_structure(*chains)

@@ -76,10 +76,9 @@ def prepare(robot):
   ``vmap`` it for a batch.
   """
   if isinstance(robot, SerialChain):
-    armature = jnp.zeros_like(robot.mass) if robot.armature is None else robot.armature
     return ChainArm(rotation=robot.rotation, translation=robot.translation, mass=robot.mass,
                     com=robot.com, inertia=robot.inertia, gravity=robot.gravity,
-                    armature=armature)
+                    armature=robot.armature)
   twist = parent_dh(robot.dh_alpha)
   mass, com, inertia = body_inertias(robot)
   return Arm(theta_offset=robot.theta_offset, cos_twist=jnp.cos(twist),
@@ -187,7 +186,8 @@ class ChainArm(NamedTuple):
 
 
 def armature_of(arm):
-  """The (n,) armature of a prepared arm (a ``ChainArm``'s), or None (a DH ``Arm``: 0)."""
+  """The (n,) armature of a prepared arm (a ``ChainArm``'s), or None (none: a chain
+  without armature, a DH ``Arm``)."""
   return getattr(arm, "armature", None)
 
 

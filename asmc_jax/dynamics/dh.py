@@ -41,7 +41,7 @@ def from_dh(robot) -> SerialChain:
   return SerialChain(rotation=rotation, translation=translation, mass=mass, com=com,
                      inertia=inertia, gravity=robot.gravity,
                      tool_rotation=_rot_x(robot.dh_alpha[-1]),
-                     tool_translation=tool_translation, armature=jnp.zeros_like(mass))
+                     tool_translation=tool_translation)
 
 
 def as_chain(robot) -> SerialChain:

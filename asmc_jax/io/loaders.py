@@ -411,6 +411,7 @@ def _from_model(mujoco, model, tool: Optional[str], gravity: Optional[float],
   _check_finite("the tool frame", position=tool_frame.pos, orientation=tool_frame.rot)
   joints = [int(model.body_jntadr[b]) for b in links]
   armature = np.array([model.dof_armature[model.jnt_dofadr[j]] for j in joints], float)
+  armature = armature if np.any(armature != 0) else None
   result = chain_lib.chain(np.stack(rotation), np.stack(translation), np.array(mass),
                            np.stack(com), np.stack(inertia), gravity, tool_frame.rot,
                            tool_frame.pos, armature=armature, dtype=dtype)

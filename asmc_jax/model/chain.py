@@ -42,7 +42,8 @@ class SerialChain(NamedTuple):
     tool_rotation: (3, 3) J_n_R_tool.
     tool_translation: (3,) origin of the tool frame in J_n [m].
     armature: (n,) rotor inertia reflected at each joint (MuJoCo's ``armature``),
-      added to M(q)'s diagonal [kg m^2]; None, as 0, for a chain made without it.
+      added to M(q)'s diagonal [kg m^2]; None (a file without armature, a DH robot's
+      chain): none, and no engine computes with it.
   """
 
   rotation: jax.Array
@@ -77,13 +78,13 @@ def chain(rotation, translation, mass, com, inertia, gravity=paper.GRAVITY,
           dtype=None) -> SerialChain:
   """A ``SerialChain`` from array-likes, cast to ``dtype`` (JAX's default float).
 
-  The tool frame defaults to J_n itself, the armature to 0.
+  The tool frame defaults to J_n itself; no armature (None) to none.
   """
   dtype = dtype or jnp.zeros(()).dtype
   tool_rotation = np.eye(3) if tool_rotation is None else tool_rotation
   tool_translation = np.zeros(3) if tool_translation is None else tool_translation
-  armature = np.zeros(np.shape(mass)) if armature is None else armature
   fields = dict(rotation=rotation, translation=translation, mass=mass, com=com,
                 inertia=inertia, gravity=gravity, tool_rotation=tool_rotation,
                 tool_translation=tool_translation, armature=armature)
-  return SerialChain(**{k: jnp.asarray(v, dtype) for k, v in fields.items()})
+  return SerialChain(**{k: None if v is None else jnp.asarray(v, dtype)
+                        for k, v in fields.items()})

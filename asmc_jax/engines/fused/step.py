@@ -70,10 +70,15 @@ def _constant(values: np.ndarray, candidates) -> Optional[float]:
 
 
 def chain_structure(*chains) -> Optional[ChainStructure]:
-  """The ``ChainStructure`` shared by ``chains`` (batched or not); None if any is traced."""
+  """The ``ChainStructure`` shared by ``chains`` (batched or not). Traced chains fix no
+  rotation or translation entry, and an armature only where none of them has one (None is
+  static)."""
+  n = chains[0].num_joints
   leaves = [x for c in chains for x in (c.rotation, c.translation, c.armature)]
   if any(isinstance(x, jax.core.Tracer) for x in leaves):
-    return None
+    absent = all(c.armature is None for c in chains)
+    return ChainStructure(rotation=(((None,) * 3,) * 3,) * n, translation=((None,) * 3,) * n,
+                          armature=((0.0 if absent else None),) * n)
   armature = np.concatenate([np.zeros((1, c.num_joints)) if c.armature is None else
                              np.asarray(c.armature, np.float64).reshape(-1, c.num_joints)
                              for c in chains])
@@ -120,6 +125,8 @@ def _arm_rows(robot, structure=None) -> dict:
   rows = {"gravity": arm.gravity}
   for name, shape in LINK_SHAPES[type(arm)].items():
     value = getattr(arm, name)
+    if value is None:  # no armature: 0 where the structure leaves a column
+      value = jnp.zeros((robot.num_joints,) + shape, arm.mass.dtype)
     for i in range(robot.num_joints):
       for index in _entries(shape):
         if _fixed(structure, name, i, index) is None:
